@@ -1,0 +1,33 @@
+# Set-up and the two commands of the README. Every target creates or reuses .venv idempotently:
+# torch==2.13.0 first (a local CPU wheel here; a plain `torch` would pull a multi-GB CUDA build),
+# then the project with its test extras, re-installed only when pyproject.toml changes.
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.savla-installed
+export HF_HUB_OFFLINE := 1
+export MUJOCO_GL ?= egl
+
+.PHONY: venv quickstart test test-fast bench clean-venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "torch==2.13.0"
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+quickstart: venv
+	$(VENV)/bin/savla quickstart
+
+test: venv
+	$(PY) -m pytest -q
+
+test-fast: venv
+	$(PY) -m pytest -q -m "not slow"
+
+clean-venv:
+	rm -rf $(VENV)

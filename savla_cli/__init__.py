@@ -1,0 +1,7 @@
+"""savla: symmetry-aware vision-language-action policies for robot manipulation (the SAVLA paper).
+
+The package is the library under the `savla` command: the artifact store, geometry, models,
+backbones, the simulator layer and the data formats. Stages live in the top-level `stages/`.
+"""
+
+__version__ = "0.1.0"

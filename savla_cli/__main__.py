@@ -1,0 +1,3 @@
+from savla_cli.cli import main
+
+main()

@@ -1,0 +1,50 @@
+"""`savla` command line: the stages in pipeline order, then the store commands.
+
+`main()` turns a UserError (and click's usage errors) into one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+
+import click
+
+from savla_cli.cli.app import app, err
+from savla_cli.errors import UserError
+
+# Command modules in the order `savla --help` lists them: the pipeline, then the store.
+# A module that has not been written yet is simply absent; one that fails to import fails loudly.
+COMMAND_MODULES = ("quickstart", "collect", "demos", "features", "canon", "head", "evaluate", "report",
+                   "store_cmds")
+for _m in COMMAND_MODULES:
+    if (Path(__file__).parent / f"{_m}.py").is_file():
+        importlib.import_module(f"savla_cli.cli.{_m}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    command = typer_command()
+    try:
+        command.main(args=argv, prog_name="savla", standalone_mode=False)
+    except UserError as e:
+        err.print(f"[red]error:[/red] {e.message}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except click.exceptions.UsageError as e:
+        hint = f" (see 'savla {e.ctx.info_name} --help')" if e.ctx and e.ctx.parent else " (see 'savla --help')"
+        err.print(f"[red]error:[/red] {e.format_message()}{hint}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except click.exceptions.Abort:
+        err.print("aborted")
+        sys.exit(130)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.ClickException as e:
+        err.print(f"[red]error:[/red] {e.format_message()}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+
+
+def typer_command() -> click.Command:
+    import typer.main
+
+    return typer.main.get_command(app)
