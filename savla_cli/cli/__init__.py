@@ -9,8 +9,12 @@ import importlib
 import sys
 from pathlib import Path
 
-import click
+import typer
 
+try:  # typer >= 0.20 vendors its own click; its exceptions are not click's
+    from typer._click import exceptions as click_exc
+except ImportError:  # pragma: no cover - older typer
+    from click import exceptions as click_exc
 from savla_cli.cli.app import app, err
 from savla_cli.errors import UserError
 
@@ -26,25 +30,30 @@ for _m in COMMAND_MODULES:
 def main(argv: list[str] | None = None) -> None:
     command = typer_command()
     try:
-        command.main(args=argv, prog_name="savla", standalone_mode=False)
+        rc = command.main(args=argv, prog_name="savla", standalone_mode=False)
+        if isinstance(rc, int) and rc != 0:  # click returns typer.Exit's code in this mode
+            sys.exit(rc)
     except UserError as e:
         err.print(f"[red]error:[/red] {e.message}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except click.exceptions.UsageError as e:
+    except click_exc.NoArgsIsHelpError as e:
+        typer.echo(e.ctx.get_help())
+        sys.exit(0)
+    except click_exc.UsageError as e:
         hint = f" (see 'savla {e.ctx.info_name} --help')" if e.ctx and e.ctx.parent else " (see 'savla --help')"
         err.print(f"[red]error:[/red] {e.format_message()}{hint}", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except click.exceptions.Abort:
+    except typer.Abort:
         err.print("aborted")
         sys.exit(130)
-    except click.exceptions.Exit as e:
+    except typer.Exit as e:
         sys.exit(e.exit_code)
-    except click.ClickException as e:
+    except click_exc.ClickException as e:
         err.print(f"[red]error:[/red] {e.format_message()}", highlight=False, soft_wrap=True)
         sys.exit(2)
 
 
-def typer_command() -> click.Command:
+def typer_command():
     import typer.main
 
     return typer.main.get_command(app)

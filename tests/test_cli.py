@@ -1,0 +1,118 @@
+"""The `savla` command line: help, store commands, and every error path (one line, exit 2)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from savla_cli.cli import main
+from savla_cli.errors import UserError
+from savla_cli.specs import parse_indices, parse_rotations
+
+
+def run_cli(args, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(list(args))
+    cap = capsys.readouterr()
+    return (e.value.code or 0), cap.out, cap.err
+
+
+def ok_cli(args, capsys) -> str:
+    try:
+        main(list(args))
+    except SystemExit as e:
+        assert (e.code or 0) == 0, capsys.readouterr()
+    return capsys.readouterr().out
+
+
+def test_help_lists_stages_in_pipeline_order_then_store(capsys):
+    text = ok_cli(["--help"], capsys)
+    from savla_cli.cli import typer_command
+
+    names = list(typer_command().commands)
+    pipeline = ["quickstart", "collect", "rerender", "import-demos", "subset", "cache-features",
+                "fit-canon", "fit-head", "eval", "report"]
+    present = [n for n in pipeline if n in names]
+    assert present == [n for n in names if n in pipeline]  # registered in pipeline order
+    assert names[-4:] == ["ls", "show", "verify", "gc"]
+    for n in names:
+        assert n in text
+
+
+def test_every_command_help_documents_every_flag(capsys):
+    from savla_cli.cli import typer_command
+
+    for name, cmd in typer_command().commands.items():
+        for p in cmd.params:
+            assert getattr(p, "help", None), f"savla {name}: {p.name} has no help text"
+
+
+def test_cli_import_subset_ls_show_verify_gc(tmp_path, official_files, capsys):
+    dd = ["--data-dir", str(tmp_path / "d")]
+    out = ok_cli(["import-demos", *map(str, official_files), *dd, "--name", "demos"], capsys)
+    assert "imported 2 task file(s), 14 demos" in out and "built" in out
+    out = ok_cli(["import-demos", *map(str, official_files), *dd], capsys)
+    assert "cache hit" in out
+    out = ok_cli(["subset", "--demos", "demos", "--fraction", "0.25", "--seed", "0", *dd], capsys)
+    assert "kept 4 of 14 demos" in out
+    rows = json.loads(ok_cli(["ls", "--json", *dd], capsys))
+    assert {r["stage"] for r in rows} == {"import-demos", "subset"}
+    assert any(r["names"] == ["demos"] for r in rows)
+    assert "subset" in ok_cli(["ls", *dd], capsys)
+    shown = json.loads(ok_cli(["show", "demos", *dd], capsys))
+    assert shown["manifest"]["stage"] == "import-demos" and shown["metrics"]["demos"] == 14
+    assert "intact" in ok_cli(["verify", "demos", *dd], capsys)
+    sub = next(r for r in rows if r["stage"] == "subset")
+    (tmp_path / "d" / "subset" / sub["id"] / "index.json").write_text("{}")
+    code, out, _ = run_cli(["verify", sub["id"][:10], *dd], capsys)
+    assert code == 1 and "changed: index.json" in out
+    out = ok_cli(["gc", "--unreferenced", "--yes", *dd], capsys)
+    assert "removed 1 item(s)" in out  # the subset: nothing refers to it
+
+
+BAD = [
+    (["subset", "--demos", "nope", "--fraction", "0.1"], "--demos: no artifact named or with id prefix 'nope'"),
+    (["subset", "--fraction", "0.1"], "Missing option '--demos'"),
+    (["subset", "--demos", "x", "--fraction", "abc"], "Invalid value for '--fraction'"),
+    (["import-demos", "/no/such/file_demo.hdf5"], "/no/such/file_demo.hdf5: no such file"),
+    (["show", "zzz"], "REF: no artifact named or with id prefix 'zzz'"),
+    (["nosuchcommand"], "No such command"),
+    (["ls", "--bogus"], "No such option"),
+]
+
+
+@pytest.mark.parametrize("args,message", BAD, ids=[" ".join(a[:2]) for a, _ in BAD])
+def test_errors_are_one_line_exit_2_without_traceback(tmp_path, capsys, args, message):
+    code, out, err = run_cli([*args, "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 2
+    assert message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def test_error_in_a_real_process_has_no_traceback(tmp_path):
+    env = dict(os.environ, SAVLA_DATA=str(tmp_path / "d"))
+    p = subprocess.run([sys.executable, "-m", "savla_cli", "subset", "--demos", "x", "--fraction", "2"],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().startswith("error: --demos: no artifact")
+
+
+def test_rotation_and_index_specs():
+    assert parse_rotations("-30:30:5") == [float(a) for a in range(-30, 31, 5)]
+    assert len(parse_rotations("-30:30:5")) == 13
+    assert parse_rotations("-45,-35,35,45") == [-45.0, -35.0, 35.0, 45.0]
+    assert parse_rotations("0") == [0.0]
+    assert parse_rotations("0:1:0.25") == [0.0, 0.25, 0.5, 0.75, 1.0]
+    for bad, msg in (("-30:30:0", "step must be positive"), ("30:-30:5", "start 30 is above stop -30"),
+                     ("a:b:c", "not a number"), ("1,x", "not a number"), ("1:2", "start:stop:step"), ("", "empty")):
+        with pytest.raises(UserError, match=msg):
+            parse_rotations(bad)
+    assert parse_indices("0-2,7") == [0, 1, 2, 7]
+    with pytest.raises(UserError, match="out of range"):
+        parse_indices("0-10", upper=10)
+    with pytest.raises(UserError, match="runs backwards"):
+        parse_indices("5-2")
