@@ -1,0 +1,58 @@
+"""HeadConfig: the sizes of both action heads; defaults are the paper's (Sec. V, setup paragraph).
+
+Fields prefixed `groot_` size only the GR00T N1.5-style baseline (ANCHORS.md); the rest are the
+SAVLA head's and the shared flow-matching settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class HeadConfig:
+    depth: int = 16  # L blocks (Sec. V: "L = 16 blocks"); the baseline's DiT depth too (GR00T: 16)
+    c0: int = 256  # C0 scalar channels (Sec. V: "typed widths C0 = C1 = 256")
+    c1: int = 256  # C1 vector channels, each a 3-vector (Sec. V)
+    heads: int = 8  # N_h attention heads, splitting both tracks (Sec. V: "8 attention heads")
+    horizon: int = 16  # T_p action steps per chunk (Sec. V: "action horizon T_p = 16")
+    cond_dim: int = 2048  # D0, width of the backbone's scalar condition tokens C^(0) (GR00T N1.5: 2048)
+    steps: int = 4  # K Euler steps of the sampler (Sec. V: "K = 4 flow-integration steps")
+    # FFN hidden width / C for both tracks. Not stated in the paper; 6.5 (1664 channels) gives
+    # 100.97 M parameters at the defaults, the paper's 103.3 M within 2.3 % (Sec. V).
+    ffn_mult: float = 6.5
+    norm_eps: float = 1e-6  # eps inside every sqrt of a norm: keeps exact equivariance, finite grads
+    # Flow time during training (ANCHORS.md, GR00T N1.5): "beta" is tau = (s - Beta(alpha, 1)) / s,
+    # skewed toward noisy inputs (tau near 0, since Z_tau = tau A + (1 - tau) eps); or "uniform".
+    tau_dist: str = "beta"
+    tau_alpha: float = 1.5  # GR00T N1.5 Beta(alpha=1.5, beta=1)
+    tau_s: float = 0.999  # GR00T N1.5 noise_s: tau in [(s - 1)/s, 1] = [-0.001, 1]
+    time_scale: float = 1000.0  # tau is embedded as tau * 1000 (GR00T: 1000 timestep buckets)
+    # --- baseline only (GR00T N1.5 flow-matching DiT, reduced as in Sec. V) ---
+    groot_heads: int = 7  # Sec. V: "7 attention heads"
+    # Per-head width. Sec. V says "hidden width of 192", but 7 x 192 = 1344 gives 486 M
+    # parameters, far from the reported 100.8 M, so the width is chosen to match the budget as the
+    # paper intends: 7 x 60 = 420 gives 103.14 M vs SAVLA's 100.97 M at the defaults (+2.2 %).
+    # About half of it is the VL encoder, which runs at cond_dim = 2048 as in GR00T.
+    groot_head_dim: int = 60
+    groot_future_tokens: int = 32  # ANCHORS.md: 32 learned "future" tokens
+    groot_vl_layers: int = 1  # Sec. V: "a single-layer VLM-feature self-attention encoder"
+    groot_vl_head_dim: int = 64  # GR00T's VL encoder heads: 64 wide over cond_dim (1 head if not divisible)
+    groot_mlp_hidden: int = 1024  # ANCHORS.md: state encoder state -> 1024 -> width, decoder likewise
+    groot_dropout: float = 0.2  # ANCHORS.md: N1.5 dropout 0.2 (attention and FFN outputs, train mode)
+
+    @property
+    def f0(self) -> int:
+        """Scalar FFN hidden width."""
+        return int(round(self.ffn_mult * self.c0))
+
+    @property
+    def f1(self) -> int:
+        """Vector FFN hidden channels."""
+        return int(round(self.ffn_mult * self.c1))
+
+
+# A CPU-sized config for benches and smoke runs (not from the paper): both heads ~1.6 M
+# parameters, the baseline's width (4 x 26) budget-matched as at the paper config.
+SMALL_CPU = HeadConfig(depth=4, c0=64, c1=64, heads=4, cond_dim=256, groot_heads=4,
+                       groot_head_dim=26, groot_mlp_hidden=256)

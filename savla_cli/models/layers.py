@@ -1,0 +1,168 @@
+"""The SO(3)-equivariant layers of the SAVLA head (paper Sec. IV-A), one small class each.
+
+A token carries a scalar track h (..., C0) and a vector track V. Inside these layers V is stored
+channels-last as (..., 3, C1) -- the 3 spatial axes before the channels -- so that every
+Vector-Neuron map is one plain GEMM over channels, with no loop over channels or axes. A rotation
+R acts on this layout as V -> R V on axis -2 (the same map as `v @ R.T` on the public (..., C1, 3)
+layout; the head transposes at its entry and exit). Every docstring says why its layer commutes
+with R; tests/test_heads.py checks each one numerically.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class VNLinear(nn.Module):
+    """Vector-Neuron linear map V' = W V on the channel axis: (..., 3, C_in) -> (..., 3, C_out).
+
+    Equivariant: W mixes channels and R mixes the 3 spatial axes, so W (R V) = R (W V). It has no
+    bias: a constant vector b would not rotate (R W V + b != R (W V + b)).
+    """
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(c_out, c_in))  # (C_out, C_in)
+        nn.init.kaiming_uniform_(self.weight, a=5 ** 0.5)  # as nn.Linear
+
+    def forward(self, V: torch.Tensor) -> torch.Tensor:
+        return F.linear(V, self.weight)
+
+
+def vector_norms(V: torch.Tensor, eps: float) -> torch.Tensor:
+    """Per-channel invariant norms Inv(V) = sqrt(|v_c|^2 + eps): (..., 3, C) -> (..., C).
+
+    |R v| = |v|, and eps is added to an invariant, so the guard keeps exact invariance while
+    keeping the gradient finite at v = 0.
+    """
+    return torch.sqrt(V.square().sum(-2) + eps)
+
+
+class EqNormModulation(nn.Module):
+    """Normalisation and modulation (Eqs. eqmod, scalarmod), with gates from the time embedding.
+
+    h' = LN(h) (1 + gamma0) + beta0;  V' = (1 + g) V / q with q = sqrt(mean_m |v_m|^2 + eps).
+    gamma0, beta0, g = Linear(SiLU(t_emb)) are invariant (tau is a scalar), q is invariant, so V'
+    is an invariant rescaling of V, hence equivariant. Zero-initialised, so it starts as identity
+    modulation (as DiT's adaLN-zero).
+    """
+
+    def __init__(self, c0: int, c1: int, eps: float):
+        super().__init__()
+        self.c0, self.c1, self.eps = c0, c1, eps
+        self.ln = nn.LayerNorm(c0, elementwise_affine=False, eps=eps)
+        self.mod = nn.Linear(c0, 2 * c0 + c1)
+        nn.init.zeros_(self.mod.weight)
+        nn.init.zeros_(self.mod.bias)
+
+    def forward(self, h, V, t_emb):
+        # h (B, T, C0), V (B, T, 3, C1), t_emb (B, C0)
+        gamma0, beta0, g = self.mod(F.silu(t_emb)).unsqueeze(1).split([self.c0, self.c0, self.c1], -1)
+        q = torch.sqrt(V.square().sum(-2).mean(-1) + self.eps)  # (B, T) invariant scale
+        h = self.ln(h) * (1 + gamma0) + beta0  # (B, T, C0)
+        V = V * ((1 + g) / q.unsqueeze(-1)).unsqueeze(-2)  # (B, T, 3, C1)
+        return h, V
+
+
+class EqAttention(nn.Module):
+    """Equivariant multi-head attention (Eq. eqattn), self- or cross-attention.
+
+    score_ij = <q^s_i, k^s_j>/sqrt(d_s) + lambda_h sum_m <q^V,m_i, k^V,m_j>/sqrt(3 d_v). Inner
+    products of co-rotated vectors are invariant, so the softmax weights alpha are invariant; the
+    same alpha sums invariant scalar values (invariant) and equivariant vector values
+    (equivariant). Heads split the channels of both tracks. The summed score is one dot product of
+    [q^s/sqrt(d_s), lambda_h q^V/sqrt(3 d_v)] with [k^s, k^V] (the 3 d_v vector numbers of a head
+    flattened), so both tracks go through one scaled_dot_product_attention call.
+    """
+
+    def __init__(self, c0: int, c1: int, heads: int):
+        super().__init__()
+        if c0 % heads or c1 % heads:
+            raise ValueError(f"heads={heads} must divide c0={c0} and c1={c1}")
+        self.c0, self.c1, self.heads = c0, c1, heads
+        self.d_s, self.d_v = c0 // heads, c1 // heads
+        self.q_s, self.kv_s, self.o_s = nn.Linear(c0, c0), nn.Linear(c0, 2 * c0), nn.Linear(c0, c0)
+        self.q_V, self.kv_V, self.o_V = VNLinear(c1, c1), VNLinear(c1, 2 * c1), VNLinear(c1, c1)
+        self.lam = nn.Parameter(torch.ones(heads))  # lambda_h, one per head
+
+    def _split(self, s, V):
+        """(B, T, C0), (B, T, 3, C1) -> (B, H, T, d_s + 3 d_v): per-head [scalar | flat vector]."""
+        B, T, _ = s.shape
+        s = s.view(B, T, self.heads, self.d_s)  # (B, T, H, d_s)
+        V = V.view(B, T, 3, self.heads, self.d_v).transpose(2, 3).reshape(B, T, self.heads, 3 * self.d_v)
+        return torch.cat([s, V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
+
+    def forward(self, h, V, h_kv, V_kv, mask=None):
+        # h (B, T, C0), V (B, T, 3, C1); h_kv (B, N, C0), V_kv (B, N, 3, C1); mask (B, N) True = keep
+        B, T, _ = h.shape
+        H, d_s, d_v = self.heads, self.d_s, self.d_v
+        q_s = self.q_s(h).view(B, T, H, d_s) * d_s ** -0.5  # (B, T, H, d_s)
+        q_V = self.q_V(V).view(B, T, 3, H, d_v).transpose(2, 3)  # (B, T, H, 3, d_v)
+        q_V = q_V.reshape(B, T, H, 3 * d_v) * (self.lam.view(H, 1) * (3 * d_v) ** -0.5)
+        q = torch.cat([q_s, q_V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
+        k_s, v_s = self.kv_s(h_kv).chunk(2, -1)  # (B, N, C0) each
+        k_V, v_V = self.kv_V(V_kv).chunk(2, -1)  # (B, N, 3, C1) each
+        k, v = self._split(k_s, k_V), self._split(v_s, v_V)  # (B, H, N, d_s + 3 d_v)
+        attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N)
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=1.0)
+        o = o.transpose(1, 2)  # (B, T, H, d_s + 3 d_v)
+        o_s = o[..., :d_s].reshape(B, T, self.c0)  # (B, T, C0)
+        o_V = o[..., d_s:].reshape(B, T, H, 3, d_v).transpose(2, 3).reshape(B, T, 3, self.c1)
+        return self.o_s(o_s), self.o_V(o_V)
+
+
+class EqFFN(nn.Module):
+    """Equivariant FFN with cross-track exchange (Eq. eqffn and "Cross-track interaction").
+
+    Scalars: MLP with GELU on [h, Inv(V)] -- vector -> scalar through invariant norms.
+    Vectors: U = W_up V; K = W_k U; with k_hat = K/|K| (guarded) each channel becomes
+    GELU(<u, k_hat>) k_hat + (u - <u, k_hat> k_hat) = u + (GELU(x) - x) k_hat, x = <u, k_hat>;
+    then scalar -> vector: a gate sigmoid(W_g h) rescales each channel; then W_down.
+    U, K rotate with V (VN maps), x and |K| are invariant, the gate is invariant: equivariant.
+    """
+
+    def __init__(self, c0: int, c1: int, f0: int, f1: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.up_s, self.down_s = nn.Linear(c0 + c1, f0), nn.Linear(f0, c0)
+        self.up_V, self.k_V, self.down_V = VNLinear(c1, f1), VNLinear(f1, f1), VNLinear(f1, c1)
+        self.gate = nn.Linear(c0, f1)
+
+    def forward(self, h, V):
+        # h (B, T, C0), V (B, T, 3, C1)
+        s = self.down_s(F.gelu(self.up_s(torch.cat([h, vector_norms(V, self.eps)], -1))))  # (B, T, C0)
+        U = self.up_V(V)  # (B, T, 3, F1)
+        K = self.k_V(U)  # (B, T, 3, F1) learned directions
+        inv_n = torch.rsqrt(K.square().sum(-2, keepdim=True) + self.eps)  # (B, T, 1, F1) 1/|K|
+        x = (U * K).sum(-2, keepdim=True) * inv_n  # (B, T, 1, F1) <u, k_hat>
+        U = U + (F.gelu(x) - x) * inv_n * K  # (B, T, 3, F1)
+        U = U * torch.sigmoid(self.gate(h)).unsqueeze(-2)  # invariant gate per channel
+        return s, self.down_V(U)  # (B, T, C0), (B, T, 3, C1)
+
+
+class EqBlock(nn.Module):
+    """One block: norm+modulation -> attention -> residual; norm+modulation -> FFN -> residual.
+
+    Attention is cross-attention to the condition tokens in even blocks and self-attention among
+    the state + action tokens in odd blocks, alternating as in GR00T's DiT, which SAVLA builds on.
+    Residual sums of equivariant terms are equivariant.
+    """
+
+    def __init__(self, c0: int, c1: int, heads: int, f0: int, f1: int, eps: float, cross: bool):
+        super().__init__()
+        self.cross = cross
+        self.norm1, self.attn = EqNormModulation(c0, c1, eps), EqAttention(c0, c1, heads)
+        self.norm2, self.ffn = EqNormModulation(c0, c1, eps), EqFFN(c0, c1, f0, f1, eps)
+
+    def forward(self, h, V, t_emb, c_h, c_V, c_mask):
+        # h (B, T, C0), V (B, T, 3, C1); c_h (B, N, C0), c_V (B, N, 3, C1); c_mask (B, N) or None
+        a_h, a_V = self.norm1(h, V, t_emb)
+        if self.cross:
+            a_h, a_V = self.attn(a_h, a_V, c_h, c_V, c_mask)
+        else:
+            a_h, a_V = self.attn(a_h, a_V, a_h, a_V)
+        h, V = h + a_h, V + a_V
+        f_h, f_V = self.ffn(*self.norm2(h, V, t_emb))
+        return h + f_h, V + f_V
