@@ -1,0 +1,166 @@
+"""Simulator tests: envs of the four suites, camera geometry, the virtual rotation, the expert.
+
+All of them run LIBERO (marked slow); envs are shared per module because creation costs seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero")
+
+from savla_cli.errors import UserError  # noqa: E402
+from savla_cli.geometry import rz  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+THETAS = [-45.0, -30.0, -15.0, -5.0, 5.0, 15.0, 30.0, 45.0]
+
+
+@pytest.fixture(scope="module")
+def object_env():
+    from savla_cli.sim import make_env
+
+    env = make_env("libero_object", 0, init_state=0)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("suite", ["libero_spatial", "libero_object", "libero_goal", "libero_10"])
+def test_env_of_each_suite_resets_steps_and_renders_upright(suite):
+    from savla_cli.sim import make_env
+
+    with make_env(suite, 1, init_state=2, image_size=64) as env:
+        np.testing.assert_allclose(env.get_state(), env.init_states[2], atol=1e-9)
+        obs = env.reset(3, images=True)
+        assert obs.state.shape == (8,) and obs.instruction
+        assert set(obs.images) == {"agentview", "robot0_eye_in_hand"}
+        for _ in range(3):
+            obs, reward, done, _ = env.step(np.zeros(7))
+        img = env.render("agentview")
+        assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and img.std() > 5
+        # Upright: render() is the raw (bottom-up) frame flipped, and in it the support plane in
+        # front of the camera is nearer at the bottom rows than at the top rows.
+        raw, depth = env.sim.render(camera_name="agentview", width=64, height=64, depth=True)
+        np.testing.assert_array_equal(img, raw[::-1])
+        upright_depth = depth[::-1]
+        assert upright_depth[-4:].mean() < upright_depth[:4].mean()
+        # The support plane: floor for LIBERO-Object, a table top (~0.9 or ~0.41 m) elsewhere.
+        if suite == "libero_object":
+            assert env.plane_z == 0.0
+        else:
+            assert env.plane_z > 0.3
+        assert env.sim._render_context_offscreen.con.offSamples == 0
+
+
+def test_bad_suite_task_and_init_state_are_one_line_errors():
+    from savla_cli.sim import make_env, task_info
+
+    with pytest.raises(UserError, match="unknown suite 'libero_foo'"):
+        task_info("libero_foo", 0)
+    with pytest.raises(UserError, match=r"task index 10 is out of range for libero_object \(0-9\)"):
+        task_info("libero_object", 10)
+    with pytest.raises(UserError, match="init-state: index 50"):
+        make_env("libero_object", 0, init_state=50)
+
+
+def test_projection_lands_on_rendered_objects(object_env):
+    """K, pose and pixel convention agree with the renderer: the depth buffer at the projected
+    pixel of an object's centre is about that object's depth along the optical axis."""
+    env = object_env
+    env.reset(0)
+    g = env.camera_geometry(size=128)
+    _, depth = env.sim.render(camera_name="agentview", width=128, height=128, depth=True)
+    m = env.sim.model
+    extent, near = m.stat.extent, m.vis.map.znear * m.stat.extent
+    far = m.vis.map.zfar * m.stat.extent
+    z_buf = near / (1 - depth[::-1] * (1 - near / far))  # metric depth, upright
+    hits = 0
+    for name, (p, _) in env.object_poses().items():
+        u, v = np.rint(g.project(p)).astype(int)
+        z = g.to_camera(p)[2]
+        hits += abs(z_buf[v, u] - z) < 0.06  # within an object's radius of its centre
+    assert hits >= len(env.object_poses()) - 1, extent
+
+
+def test_orbit_keeps_c_ws_fixed_and_images_the_rotated_scene(object_env):
+    from savla_cli.sim.rotation import RotatedScene
+
+    env = object_env
+    env.reset(0)
+    g0 = env.camera_geometry()
+    c = env.c_ws
+    points = np.stack([p for p, _ in env.object_poses().values()])
+    for theta in THETAS:
+        scene = RotatedScene(env, theta)
+        g = scene.camera_geometry()
+        np.testing.assert_allclose(g.project(c), g0.project(c), atol=1e-6)
+        rotated = c + (points - c) @ rz(np.radians(theta)).T
+        np.testing.assert_allclose(g.project(points), g0.project(rotated), atol=1e-6)
+        # the policy sees the objects at their rotated positions
+        seen = np.stack([p for p, _ in scene.observe().objects.values()])
+        np.testing.assert_allclose(seen, rotated, atol=1e-12)
+    RotatedScene(env, 0.0)  # restore the original camera for the other tests
+    np.testing.assert_array_equal(env.camera_geometry().position, g0.position)
+
+
+def test_orbit_is_reapplied_after_reset_and_theta_zero_is_identity(object_env):
+    from savla_cli.sim.rotation import RotatedScene
+
+    env = object_env
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(4, 7))
+
+    def rollout(stepper, reset):
+        obs = reset()
+        out = [obs.state, obs.images["agentview"]]
+        for a in actions:
+            obs, *_ = stepper(a)
+            out += [obs.state, obs.images["agentview"]]
+        return out
+
+    plain = rollout(lambda a: env.step(a, images=["agentview"]), lambda: env.reset(0, images=["agentview"]))
+    scene = RotatedScene(env, 0.0)
+    same = rollout(lambda a: scene.step(a, images=["agentview"]), lambda: scene.reset(0, images=["agentview"]))
+    for x, y in zip(plain, same):
+        np.testing.assert_array_equal(x, y)
+
+    g0 = env.camera_geometry()
+    scene = RotatedScene(env, 30.0)
+    scene.reset(0)  # a hard reset rebuilds the model: the orbit must be re-applied
+    moved = scene.camera_geometry()
+    assert np.linalg.norm(moved.position - g0.position) > 0.1
+    np.testing.assert_allclose(moved.project(env.c_ws), g0.project(env.c_ws), atol=1e-6)
+    scene.reset(0)
+    np.testing.assert_allclose(scene.camera_geometry().position, moved.position, atol=1e-12)
+
+    oracle = RotatedScene(env, 30.0, oracle_view=True)
+    obs = oracle.reset(0, images=["agentview"])
+    np.testing.assert_array_equal(obs.images["agentview"], plain[1])
+    assert oracle.theta == pytest.approx(np.radians(30.0))
+    assert not np.allclose(obs.state[:3], plain[0][:3])
+    RotatedScene(env, 0.0)
+
+
+def test_state_and_action_transforms_round_trip_and_commute_with_stepping(object_env):
+    from savla_cli.sim.rotation import RotatedScene
+
+    env = object_env
+    a = np.array([0.4, -0.7, 0.2, 0.1, -0.2, 0.3, -1.0])
+    obs = env.reset(0)
+    plain, *_ = env.step(a)
+    plain_next = env.get_state()
+    for theta in (-40.0, 25.0):
+        scene = RotatedScene(env, theta)
+        R = rz(np.radians(theta))
+        np.testing.assert_allclose(scene.action_to_sim(scene.action_to_policy(a)), a, atol=1e-12)
+        s = scene.state_to_policy(obs.state)
+        np.testing.assert_allclose(s[:3], env.c_ws + R @ (obs.state[:3] - env.c_ws), atol=1e-12)
+        np.testing.assert_allclose(s[6:], obs.state[6:])
+        # stepping the rotated scene with the rotated action is stepping the sim with `a`
+        scene.reset(0)
+        rotated, *_ = scene.step(scene.action_to_policy(a))
+        np.testing.assert_allclose(env.get_state(), plain_next, atol=1e-9)
+        np.testing.assert_allclose(rotated.state, scene.state_to_policy(plain.state), atol=1e-9)
+    RotatedScene(env, 0.0)
