@@ -1,0 +1,42 @@
+"""Frozen vision-language backbones behind one interface (`base.Backbone`), by name.
+
+    bb = get_backbone("default", store=store)          # DINOv2 layer 8 + MiniLM, offline
+    cond = bb.encode(third_person, wrist, instruction)  # upright uint8 (B, H, W, 3) images
+    C0, mask = cond.tokens(), cond.mask()               # (B, N_c, D0), (B, N_c)
+    cond.layout                                         # kinds per token, patch centres
+
+Names: `default` (needs `store` for the converted checkpoint), `eagle` (needs `path=` a local
+GR00T N1.5 / Eagle checkpoint folder), `tiny` (random, for tests). This package knows nothing
+of stages or the CLI; the store is used only to cache converted weights.
+"""
+
+from __future__ import annotations
+
+from savla_cli.backbones.base import (KIND_NAMES, LANGUAGE, THIRD_PERSON, WRIST, Backbone, Condition,
+                                      TokenLayout)
+from savla_cli.errors import UserError
+
+NAMES = ("default", "eagle", "tiny")
+
+
+def get_backbone(name: str, store=None, **kw) -> Backbone:
+    """The backbone called `name`, built with keyword options `kw` (see each class)."""
+    if name == "tiny":
+        from savla_cli.backbones.tiny import TinyBackbone
+
+        return TinyBackbone(**kw)
+    if name == "default":
+        from savla_cli.backbones.dinov2 import DefaultBackbone
+
+        if store is None:
+            raise ValueError("the default backbone needs store= (it caches its converted weights there)")
+        return DefaultBackbone(store, **kw)
+    if name == "eagle":
+        from savla_cli.backbones.eagle import EagleBackbone
+
+        return EagleBackbone(**kw)
+    raise UserError(f"--backbone: unknown backbone '{name}'; choose one of {', '.join(NAMES)}")
+
+
+__all__ = ["NAMES", "get_backbone", "Backbone", "Condition", "TokenLayout", "THIRD_PERSON", "WRIST",
+           "LANGUAGE", "KIND_NAMES"]
