@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 
+from savla_cli import ui
 from savla_cli.store import Artifact, Store
 
 app = typer.Typer(
@@ -27,7 +28,7 @@ app = typer.Typer(
 )
 
 out = Console()  # results
-err = Console(stderr=True)  # logs and progress
+err = ui.console  # logs and progress
 
 PIPELINE = "Pipeline stages (in order)"
 STORE = "Artifact store"
@@ -44,7 +45,7 @@ Force = Annotated[bool, typer.Option(
 
 def get_store(data_dir: Path | None) -> Store:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # no model hub is reachable; never wait on one
-    return Store(data_dir, log=lambda msg: err.print(f"[dim]{msg}[/dim]"))
+    return Store(data_dir, log=ui.log)
 
 
 def report(art: Artifact, store: Store) -> None:

@@ -1,0 +1,84 @@
+"""CLI for `eval`: closed-loop episodes under scene rotations, with a table of the results."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+
+
+def print_eval_table(metrics: dict, title: str) -> None:
+    from savla_cli.stats import pct
+
+    t = Table(title=title, title_justify="left")
+    for c in ("angle (deg)", "success % [Wilson 95 %] (n)"):
+        t.add_column(c)
+    for a, c in sorted(metrics["per_angle"].items(), key=lambda kv: float(kv[0])):
+        t.add_row(a, pct(c))
+    out.print(t)
+    for key, what in (("mean_in_range_30", "mean over -30..30"), ("mean_extrapolation_35_45", "mean at +-35/45"),
+                      ("mean_abs_ge_25", "mean at |theta| >= 25")):
+        m = metrics.get(key)
+        if m:
+            lo, hi = m["ci95_pooled"]
+            out.print(f"{what}: {100 * m['mean']:.1f} % (pooled 95 % [{100 * lo:.1f}, {100 * hi:.1f}], n={m['n']})")
+
+
+@app.command("eval", rich_help_panel=PIPELINE)
+def evaluate(
+    head: Annotated[str, typer.Option("--head", help="fit-head artifact (name, id or prefix) to evaluate.",
+                                      show_default=False)],
+    suite: Annotated[str, typer.Option("--suite", help="LIBERO suite: libero_spatial, libero_object, libero_goal "
+                                       "or libero_10.")] = "libero_object",
+    tasks: Annotated[str, typer.Option("--tasks", help="Task indices in LIBERO's order, e.g. 0-9 or 0,3.")] = "0",
+    rotations: Annotated[str, typer.Option("--rotations", help="Scene rotations in degrees: start:stop:step "
+                                           "(inclusive) or a list, e.g. -30:30:5 or -45,-35,35,45.")] = "-30:30:5",
+    episodes_per_angle: Annotated[int, typer.Option("--episodes-per-angle", help="Episodes per task, angle and "
+                                                    "seed; episode e uses LIBERO's fixed init state e (1-50).")] = 10,
+    seeds: Annotated[str, typer.Option("--seeds", help="Seeds of the policy's sampling noise, e.g. 0 or 0-2.")] = "0",
+    canon_mode: Annotated[str, typer.Option("--canon-mode", help="learned (the fitted canonicalizer), none "
+                                            "(theta_hat = 0, no warp), oracle-angle (true angle, warped image) or "
+                                            "oracle-view (true angle and the true canonical render).")] = "learned",
+    canon: Annotated[Optional[str], typer.Option("--canon", help="fit-canon artifact for --canon-mode learned. "
+                                                 "Default: the one the head's features were made with.",
+                                                 show_default=False)] = None,
+    n_exec: Annotated[int, typer.Option("--n-exec", help="Actions executed from each predicted chunk before the "
+                                        "next query (GR00T executes 8 of 16).")] = 8,
+    max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Step limit per episode. Default: the "
+                                                     "suite's (spatial 220, object 280, goal 300, libero_10 520).",
+                                                     show_default=False)] = None,
+    videos: Annotated[int, typer.Option("--videos", help="Write MP4s (third-person | wrist) of the first K "
+                                        "episodes; those episodes render every step.")] = 0,
+    workers: Annotated[int, typer.Option("--workers", help="Local worker processes (each with its own env).")] = 1,
+    shard: Annotated[Optional[str], typer.Option("--shard", help="Run only shard i of n (i/n): episode k goes to "
+                                                 "shard k mod n; `savla report` merges the shards.",
+                                                 show_default=False)] = None,
+    data_dir: DataDir = None, name: Name = None, force: Force = False,
+) -> None:
+    """Run closed-loop LIBERO episodes of a trained head under virtual scene rotations."""
+    from savla_cli.errors import UserError
+    from savla_cli.specs import parse_indices, parse_rotations
+    from stages import evaluate as stage
+
+    store = get_store(data_dir)
+    head_art = store.resolve(head, kind="head", flag="--head")
+    canon_art = store.resolve(canon, kind="canon", flag="--canon") if canon else None
+    if workers < 1:
+        raise UserError("--workers: must be at least 1")
+    if n_exec < 1:
+        raise UserError("--n-exec: must be at least 1")
+    if videos < 0:
+        raise UserError("--videos: must be 0 or more")
+    art = stage.run(store, head_art, suite=suite, tasks=parse_indices(tasks, "--tasks"),
+                    rotations=parse_rotations(rotations), episodes_per_angle=episodes_per_angle,
+                    seeds=parse_indices(seeds, "--seeds"), canon_mode=canon_mode, canon=canon_art, n_exec=n_exec,
+                    max_steps=max_steps, videos=videos, workers=workers, shard_spec=shard, name=name, force=force)
+    m = art.metrics
+    print_eval_table(m, f"{m['head']} head, canon {m['canon_mode']}, {m['suite']}")
+    if m.get("episodes_per_hour"):
+        out.print(f"{m['episodes_per_hour']:.0f} episodes/hour this run")
+    out.print(f"plot: {art.path / 'success_vs_angle.png'}")
+    report(art, store)

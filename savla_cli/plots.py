@@ -1,0 +1,62 @@
+"""Figures a reader would rather look at than read: success vs. scene rotation, loss curves.
+
+Every figure is written to a temporary name and renamed, like every other artifact file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp)
+    _pyplot().close(fig)
+    os.replace(tmp, path)
+
+
+def plot_success(path: Path, curves: dict[str, dict]) -> None:
+    """Success (%) vs scene rotation (deg), one curve per metrics dict, Wilson 95 % bars."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for label, m in curves.items():
+        pa = m["per_angle"]
+        angles = sorted(pa, key=float)
+        x = [float(a) for a in angles]
+        y = [100 * pa[a]["rate"] for a in angles]
+        lo = [100 * (pa[a]["rate"] - pa[a]["ci95"][0]) for a in angles]
+        hi = [100 * (pa[a]["ci95"][1] - pa[a]["rate"]) for a in angles]
+        ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=label)
+    ax.set_xlabel("scene rotation θ (deg)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_losses(path: Path, curves: dict[str, tuple[list[int], list[float]]], ylabel: str = "loss") -> None:
+    """Training curves: {label: (steps, values)}, log-scale y."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for label, (x, y) in curves.items():
+        ax.plot(x, y, label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)

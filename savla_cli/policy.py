@@ -1,0 +1,117 @@
+"""The closed-loop policy of the paper: canonicalizer -> canonical view -> frozen backbone -> head.
+
+At each query the policy gets the observation of the (virtually rotated) scene and returns an
+action chunk in that same rotated frame:
+
+    theta_hat  = canonicalizer(x)                (or 0, or the true angle: `canon_mode`)
+    x_c        = warp(x, H(theta_hat))           the canonical view for the frozen backbone
+    C0         = backbone(x_c, wrist, instruction)
+    SAVLA:     C1 = xi(theta_hat) = Rz(theta_hat) xi0;  state in the rotated frame;
+               the equivariant head returns actions in the rotated frame directly.
+    baseline:  state -> canonical frame by Rz(-theta_hat); actions back by Rz(theta_hat)
+               (the paper's "GR00T N1.5 + canonicalization (full)"); with canon_mode none the
+               baseline sees the raw image and state, as plain GR00T does.
+
+canon_mode: learned (the fitted canonicalizer), none (theta_hat = 0, no warp: "w/o
+canonicalization"), oracle-angle (the true angle, image still warped), oracle-view (the true
+angle and the true canonical render; the simulator must render the unrotated camera).
+This module assembles parts; it knows nothing of the store layout or of the simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from savla_cli.backbones.base import THIRD_PERSON, Backbone
+from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_reference_points, warp
+from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state, untyped_action
+from savla_cli.normalize import Normalizer
+
+CANON_MODES = ("learned", "none", "oracle-angle", "oracle-view")
+
+
+def condition_vectors(n_tokens: int, tp_index: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """C1 (..., N_c, 3): xi at the third-person token positions, zero elsewhere (Eq. vector-condition)."""
+    out = np.zeros(xi.shape[:-2] + (n_tokens, 3), dtype=np.float64)
+    out[..., tp_index, :] = xi
+    return out
+
+
+@dataclass
+class TaskBinding:
+    """What the policy precomputes per task: instruction, canonical camera, xi0, token positions."""
+
+    instruction: str
+    camera: PlaneCamera
+    c_ws: np.ndarray
+    xi0: np.ndarray  # (N_3p, 3) reference points relative to c_ws
+    tp_index: np.ndarray  # positions of the third-person tokens in C0
+
+
+class Policy:
+    """A head with its backbone, canonicalizer and normalizer, acting in the rotated frame."""
+
+    def __init__(self, head: torch.nn.Module, head_kind: str, backbone: Backbone, normalizer: Normalizer, *,
+                 canonicalizer=None, canon_mode: str = "learned", steps: int | None = None):
+        if canon_mode not in CANON_MODES:
+            raise ValueError(f"canon_mode must be one of {CANON_MODES}")
+        if canon_mode == "learned" and canonicalizer is None:
+            raise ValueError("canon_mode 'learned' needs a canonicalizer")
+        self.head = head.eval()
+        self.kind = head_kind
+        self.backbone = backbone
+        self.norm = normalizer
+        self.canon = canonicalizer
+        self.canon_mode = canon_mode
+        self.steps = steps
+        self.task: TaskBinding | None = None
+
+    def bind_task(self, instruction: str, camera: PlaneCamera, c_ws: np.ndarray) -> TaskBinding:
+        """Precompute per-task constants; `camera` is the canonical (unrotated) third-person camera."""
+        layout = self.backbone.layout((camera.height, camera.width))
+        xi0 = reference_points(camera, layout.patch_centers)
+        self.task = TaskBinding(instruction, camera, np.asarray(c_ws, float), xi0, layout.indices(THIRD_PERSON))
+        return self.task
+
+    def estimate_theta(self, image: np.ndarray, theta_true: float) -> float:
+        if self.canon_mode == "learned":
+            return float(self.canon.theta_hat(image, self.task.camera))
+        if self.canon_mode == "none":
+            return 0.0
+        return float(theta_true)
+
+    def canonical_image(self, image: np.ndarray, theta_hat: float) -> np.ndarray:
+        if self.canon_mode in ("none", "oracle-view"):
+            return image  # none: no warp; oracle-view: the render already is the canonical view
+        return warp(image, self.task.camera.homography(theta_hat))
+
+    @torch.no_grad()
+    def act(self, third_person: np.ndarray, wrist: np.ndarray, state8: np.ndarray, theta_true: float = 0.0,
+            generator: torch.Generator | None = None) -> tuple[np.ndarray, dict]:
+        """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
+        chunk (T_p, 7) in the rotated frame and {theta_hat}."""
+        t = self.task
+        theta_hat = self.estimate_theta(third_person, theta_true)
+        cond = self.backbone.encode(self.canonical_image(third_person, theta_hat), wrist, t.instruction)
+        c_sca = cond.tokens().float()  # (1, N_c, D0)
+        c_mask = cond.mask()
+        if self.kind == "savla":
+            xi = rotate_reference_points(t.xi0, theta_hat)  # (N_3p, 3): Eq. anchors
+            state = state8
+        else:
+            xi = t.xi0  # the baseline ignores C1; it gets its frame from the state transform
+            state = state8 if self.canon_mode == "none" else rotate_raw_state(state8, rz(-theta_hat), t.c_ws)
+        c_vec = torch.from_numpy(condition_vectors(c_sca.shape[1], t.tp_index, xi)).float()[None]
+        s_vec, s_sca = typed_state(state, t.c_ws)
+        s_vec = self.norm.apply("s_vec", torch.from_numpy(s_vec).float()[None])
+        s_sca = self.norm.apply("s_sca", torch.from_numpy(s_sca).float()[None])
+        a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, steps=self.steps, generator=generator)
+        a_vec = self.norm.invert("a_vec", a_vec)[0].double().numpy()  # (T_p, 2, 3)
+        a_sca = self.norm.invert("a_sca", a_sca)[0].double().numpy()  # (T_p, 1)
+        chunk = untyped_action(a_vec, a_sca)  # (T_p, 7)
+        if self.kind != "savla" and self.canon_mode != "none":
+            chunk = rotate_raw_action(chunk, rz(theta_hat))
+        return chunk, {"theta_hat": theta_hat}

@@ -1,0 +1,72 @@
+"""Success-rate statistics: Wilson score intervals and the paper's aggregates over angles.
+
+The paper's rotation numbers are means over the 13 angles -30..30 (every 5 degrees) and over the
+extrapolation angles +-35/45; we keep every count so intervals can always be recomputed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from typing import Iterable
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval for k successes in n trials (0, 1) when n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def cell(k: int, n: int) -> dict:
+    lo, hi = wilson(k, n)
+    return {"n": n, "successes": k, "rate": (k / n) if n else None, "ci95": [lo, hi]}
+
+
+def group(records: Iterable[dict], key: str) -> dict:
+    """{value of `key`: cell} over episode records with a boolean `success`."""
+    counts: dict = defaultdict(lambda: [0, 0])
+    for r in records:
+        c = counts[r[key]]
+        c[0] += bool(r["success"])
+        c[1] += 1
+    return {k: cell(*v) for k, v in sorted(counts.items())}
+
+
+def angle_mean(per_angle: dict, predicate=lambda a: True) -> dict | None:
+    """Mean of the per-angle rates over angles satisfying `predicate` (equal weight per angle,
+    as the paper averages), with the pooled Wilson interval of the episodes behind it."""
+    cells = [(float(a), c) for a, c in per_angle.items() if predicate(float(a)) and c["n"]]
+    if not cells:
+        return None
+    k = sum(c["successes"] for _, c in cells)
+    n = sum(c["n"] for _, c in cells)
+    return {"mean": sum(c["rate"] for _, c in cells) / len(cells), "angles": [a for a, _ in cells],
+            "n": n, "successes": k, "ci95_pooled": list(wilson(k, n))}
+
+
+def summarize(records: list[dict]) -> dict:
+    """The headline numbers of an eval: success per angle and per task, and the paper's means."""
+    per_angle = group(records, "angle")
+    return {
+        "episodes": len(records),
+        "success": cell(sum(bool(r["success"]) for r in records), len(records)),
+        "per_angle": {f"{a:g}": c for a, c in per_angle.items()},
+        "per_task": {str(t): c for t, c in group(records, "task").items()},
+        "mean_over_angles": angle_mean(per_angle),
+        "mean_in_range_30": angle_mean(per_angle, lambda a: abs(a) <= 30),
+        "mean_abs_ge_25": angle_mean(per_angle, lambda a: abs(a) >= 25),
+        "mean_extrapolation_35_45": angle_mean(per_angle, lambda a: abs(a) in (35.0, 45.0)),
+    }
+
+
+def pct(c: dict | None) -> str:
+    """'62.5 [41.2, 79.8] (n=24)' for a cell; '-' for none."""
+    if not c or not c.get("n"):
+        return "-"
+    lo, hi = c["ci95"]
+    return f"{100 * c['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={c['n']})"
