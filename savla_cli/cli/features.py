@@ -1,0 +1,71 @@
+"""CLI for `cache-features`: parse flags, run the stage, print what it made."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+from savla_cli.errors import UserError
+
+
+def _floats(text: str, flag: str, n: int) -> list[float]:
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != n:
+        raise UserError(f"{flag}: '{text}' must be {n} comma-separated numbers, e.g. 0,0,0.9")
+    return v
+
+
+@app.command("cache-features", rich_help_panel=PIPELINE)
+def cache_features(
+    demos: Annotated[str, typer.Option("--demos", help="Demos artifact (name, id or id prefix) to encode.",
+                                       show_default=False)],
+    backbone: Annotated[str, typer.Option("--backbone", help="Frozen backbone: default (DINOv2 layer 8 + MiniLM, "
+                                          "offline), eagle (GR00T N1.5 backbone, needs --eagle-path), tiny (tests).")] = "default",
+    eagle_path: Annotated[Optional[str], typer.Option("--eagle-path", help="Local GR00T N1.5 / Eagle checkpoint "
+                                                      "folder for --backbone eagle.", show_default=False)] = None,
+    image_size: Annotated[Optional[int], typer.Option("--image-size", help="Backbone input size in pixels (default "
+                                                      "backbone: a multiple of 14, default 126).", show_default=False)] = None,
+    dtype: Annotated[str, typer.Option("--dtype", help="Stored token precision: float16 or float32.")] = "float16",
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per backbone call.")] = 16,
+    c_ws: Annotated[Optional[str], typer.Option("--c-ws", help="Workspace rotation centre X,Y,Z (m) for every task; "
+                                                "default: read from the simulator per task.", show_default=False)] = None,
+    canon: Annotated[Optional[str], typer.Option("--canon", help="Canonicalizer artifact: feed the backbone "
+                                                 "warp(x, H(theta_hat)) and store theta_hat.", show_default=False)] = None,
+    augment_warped: Annotated[int, typer.Option("--augment-warped", help="Add N copies of each frame at theta ~ "
+                                                "U(-30, 30) deg: image warped by the plane homography, state and "
+                                                "actions rotated exactly.")] = 0,
+    augment_seed: Annotated[int, typer.Option("--augment-seed", help="Seed of the augmentation angles.")] = 0,
+    rerendered: Annotated[Optional[str], typer.Option("--rerendered", help="Rerender artifact to take rotated "
+                                                      "frames from (not available yet).", show_default=False)] = None,
+    threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: min(2, CPUs)).",
+                                                   show_default=False)] = None,
+    data_dir: DataDir = None, name: Name = None, force: Force = False,
+) -> None:
+    """Run the frozen backbone once over demos into an HDF5 features artifact (resumable)."""
+    from stages import cache_features as stage
+
+    store = get_store(data_dir)
+    art_demos = store.resolve(demos, kind="demos", flag="--demos")
+    options: dict = {}
+    if backbone == "eagle":
+        if not eagle_path:
+            raise UserError("--backbone eagle needs --eagle-path FOLDER (a local GR00T N1.5 / Eagle checkpoint)")
+        options["path"] = eagle_path
+    if image_size is not None:
+        options["image_size"] = image_size
+    art = stage.run(store, art_demos, backbone=backbone, backbone_options=options, token_dtype=dtype,
+                    batch_size=batch_size, c_ws=_floats(c_ws, "--c-ws", 3) if c_ws else None,
+                    augment_warped=augment_warped, seed=augment_seed,
+                    canon=store.resolve(canon, kind="canon", flag="--canon") if canon else None,
+                    rerendered=store.resolve(rerendered, flag="--rerendered") if rerendered else None,
+                    threads=threads, name=name, force=force)
+    m = art.metrics
+    fps = m.get("frames_per_s")
+    rate = f", {fps:.1f} frames/s ({m.get('throughput_ratio', 0):.0%} of the backbone's raw rate)" if fps else ""
+    out.print(f"{m['frames']} frames x {m['tokens_per_frame']} tokens x {m['dim']}{rate}", highlight=False)
+    report(art, store)

@@ -1,0 +1,333 @@
+"""`cache-features`: run the frozen backbone once over a demos artifact into a features artifact.
+
+Rows are the recorded frames, each optionally followed by `augment_warped` copies at a scene
+rotation theta ~ U(-augment_deg, augment_deg): the third-person image warped by the plane
+homography, warp(x, H(theta)^-1), and the state and actions rotated exactly by R_z(theta) about
+c_ws (Table 2's warped baseline). With a canonicalizer (`canon`), every third-person image is
+replaced by its canonical view warp(x, H(theta_hat)) before the backbone, and theta_hat is kept.
+Work is written in parts of `rows_per_part` rows; an interrupted build resumes at the first
+missing part. The format is documented in `savla_cli/features.py`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from savla_cli import demos as D
+from savla_cli import features as F
+from savla_cli.errors import UserError
+from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
+from savla_cli.store import Artifact, BuildContext, Store
+
+STAGE = "cache-features"
+VERSION = 1
+TOKEN_DTYPES = ("float16", "float32")
+
+
+# ------------------------------------------------------------------ per-task geometry
+
+
+def sim_geometry(task: D.TaskDemos, size: int) -> dict:
+    """c_ws and the canonical third-person camera of a task, from the simulator (no rendering)."""
+    from savla_cli import sim
+    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.sim.env import num_tasks, task_info
+
+    if task.suite not in sim.SUITES:
+        raise UserError(f"{task.file.name}: its suite is unknown ({task.suite}), so its camera and c_ws "
+                        f"cannot be read from the simulator; pass --c-ws X,Y,Z (no warped augmentation then)")
+    idx = task.task_index
+    if idx is None:
+        stem = Path(task.bddl_file_name).stem
+        idx = next((i for i in range(num_tasks(task.suite)) if task_info(task.suite, i).name == stem), None)
+        if idx is None:
+            raise UserError(f"{task.file.name}: BDDL '{task.bddl_file_name}' is not a task of {task.suite}")
+    env = sim.make_env(task.suite, idx, render=False, image_size=size)
+    try:
+        cam = PlaneCamera.from_geometry(env.camera_geometry(size=size))
+        return {"c_ws": [float(x) for x in env.c_ws], "camera": cam.to_dict()}
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------ rows
+
+
+def _theta(seed: int, step: int, copy: int, max_deg: float) -> float:
+    """theta ~ U(-max, max) of one augmented copy, a pure function of (seed, step, copy)."""
+    h = hashlib.sha256(f"{seed}|{step}|{copy}".encode()).digest()
+    u = int.from_bytes(h[:8], "little") / 2.0 ** 64
+    return math.radians((2 * u - 1) * max_deg)
+
+
+def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warped: int, augment_deg: float,
+                 seed: int) -> tuple[dict, dict, dict]:
+    """(episodes, steps, rows) arrays of the features file, computed from the demos alone."""
+    ep = {"task": [], "start": [], "length": [], "demo": []}
+    st_state, st_action, st_ep, st_t = [], [], [], []
+    n = 0
+    for ti, t in enumerate(tasks):
+        with t.open() as f:
+            for d in t.demos:
+                g = f[f"data/{d}"]
+                o = g["obs"]
+                state = np.concatenate([o["ee_pos"][()], o["ee_ori"][()], o["gripper_states"][()]], -1)
+                T = len(state)
+                ep["task"].append(ti)
+                ep["start"].append(n)
+                ep["length"].append(T)
+                ep["demo"].append(d)
+                st_state.append(state.astype(np.float64))
+                st_action.append(g["actions"][()].astype(np.float64))
+                st_ep.append(np.full(T, len(ep["demo"]) - 1))
+                st_t.append(np.arange(T))
+                n += T
+    steps = {"state_raw": np.concatenate(st_state), "action_raw": np.concatenate(st_action),
+             "episode": np.concatenate(st_ep).astype(np.int32), "t": np.concatenate(st_t).astype(np.int32)}
+    S, k = n, 1 + augment_warped
+    step = np.repeat(np.arange(S), k)
+    copy = np.tile(np.arange(k), S).astype(np.int16)
+    theta = np.array([_theta(seed, s, c, augment_deg) if c else 0.0 for s, c in zip(step, copy)])
+    c_ws = np.array([geometry[i]["c_ws"] for i in range(len(tasks))], np.float64)
+    cw = c_ws[np.asarray(ep["task"])[steps["episode"][step]]]  # (N, 3)
+    state, action = steps["state_raw"][step], steps["action_raw"][step]
+    rot = theta != 0  # recorded rows keep their numbers bit for bit
+    R = rz(theta[rot])  # (n_rot, 3, 3)
+    state[rot] = rotate_raw_state(state[rot], R, cw[rot])
+    action[rot] = rotate_raw_action(action[rot], R)
+    s_vec, s_sca = typed_state(state, cw)
+    a_vec, a_sca = typed_action(action)
+    rows = {"step": step, "copy": copy, "theta": theta, "state_raw": state, "action_raw": action,
+            "state_vec": s_vec.astype(np.float32), "state_sca": s_sca.astype(np.float32),
+            "action_vec": a_vec.astype(np.float32), "action_sca": a_sca.astype(np.float32)}
+    return {k: np.asarray(v) if k != "demo" else v for k, v in ep.items()}, steps, rows
+
+
+class _Frames:
+    """Upright (third-person, wrist) images of rows, warped as the row asks."""
+
+    def __init__(self, tasks, episodes, steps, rows, geometry, canon):
+        self.tasks, self.episodes, self.steps, self.rows = tasks, episodes, steps, rows
+        self.cams = [g.get("camera") for g in geometry]
+        self.canon = canon
+        self._files: dict[int, object] = {}
+
+    def _file(self, ti):
+        if ti not in self._files:
+            self._files[ti] = self.tasks[ti].open()
+        return self._files[ti]
+
+    def task_of(self, r: int) -> int:
+        return int(self.episodes["task"][self.steps["episode"][self.rows["step"][r]]])
+
+    def load(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(third-person (B, H, W, 3), wrist (B, H, W, 3), theta_hat (B,)) for rows of ONE task."""
+        from savla_cli.canon.geometry import PlaneCamera, warp
+
+        tps, wrs, th = [], [], np.full(len(rows), np.nan, np.float32)
+        for i, r in enumerate(rows):
+            s = int(self.rows["step"][r])
+            e = int(self.steps["episode"][s])
+            ti, t = int(self.episodes["task"][e]), int(self.steps["t"][s])
+            o = self._file(ti)[f"data/{self.episodes['demo'][e]}/obs"]
+            tp = o["agentview_rgb"][t][::-1]  # stored bottom-up
+            wr = o["eye_in_hand_rgb"][t][::-1]
+            theta = float(self.rows["theta"][r])
+            if theta or self.canon is not None:
+                cam = PlaneCamera.from_dict(self.cams[ti])
+                if cam.width != tp.shape[1] or cam.height != tp.shape[0]:
+                    cam = cam.resized(tp.shape[1], tp.shape[0])
+                if theta:
+                    tp = warp(np.ascontiguousarray(tp), cam.homography(-theta))  # H(theta)^-1 = H(-theta)
+                if self.canon is not None:
+                    th[i] = float(self.canon.theta_hat(np.ascontiguousarray(tp), cam))
+                    tp = warp(np.ascontiguousarray(tp), cam.homography(float(th[i])))
+            tps.append(tp)
+            wrs.append(wr)
+        return np.ascontiguousarray(np.stack(tps)), np.ascontiguousarray(np.stack(wrs)), th
+
+    def close(self):
+        for f in self._files.values():
+            f.close()
+
+
+def _batches(frames: _Frames, lo: int, hi: int, batch_size: int):
+    """Row ranges within [lo, hi) of at most batch_size rows, never crossing a task boundary."""
+    start = lo
+    while start < hi:
+        ti = frames.task_of(start)
+        end = start + 1
+        while end < hi and end - start < batch_size and frames.task_of(end) == ti:
+            end += 1
+        yield ti, np.arange(start, end)
+        start = end
+
+
+# ------------------------------------------------------------------ the stage
+
+
+def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_options: dict | None = None,
+        token_dtype: str = "float16", batch_size: int = 16, c_ws: list[float] | None = None,
+        geometry: list[dict] | None = None, augment_warped: int = 0, augment_deg: float = 30.0, seed: int = 0,
+        canon: Artifact | None = None, rerendered: Artifact | None = None, rows_per_part: int = 512,
+        threads: int | None = None, bench_batches: int = 3, progress: bool = True,
+        name: str | None = None, force: bool = False) -> Artifact:
+    """Build (or find) the features artifact. `geometry` gives per task {"c_ws", "camera"
+    (PlaneCamera dict or None)}; without it, `c_ws` for every task, or else the simulator."""
+    import torch
+
+    from savla_cli.backbones import get_backbone
+
+    if token_dtype not in TOKEN_DTYPES:
+        raise UserError(f"--dtype: '{token_dtype}' must be one of {', '.join(TOKEN_DTYPES)}")
+    if batch_size < 1 or rows_per_part < 1:
+        raise UserError("--batch-size and rows per part must be at least 1")
+    if augment_warped < 0:
+        raise UserError(f"--augment-warped: {augment_warped} must be >= 0 (copies per frame)")
+    if rerendered is not None:
+        raise UserError("--rerendered: no rerender artifact format exists yet in this savla; "
+                        "it will read frames from the rerender stage once that lands")
+    torch.set_num_threads(threads or min(2, os.cpu_count() or 1))
+    tasks = D.load_demos(store, demos)
+    sizes = {tuple(t.entry.get("image_size") or ()) for t in tasks}
+    if len(sizes) != 1:
+        raise UserError(f"--demos: tasks have different image sizes {sorted(sizes)}; cache them separately")
+    size = int(next(iter(sizes))[0]) if next(iter(sizes)) else 128
+    need_camera = augment_warped > 0 or canon is not None
+    if geometry is None:
+        if c_ws is not None and not need_camera:
+            geometry = [{"c_ws": [float(x) for x in c_ws], "camera": None} for _ in tasks]
+        else:
+            geometry = [sim_geometry(t, size) for t in tasks]
+            if c_ws is not None:
+                geometry = [dict(g, c_ws=[float(x) for x in c_ws]) for g in geometry]
+    if len(geometry) != len(tasks):
+        raise ValueError(f"geometry has {len(geometry)} entries for {len(tasks)} tasks")
+    if need_camera and any(g.get("camera") is None for g in geometry):
+        raise UserError("--augment-warped/--canon need each task's camera; it could not be determined")
+    canonicalizer = None
+    if canon is not None:
+        from savla_cli.canon import load as load_canon
+
+        canonicalizer, _ = load_canon(canon.path)
+    options = dict(backbone_options or {})
+    bb = get_backbone(backbone, store=store, **options)
+    layout = None  # known once the first image size is
+
+    params = {"backbone": backbone, "backbone_params": bb.params, "token_dtype": token_dtype,
+              "geometry": geometry, "augment_warped": augment_warped,
+              "augment_deg": augment_deg if augment_warped else None,
+              "seed": seed if augment_warped else None, "rows_per_part": rows_per_part}
+    inputs = {"demos": demos, **getattr(bb, "inputs", {})}
+    if canon is not None:
+        inputs["canon"] = canon
+
+    def work(tmp: Path, ctx: BuildContext) -> dict:
+        nonlocal layout
+        episodes, steps, rows = build_tables(tasks, geometry, augment_warped=augment_warped,
+                                             augment_deg=augment_deg, seed=seed)
+        N = len(rows["step"])
+        n_parts = math.ceil(N / rows_per_part)
+        done = F.done_parts(tmp) if ctx.resumed else set()
+        todo = [k for k in range(n_parts) if k not in done]
+        frames = _Frames(tasks, episodes, steps, rows, geometry, canonicalizer)
+        try:
+            layout = bb.layout((size, size))
+            raw = _raw_throughput(bb, frames, tasks, batch_size, bench_batches) if todo else None
+            n_todo = sum(min(N, (k + 1) * rows_per_part) - k * rows_per_part for k in todo)
+            t0, forward_s, n_done = time.perf_counter(), 0.0, 0
+            with _progress(progress, n_todo) as bar:
+                for k in todo:
+                    lo, hi = k * rows_per_part, min(N, (k + 1) * rows_per_part)
+                    toks = np.empty((hi - lo, layout.n_frame, bb.dim), np.float32)
+                    masks = np.empty((hi - lo, layout.n_frame), bool)
+                    th = np.full(hi - lo, np.nan, np.float32)
+                    for ti, rr in _batches(frames, lo, hi, batch_size):
+                        tp, wr, th[rr - lo] = frames.load(rr)
+                        f0 = time.perf_counter()
+                        cond = bb.encode(tp, wr, tasks[ti].language)
+                        forward_s += time.perf_counter() - f0
+                        toks[rr - lo], masks[rr - lo] = cond.frame_tokens.numpy(), cond.frame_mask.numpy()
+                        n_done += len(rr)
+                        bar(len(rr), n_done / max(time.perf_counter() - t0, 1e-9))
+                    F.write_part(tmp, k, toks, masks, th, token_dtype)
+            seconds = time.perf_counter() - t0
+        finally:
+            frames.close()
+        task_tok = [bb.task_tokens(t.language) for t in tasks]
+        tasks_arr = {"language": [t.language for t in tasks], "file": [t.file.name for t in tasks],
+                     "suite": [t.suite or "" for t in tasks],
+                     "tokens": np.stack([tt.numpy() for tt, _ in task_tok]).astype(np.float32),
+                     "mask": np.stack([tm.numpy() for _, tm in task_tok]),
+                     "c_ws": np.array([g["c_ws"] for g in geometry], np.float64),
+                     "camera": [_json(g.get("camera")) for g in geometry]}
+        attrs = {"backbone": backbone, "backbone_options": options, "backbone_params": bb.params,
+                 "dim": bb.dim, "token_dtype": token_dtype, "n_rows": N, "rows_per_part": rows_per_part,
+                 "n_parts": n_parts, "demos": demos.id, "canon": canon.id if canon else "",
+                 "augment": {"warped": augment_warped, "deg": augment_deg, "seed": seed}}
+        F.write_main(tmp, attrs=attrs, layout=layout, tasks=tasks_arr, episodes=episodes, steps=steps, rows=rows)
+        fps = n_done / seconds if n_done and seconds > 0 else None
+        m = {"frames": N, "steps": len(steps["t"]), "episodes": len(episodes["demo"]), "tasks": len(tasks),
+             "frames_this_run": n_done, "parts": n_parts, "resumed_parts": len(done),
+             "seconds": round(seconds, 3), "frames_per_s": fps, "forward_s": round(forward_s, 3),
+             "forward_fraction": forward_s / seconds if seconds > 0 else None,
+             "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": backbone,
+             "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype}
+        if raw:
+            m.update(raw)
+            if fps:
+                m["throughput_ratio"] = fps / raw["raw_frames_per_s"]
+                m["s_per_10k_frames"] = 1e4 / fps
+        return m
+
+    return store.build(STAGE, version=VERSION, kind=F.KIND, params=params, inputs=inputs, work=work,
+                       name=name, force=force, resumable=True)
+
+
+def _json(v) -> str:
+    import json
+
+    return json.dumps(v) if v else ""
+
+
+def _raw_throughput(bb, frames: _Frames, tasks, batch_size: int, n_batches: int) -> dict | None:
+    """The backbone's forward throughput alone (frames/s) on one real batch, after a warm-up."""
+    if n_batches <= 0:
+        return None
+    ti, rr = next(_batches(frames, 0, len(frames.rows["step"]), batch_size))
+    tp, wr, _ = frames.load(rr)
+    lang = tasks[ti].language
+    bb.encode(tp, wr, lang)  # warm-up (allocations, task tokens)
+    t0 = time.perf_counter()
+    for _ in range(n_batches):
+        bb.encode(tp, wr, lang)
+    dt = time.perf_counter() - t0
+    return {"raw_frames_per_s": n_batches * len(rr) / dt, "raw_bench_frames": n_batches * len(rr),
+            "raw_bench_s": round(dt, 3)}
+
+
+class _progress:
+    """A rich bar with frames/s, or nothing."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total = enabled, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda n, fps: None
+        from savla_cli.ui import progress
+
+        self.p = progress("cache-features")
+        self.p.start()
+        task = self.p.add_task("frames", total=self.total, info="")
+        return lambda n, fps: self.p.update(task, advance=n, info=f"{fps:.1f} frames/s")
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.p.stop()
