@@ -277,6 +277,7 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
              "frames_this_run": n_done, "parts": n_parts, "resumed_parts": len(done),
              "seconds": round(seconds, 3), "frames_per_s": fps, "forward_s": round(forward_s, 3),
              "forward_fraction": forward_s / seconds if seconds > 0 else None,
+             "forward_frames_per_s": n_done / forward_s if forward_s > 0 else None,
              "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": backbone,
              "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype}
         if raw:

@@ -125,3 +125,64 @@ def test_default_is_a_real_encoder_shift_beats_scene_change(default_bb):
 
     print(f"cos shifted {cos(0, 1):.3f}, other scene {cos(0, 2):.3f}")
     assert cos(0, 1) > cos(0, 2) + 0.1, (cos(0, 1), cos(0, 2))
+
+
+# ------------------------------------------------------------------ eagle (tiny random checkpoint)
+
+WORDS = "[PAD] [UNK] pick up the ketchup and place it in basket".split()
+TINY_EAGLE = {"vision_config": dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                                    image_size=56, patch_size=14),
+              "text_config": dict(vocab_size=len(WORDS), hidden_size=48, intermediate_size=96, num_hidden_layers=4,
+                                  num_attention_heads=2, num_key_value_heads=1, head_dim=24),
+              "downsample_ratio": 0.5, "select_layer": 3, "image_size": 56, "max_text_tokens": 12}
+
+
+def tiny_tokenizer():
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    tk = Tokenizer(models.WordLevel({w: i for i, w in enumerate(WORDS)}, unk_token="[UNK]"))
+    tk.pre_tokenizer = pre_tokenizers.Whitespace()
+    return PreTrainedTokenizerFast(tokenizer_object=tk, pad_token="[PAD]", unk_token="[UNK]")
+
+
+@pytest.mark.parametrize("groot_names", [False, True])
+def test_eagle_round_trips_a_tiny_checkpoint(tmp_path, groot_names):
+    from safetensors.torch import save_file
+
+    from savla_cli.backbones.eagle import WEIGHTS, EagleModel, pixel_shuffle, save_checkpoint
+
+    torch.manual_seed(0)
+    model = EagleModel(TINY_EAGLE).eval()
+    tok = tiny_tokenizer()
+    save_checkpoint(model, tok, tmp_path / "ckpt")
+    if groot_names:  # the names a GR00T N1.5 checkpoint uses, plus weights past select_layer
+        sd = {f"backbone.eagle_model.{k.replace('language_model.', 'language_model.model.')}": v
+              for k, v in model.state_dict().items()}
+        sd["backbone.eagle_model.language_model.lm_head.weight"] = torch.zeros(len(WORDS), 48)
+        sd["backbone.eagle_model.language_model.model.layers.3.mlp.up_proj.weight"] = torch.zeros(96, 48)
+        save_file(sd, tmp_path / "ckpt" / WEIGHTS)
+    bb = get_backbone("eagle", path=str(tmp_path / "ckpt"))
+    loaded = bb.model.state_dict()
+    assert loaded.keys() == model.state_dict().keys()
+    assert all(torch.equal(loaded[k], v) for k, v in model.state_dict().items())  # same weights
+    assert len(bb.model.language_model.layers) == 3  # truncated after select_layer
+    tp, wr = images(2, (32, 32))
+    cond = bb.encode(tp, wr, INSTR)
+    C0, mask = check_condition(bb, cond, 2, (32, 32))
+    assert C0.shape == (2, 4 + 4 + 12, 48) and cond.layout.n_task == 0
+    assert mask[0, cond.layout.indices(LANGUAGE)].sum() == len(INSTR.split())
+    # same outputs as the in-memory model on the same inputs
+    from savla_cli.backbones.base import to_model_input
+    from savla_cli.backbones.eagle import SIGLIP_MEAN, SIGLIP_STD
+
+    px = torch.stack([to_model_input(torch.from_numpy(x), (56, 56), SIGLIP_MEAN, SIGLIP_STD)
+                      for x in (tp, wr)], 1).flatten(0, 1)
+    ids, tmask = bb._text(INSTR, 2)
+    with torch.inference_mode():
+        ref = model(px, ids, tmask, n_images=2)
+    assert torch.allclose(C0[mask], ref[mask], atol=1e-6)
+    # each token's patch centre is the centre of the 2 x 2 block of patches it merges
+    assert np.allclose(cond.layout.patch_centers, [[7.5, 7.5], [23.5, 7.5], [7.5, 23.5], [23.5, 23.5]])
+    x = torch.arange(16.).reshape(1, 4, 4, 1)
+    assert pixel_shuffle(x)[0, 0, 1].tolist() == [2.0, 3.0, 6.0, 7.0]  # token (0, 1) = patches of rows 0-1, cols 2-3
