@@ -215,6 +215,9 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
     if canon is not None:
         from savla_cli.canon import load as load_canon
 
+        if not (canon.path / "canon.json").is_file():
+            raise UserError(f"--canon: {canon.stage}/{canon.id[:12]} is not a canonicalizer (no canon.json); "
+                            f"give a fit-canon artifact")
         canonicalizer, _ = load_canon(canon.path)
     options = dict(backbone_options or {})
     bb = get_backbone(backbone, store=store, **options)

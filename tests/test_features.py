@@ -198,3 +198,31 @@ def test_cli_cache_features(store, demos, capsys):
     with pytest.raises(SystemExit) as e:
         main(args[:-2] + ["--c-ws", "0,0"])
     assert e.value.code == 2 and "--c-ws" in capsys.readouterr().err
+
+
+def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
+    from savla_cli.canon import Canonicalizer
+    from savla_cli.canon.geometry import warp
+    from savla_cli.canon.scorer import save
+
+    cam = plane_camera()
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    model = Canonicalizer()
+    canon = store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
+                        work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}))
+    geometry = [{"c_ws": C_WS, "camera": cam.to_dict()}] * 2
+    art = cache_features.run(store, demos, **dict(KW, c_ws=None, geometry=geometry, canon=canon))
+    assert art.inputs["canon"] == canon.id
+    r = FeatureReader(art.path)
+    th = r.rows["theta_hat"]
+    assert np.isfinite(th).all() and (r.rows["theta"] == 0).all()
+    tasks = __import__("savla_cli.demos", fromlist=["load_demos"]).load_demos(store, demos)
+    with tasks[0].open() as f:
+        o = f["data/demo_0/obs"]
+        tp, wr = np.ascontiguousarray(o["agentview_rgb"][0][::-1]), o["eye_in_hand_rgb"][0][::-1]
+    expect = float(model.theta_hat(tp, cam))
+    assert abs(th[0] - expect) < 1e-5
+    view = warp(tp, cam.homography(expect))
+    tok = get_backbone("tiny").encode(view, wr, tasks[0].language).frame_tokens[0].numpy()
+    assert np.allclose(r.frame_tokens([0])[0][0].astype(np.float32), tok, atol=2e-3)

@@ -61,7 +61,7 @@ def cache_features(
     art = stage.run(store, art_demos, backbone=backbone, backbone_options=options, token_dtype=dtype,
                     batch_size=batch_size, c_ws=_floats(c_ws, "--c-ws", 3) if c_ws else None,
                     augment_warped=augment_warped, seed=augment_seed,
-                    canon=store.resolve(canon, kind="canon", flag="--canon") if canon else None,
+                    canon=store.resolve(canon, flag="--canon") if canon else None,
                     rerendered=store.resolve(rerendered, flag="--rerendered") if rerendered else None,
                     threads=threads, name=name, force=force)
     m = art.metrics
