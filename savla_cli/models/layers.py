@@ -37,7 +37,7 @@ def vector_norms(V: torch.Tensor, eps: float) -> torch.Tensor:
     |R v| = |v|, and eps is added to an invariant, so the guard keeps exact invariance while
     keeping the gradient finite at v = 0.
     """
-    return torch.sqrt(V.square().sum(-2) + eps)
+    return torch.sqrt(torch.linalg.vecdot(V, V, dim=-2) + eps)
 
 
 class EqNormModulation(nn.Module):
@@ -60,7 +60,8 @@ class EqNormModulation(nn.Module):
     def forward(self, h, V, t_emb):
         # h (B, T, C0), V (B, T, 3, C1), t_emb (B, C0)
         gamma0, beta0, g = self.mod(F.silu(t_emb)).unsqueeze(1).split([self.c0, self.c0, self.c1], -1)
-        q = torch.sqrt(V.square().sum(-2).mean(-1) + self.eps)  # (B, T) invariant scale
+        W = V.flatten(-2)  # (B, T, 3 C1)
+        q = torch.sqrt(torch.linalg.vecdot(W, W) / self.c1 + self.eps)  # (B, T) invariant scale
         h = self.ln(h) * (1 + gamma0) + beta0  # (B, T, C0)
         V = V * ((1 + g) / q.unsqueeze(-1)).unsqueeze(-2)  # (B, T, 3, C1)
         return h, V
@@ -135,10 +136,11 @@ class EqFFN(nn.Module):
         s = self.down_s(F.gelu(self.up_s(torch.cat([h, vector_norms(V, self.eps)], -1))))  # (B, T, C0)
         U = self.up_V(V)  # (B, T, 3, F1)
         K = self.k_V(U)  # (B, T, 3, F1) learned directions
-        inv_n = torch.rsqrt(K.square().sum(-2, keepdim=True) + self.eps)  # (B, T, 1, F1) 1/|K|
-        x = (U * K).sum(-2, keepdim=True) * inv_n  # (B, T, 1, F1) <u, k_hat>
-        U = U + (F.gelu(x) - x) * inv_n * K  # (B, T, 3, F1)
-        U = U * torch.sigmoid(self.gate(h)).unsqueeze(-2)  # invariant gate per channel
+        inv_n = torch.rsqrt(torch.linalg.vecdot(K, K, dim=-2) + self.eps)  # (B, T, F1) 1/|K|
+        x = torch.linalg.vecdot(U, K, dim=-2) * inv_n  # (B, T, F1) <u, k_hat>
+        gate = torch.sigmoid(self.gate(h))  # (B, T, F1) invariant gate per channel
+        # gate * (u + (GELU(x) - x) k_hat), fused into one pass over the (B, T, 3, F1) tensors
+        U = torch.addcmul(U * gate.unsqueeze(-2), ((F.gelu(x) - x) * inv_n * gate).unsqueeze(-2), K)
         return s, self.down_V(U)  # (B, T, C0), (B, T, 3, C1)
 
 
