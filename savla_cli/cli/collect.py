@@ -1,0 +1,53 @@
+"""CLI for the simulator data stages: `collect` (scripted demos) and `rerender` (rotated views)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, err, get_store, out, report
+
+
+@app.command("collect", rich_help_panel=PIPELINE)
+def collect(
+    suite: Annotated[str, typer.Option("--suite", help="libero_object, libero_spatial or libero_goal.",
+                                       show_default=False)],
+    tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0-9 or 1,2,4 (Goal: 1,2,4,6,8,9).")] = "0-9",
+    demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Successful demos to keep per task.")] = 50,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of layouts and expert noise; same seed, same demos.")] = 0,
+    image_size: Annotated[int, typer.Option("--image-size", help="Side of the square renders (LIBERO: 128).")] = 128,
+    data_dir: DataDir = None, name: Name = None, force: Force = False,
+) -> None:
+    """Record scripted pick-and-place demos in the official LIBERO HDF5 layout (states first, then images)."""
+    from savla_cli.specs import parse_indices
+    from stages import collect as stage
+
+    store = get_store(data_dir)
+    art = stage.run(store, suite=suite, tasks=parse_indices(tasks, "--tasks"), demos_per_task=demos_per_task,
+                    seed=seed, image_size=image_size, name=name, force=force, console=err)
+    m = art.metrics
+    out.print(f"kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
+              f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
+              f"{m['demos_per_hour_with_rendering']:.0f} with")
+    report(art, store)
+
+
+@app.command("rerender", rich_help_panel=PIPELINE)
+def rerender(
+    demos: Annotated[str, typer.Option("--demos", help="Demos artifact (name, id or id prefix) with sim states.",
+                                       show_default=False)],
+    rotations: Annotated[str, typer.Option("--rotations", help="Scene rotations in degrees: start:stop:step or a list.")]
+    = "-30:30:5",
+    data_dir: DataDir = None, name: Name = None, force: Force = False,
+) -> None:
+    """Re-render every frame's third-person image from orbited cameras, state and actions rotated to match."""
+    from savla_cli.specs import parse_rotations
+    from stages import rerender as stage
+
+    store = get_store(data_dir)
+    parent = store.resolve(demos, kind="demos", flag="--demos")
+    art = stage.run(store, parent, rotations=parse_rotations(rotations), name=name, force=force, console=err)
+    m = art.metrics
+    out.print(f"re-rendered {m['frames']} frames at {len(m['rotations'])} rotation(s) over {m['tasks']} task(s)")
+    report(art, store)

@@ -1,0 +1,333 @@
+"""A scripted pick-and-place expert on privileged poses, for LIBERO-Object, LIBERO-Spatial and the
+pick-and-place tasks of LIBERO-Goal. It reads the task's goal (In/On obj target) from the BDDL,
+moves the grip site through waypoints with a saturated proportional controller, and succeeds by
+the env's own check. It must not look at images; it is only for making demonstrations.
+
+Deterministic given (seed, init state): the only randomness is a seeded generator for the small
+Gaussian action noise and the waypoint jitter that make demonstrations diverse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from savla_cli.geometry import matrix_to_axis_angle, quat_xyzw_to_matrix, rz
+from savla_cli.sim.env import LiberoEnv
+
+# LIBERO-Goal tasks whose goal is a single pick-and-place (In/On of a movable object).
+GOAL_PICK_PLACE = (1, 2, 4, 6, 8, 9)
+COVERED = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)), "libero_goal": GOAL_PICK_PLACE}
+
+POS_GAIN = 25.0  # action units per metre of error (1.0 = the controller's 5 cm per-step scale)
+ROT_GAIN = 2.0  # holds the start orientation against drift
+GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0
+OPENING = 0.066  # widest object (m) the 7.7 cm Panda opening grasps with margin
+
+
+def covered(suite: str, task_index: int) -> bool:
+    return task_index in COVERED.get(suite, ())
+
+
+@dataclass
+class ExpertConfig:
+    noise: float = 0.03  # std of Gaussian noise on the position action (action units)
+    jitter: float = 0.004  # std (m) of the random offset of grasp and release waypoints
+    max_steps: int = 400
+    settle_steps: int = 10  # like the 10 no-op wait steps of LIBERO evaluation
+    settle_after_success: int = 5  # steps recorded after success with the gripper open
+
+
+@dataclass
+class Episode:
+    """One scripted rollout: arrays are per recorded step (T)."""
+
+    success: bool
+    actions: np.ndarray  # (T, 7)
+    states: np.ndarray  # (T, n) flattened sim state BEFORE each action (states[0] = init)
+    steps: int
+    reason: str = ""
+    info: dict = field(default_factory=dict)
+
+
+def _subtree_geoms(m, root_body: int) -> list[int]:
+    out = []
+    for g in range(m.ngeom):
+        b = int(m.geom_bodyid[g])
+        while b not in (0, root_body):
+            b = int(m.body_parentid[b])
+        if b == root_body:
+            out.append(g)
+    coll = [g for g in out if m.geom_contype[g] or m.geom_conaffinity[g]]
+    return coll or out
+
+
+class _Body:
+    """World AABB and origin of an object's or fixture's root body, from its geoms."""
+
+    def __init__(self, env: LiberoEnv, name: str):
+        obj = env.raw.env.get_object(name)
+        m = env.sim.model._model
+        self.env, self.name = env, name
+        self.body = env.sim.model.body_name2id(obj.root_body)
+        self.geoms = _subtree_geoms(m, self.body)
+
+    @property
+    def pos(self) -> np.ndarray:
+        return np.array(self.env.sim.data.body_xpos[self.body])
+
+    def aabb(self) -> tuple[np.ndarray, np.ndarray]:
+        pts = self.corners()
+        return pts.min(0), pts.max(0)
+
+    def corners(self) -> np.ndarray:
+        """(8 * n_geoms, 3) world corners of the geoms' local bounding boxes."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        pts = []
+        for g in self.geoms:
+            c, h = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+            R = d.geom_xmat[g].reshape(3, 3)
+            pts.append(d.geom_xpos[g] + (c + signs * h) @ R.T)
+        return np.concatenate(pts)
+
+
+def _goal(env: LiberoEnv) -> tuple[str, str, str]:
+    goal = env.raw.env.parsed_problem["goal_state"]
+    if len(goal) != 1 or goal[0][0].lower() not in ("on", "in"):
+        raise ValueError(f"{env.info.suite} task {env.info.task_index} is not a single pick-and-place: {goal}")
+    pred, obj, target = goal[0]
+    return pred.lower(), obj, target
+
+
+class PickPlaceExpert:
+    """Run with `rollout(env, seed)` after the env is reset to the episode's initial state."""
+
+    def __init__(self, config: ExpertConfig | None = None):
+        self.cfg = config or ExpertConfig()
+
+    def rollout(self, env: LiberoEnv, seed: int) -> Episode:
+        """Settle the scene (`settle_steps` no-op steps, not recorded: init states can start
+        with objects slightly interpenetrating), then pick and place."""
+        for _ in range(self.cfg.settle_steps):
+            env.step(np.array([0, 0, 0, 0, 0, 0, GRIP_OPEN], dtype=np.float64))
+        rng = np.random.default_rng(seed)
+        pred, obj_name, target_name = _goal(env)
+        raw = env.raw.env
+        obj = _Body(env, obj_name)
+        site_target = target_name in raw.object_sites_dict
+        if site_target:
+            site = raw.object_sites_dict[target_name]
+            parent = getattr(site, "parent_name", None)
+            known = {**raw.objects_dict, **raw.fixtures_dict}
+            holder = _Body(env, parent) if parent in known else None
+        else:
+            holder = _Body(env, target_name)
+        R_hold = quat_xyzw_to_matrix(env.robot_arrays()["eef_quat"])
+        actions, states = [], []
+        grip = GRIP_OPEN
+        state = {"success_steps": 0}
+
+        def target_xy() -> np.ndarray:
+            return env.site_pos(target_name)[:2] if site_target else holder.pos[:2]
+
+        def act(goal_pos, grip_cmd, gain=POS_GAIN):
+            r = env.robot_arrays()
+            err = goal_pos - r["eef_pos"]
+            a = np.zeros(7)
+            a[:3] = np.clip(gain * err + rng.normal(0, self.cfg.noise, 3), -1, 1)
+            R_now = quat_xyzw_to_matrix(r["eef_quat"])
+            a[3:6] = np.clip(ROT_GAIN * matrix_to_axis_angle(R_hold @ R_now.T), -0.5, 0.5)
+            a[6] = grip_cmd
+            states.append(env.get_state())
+            actions.append(a)
+            _, _, done, _ = env.step(a)
+            return np.linalg.norm(err), done
+
+        def move(goal_fn, grip_cmd, tol=0.006, max_steps=80, stall=8):
+            best, since, done = np.inf, 0, False
+            for _ in range(max_steps):
+                if len(actions) >= self.cfg.max_steps:
+                    return False, done
+                e, done = act(goal_fn(), grip_cmd)
+                if e < tol:
+                    return True, done
+                if e < best - 5e-4:
+                    best, since = e, 0
+                else:
+                    since += 1
+                    if since >= stall:
+                        return True, done
+            return True, done
+
+        def hold(grip_cmd, n):
+            done = False
+            for _ in range(n):
+                p = env.robot_arrays()["eef_pos"]
+                _, done = act(p, grip_cmd, gain=0.0)
+            return done
+
+        def finish(success: bool, reason: str) -> Episode:
+            return Episode(success, np.array(actions), np.array(states), len(actions), reason)
+
+        # --- grasp: fingers close along u = Rz(phi) y; choose phi so the object fits the
+        # opening (or, if nothing fits, pinch its rim) and the 20 cm palm clears its neighbours.
+        lo, hi = obj.aabb()
+        size = hi - lo
+        eef = env.robot_arrays()["eef_pos"]
+        centre = obj.pos.copy()
+        centre[:2] = (lo[:2] + hi[:2]) / 2
+        pts = obj.corners()
+        others = [b for b in (_Body(env, n) for n in {**raw.objects_dict, **raw.fixtures_dict}) if b.name != obj.name]
+        obstacles = np.concatenate([b.corners() for b in others]) if others else np.zeros((0, 3))
+        best = None
+        for phi in np.radians([0, 20, -20, 45, -45, 70, -70, 90]):
+            u = rz(phi)[:2, 1]
+            w = np.array([-u[1], u[0]])
+            width = np.ptp(pts[:, :2] @ u)
+            rim = width > OPENING
+            if rim and np.ptp(pts[:, :2] @ w) <= OPENING:
+                continue  # turning the hand would fit it
+            for side in ((1.0, -1.0) if rim else (0.0,)):
+                g = centre.copy()
+                if rim:
+                    g[:2] += side * (width / 2 - 0.012) * u
+                    g[2] = hi[2] - 0.02
+                else:
+                    g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+                rel = obstacles - g
+                hit = (np.abs(rel[:, :2] @ u) < 0.11) & (np.abs(rel[:, :2] @ w) < 0.045) & (rel[:, 2] > 0.02)
+                score = (int(hit.sum()), rim, abs(phi), -side * np.sign(eef[1] - g[1]))
+                if best is None or score < best[0]:
+                    best = (score, phi, g)
+        _, phi, grasp = best
+        R_hold = rz(phi) @ R_hold
+        grasp[:2] += rng.normal(0, self.cfg.jitter, 2)
+        clear = max(hi[2], eef[2] - 0.25) + 0.08
+        above = lambda: np.array([grasp[0], grasp[1], max(clear, grasp[2] + 0.10)])  # noqa: E731
+
+        move(lambda: np.array([eef[0], eef[1], max(eef[2], above()[2])]), grip, max_steps=30)
+        move(above, grip, tol=0.008)
+        move(lambda: grasp, grip, tol=0.005, max_steps=60)
+        grip = GRIP_CLOSE
+        hold(grip, 12)
+        z0 = obj.aabb()[0][2]
+        lift = env.robot_arrays()["eef_pos"] + np.array([0, 0, 0.08])
+        move(lambda: lift, grip, tol=0.01, max_steps=30)
+        if obj.aabb()[0][2] - z0 < 0.03:
+            return finish(False, "grasp missed")
+
+        # --- carry: the held object's origin over the target, its bottom above the holder
+        t_lo, t_hi = holder.aabb() if holder is not None else (None, None)
+        target_top = t_hi[2] if holder is not None else env.site_pos(target_name)[2]
+        obj_lo, _ = obj.aabb()
+        eef_now = env.robot_arrays()["eef_pos"]
+        grip_to_bottom = eef_now[2] - obj_lo[2]
+        offset = eef_now[:2] - obj.pos[:2]  # grip site relative to the object's origin
+        jit = rng.normal(0, self.cfg.jitter, 2)
+        carry_z = max(target_top, obj_lo[2]) + 0.04 + grip_to_bottom
+        carry_z = max(carry_z, eef_now[2])
+
+        def over_target(z):
+            return lambda: np.concatenate([target_xy() + offset + jit, [z]])
+
+        move(lambda: np.array([eef_now[0], eef_now[1], carry_z]), grip, tol=0.01, max_steps=40)
+        move(over_target(carry_z), grip, tol=0.006, max_steps=100)
+        if pred == "in" and site_target:
+            release_bottom = max(env.site_pos(target_name)[2], (t_lo[2] if holder is not None else -1)) + 0.03
+        else:
+            release_bottom = target_top + 0.01
+        move(over_target(release_bottom + grip_to_bottom), grip, tol=0.006, max_steps=60)
+        grip = GRIP_OPEN
+        done = hold(grip, 8)
+        up = env.robot_arrays()["eef_pos"] + np.array([0, 0, 0.08])
+        for _ in range(30):
+            _, done = act(up, grip)
+            if done:
+                break
+        if not done:
+            done = hold(grip, 10) or env.check_success()
+        if not done:
+            return finish(False, "not placed")
+        hold(grip, self.cfg.settle_after_success)
+        states.append(env.get_state())
+        return Episode(env.check_success(), np.array(actions), np.array(states[:-1]), len(actions),
+                       "ok", {"final_state": states[-1]})
+
+
+# --- demonstration layouts ---------------------------------------------------------------
+# Demos never start from LIBERO's 50 fixed init states (savla evaluates on those). A demo
+# layout is LIBERO's own placement sample (np.random seeded per episode) with every movable
+# object that rests on the support plane, with nothing stacked on it, shifted by a uniform
+# xy offset of up to `radius` (LIBERO's regions alone give layouts only mm from the fixed
+# states), rejected if objects interpenetrate or if it lies within `min_distance` of a fixed
+# init state (the largest object xy displacement between the two).
+
+def _free_xy_addresses(env: LiberoEnv) -> dict[str, int]:
+    out = {}
+    for name, obj in env.raw.env.objects_dict.items():
+        if obj.joints:
+            start, _ = env.sim.model.get_joint_qpos_addr(obj.joints[-1])
+            out[name] = int(start)
+    return out
+
+
+def layout_distance(env: LiberoEnv, state_a: np.ndarray, state_b: np.ndarray) -> float:
+    """Largest xy displacement (m) of any movable object between two flattened sim states."""
+    adr = np.array(list(_free_xy_addresses(env).values()))
+    a = np.stack([state_a[1 + adr], state_a[2 + adr]], -1)  # flattened = [time, qpos, qvel]
+    b = np.stack([state_b[1 + adr], state_b[2 + adr]], -1)
+    return float(np.max(np.linalg.norm(a - b, axis=-1)))
+
+
+def _interpenetrating(env: LiberoEnv, bodies: set[int], tol: float = 0.002) -> bool:
+    m, d = env.sim.model._model, env.sim.data._data
+    root, weld = m.body_rootid, m.body_weldid
+    for i in range(d.ncon):
+        c = d.contact[i]
+        g1, g2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+        b1, b2 = root[g1], root[g2]
+        static = weld[g1] == 0 or weld[g2] == 0  # floor, table: objects start slightly sunk in
+        if b1 != b2 and (b1 in bodies or b2 in bodies) and not static and c.dist < -tol:
+            return True
+    return False
+
+
+def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 0.03,
+                   min_distance: float = 0.01, tries: int = 50) -> float:
+    """Shift the current (just reset) layout as described above; returns its distance to the
+    nearest fixed init state. Raises RuntimeError if no valid layout is found."""
+    sim = env.sim
+    plane = env.plane_z
+    adr = _free_xy_addresses(env)
+    bodies = {n: _Body(env, n) for n in adr}
+    boxes = {n: b.aabb() for n, b in bodies.items()}
+    centres = {n: b.pos for n, b in bodies.items()}
+
+    def free(n):
+        lo, hi = boxes[n]
+        on_plane = lo[2] < plane + 0.015
+        stacked = any(o != n and np.all(lo[:2] <= centres[o][:2]) and np.all(centres[o][:2] <= hi[:2])
+                      and centres[o][2] > hi[2] - 0.01 for o in bodies)
+        return on_plane and not stacked
+
+    movable = [n for n in adr if free(n)]
+    root_ids = {int(sim.model._model.body_rootid[b.body]) for b in bodies.values()}
+    qpos0 = sim.data.qpos.copy()
+    fixed = env.init_states
+    for _ in range(tries):
+        sim.data.qpos[:] = qpos0
+        for n in movable:
+            sim.data.qpos[adr[n]:adr[n] + 2] += rng.uniform(-radius, radius, 2)
+        sim.forward()
+        if _interpenetrating(env, root_ids):
+            continue
+        state = env.get_state()
+        dist = min(layout_distance(env, state, f) for f in fixed)
+        if dist >= min_distance:
+            env.set_state(state)
+            return dist
+    sim.data.qpos[:] = qpos0
+    sim.forward()
+    raise RuntimeError(f"{env.info.name}: no valid perturbed layout in {tries} tries")

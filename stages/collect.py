@@ -1,0 +1,193 @@
+"""`collect`: scripted demonstrations in the official LIBERO HDF5 layout (a demos artifact).
+
+Per task, two passes: (1) roll the scripted expert out without any renderer and keep the
+successful episodes' sim states and actions; (2) rebuild each demo's model, set every saved
+state and render both 128 px cameras through the env's own renderer, storing images bottom-up
+as LIBERO does. Init layouts: LIBERO's placement sampler plus a widened perturbation, never
+within 1 cm of one of LIBERO's 50 fixed init states, which savla keeps for evaluation
+(`savla_cli.sim.expert.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
+at the first unfinished task.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from savla_cli import demos as D
+from savla_cli.errors import UserError
+from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
+
+STAGE = "collect"
+VERSION = 1
+CAMERA_KEYS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
+
+
+def episode_seed(seed: int, task_index: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([seed, task_index, attempt]).generate_state(1)[0])
+
+
+def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_attempts: int,
+                   radius: float, progress=None) -> tuple[list[dict], dict]:
+    """Pass 1: successful expert episodes (states, actions, model XML), no renderer."""
+    from savla_cli.sim import make_env
+    from savla_cli.sim.expert import PickPlaceExpert, perturb_layout
+
+    env = make_env(suite, task_index, render=False, hard_reset=False)
+    expert = PickPlaceExpert()
+    kept, reasons, attempts = [], Counter(), 0
+    t0 = time.time()
+    try:
+        while len(kept) < n_demos and attempts < max_attempts:
+            s = episode_seed(seed, task_index, attempts)
+            attempts += 1
+            np.random.seed(s % (2**32))  # LIBERO's placement sampler draws from the global np.random
+            env.reset()
+            try:
+                dist = perturb_layout(env, np.random.default_rng(s), radius=radius)
+            except RuntimeError:
+                reasons["no layout"] += 1
+                continue
+            ep = expert.rollout(env, seed=s)
+            reasons[ep.reason] += 1
+            if ep.success:
+                kept.append({"states": ep.states, "actions": ep.actions, "model_file": env.model_xml(),
+                             "seed": s, "layout_distance": dist})
+                if progress:
+                    progress(len(kept))
+    finally:
+        env.close()
+    secs = time.time() - t0
+    return kept, {"attempts": attempts, "successes": len(kept), "outcomes": dict(reasons),
+                  "seconds_states": round(secs, 2),
+                  "seconds_per_demo_states": round(secs / max(1, len(kept)), 3)}
+
+
+def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
+    """Pass 2 for one demo: the official obs arrays from its saved states (images bottom-up)."""
+    from robosuite.utils import transform_utils as T
+
+    env.reset_from_model_xml(demo["model_file"])
+    obs = {k: [] for k in (*CAMERA_KEYS.values(), "ee_pos", "ee_ori", "ee_states", "gripper_states",
+                           "joint_states")}
+    robot_states = []
+    for state in demo["states"]:
+        env.set_state(state)
+        for cam, key in CAMERA_KEYS.items():
+            obs[key].append(env.render(cam)[::-1])  # LIBERO stores images bottom-up
+        r = env.robot_arrays()
+        ori = T.quat2axisangle(r["eef_quat"])
+        obs["ee_pos"].append(r["eef_pos"])
+        obs["ee_ori"].append(ori)
+        obs["ee_states"].append(np.concatenate([r["eef_pos"], ori]))
+        obs["gripper_states"].append(r["gripper_qpos"])
+        obs["joint_states"].append(r["joint_pos"])
+        robot_states.append(np.concatenate([r["gripper_qpos"], r["eef_pos"], r["eef_quat"]]))
+    out = {k: np.stack(v).astype(np.uint8 if k in CAMERA_KEYS.values() else np.float64) for k, v in obs.items()}
+    out["robot_states"] = np.stack(robot_states)
+    return out
+
+
+def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], image_size: int,
+                    progress=None) -> float:
+    """Pass 2: render every kept demo and write the task's HDF5 file; returns seconds spent."""
+    from savla_cli.sim import make_env
+
+    env = make_env(suite, task_index, image_size=image_size, render=True)
+    info = env.info
+    raw = env.raw
+    t0 = time.time()
+    env_args = {"type": 1, "env_name": raw.problem_name, "problem_info": {
+        "problem_name": raw.problem_name, "domain_name": raw.domain_name,
+        "language_instruction": raw.language_instruction},
+        "bddl_file": info.bddl_file, "env_kwargs": {
+            "robots": ["Panda"], "controller": "OSC_POSE", "camera_names": list(CAMERA_KEYS),
+            "camera_heights": image_size, "camera_widths": image_size, "control_freq": 20}}
+    try:
+        with D.LiberoFileWriter(path, env_name=raw.problem_name, problem_info=env_args["problem_info"],
+                                bddl_file_name=info.bddl_file, bddl_file_content=Path(info.bddl_file).read_text(),
+                                env_args=env_args) as w:
+            for i, demo in enumerate(kept):
+                obs = render_demo(env, demo)
+                robot_states = obs.pop("robot_states")
+                n = len(demo["actions"])
+                dones = np.zeros(n, dtype=np.uint8)
+                dones[-1] = 1
+                w.add_demo(f"demo_{i}", obs=obs, actions=demo["actions"], states=demo["states"],
+                           robot_states=robot_states, rewards=dones.copy(), dones=dones,
+                           init_state=demo["states"][0], model_file=demo["model_file"])
+                if progress:
+                    progress(i + 1)
+    finally:
+        env.close()
+    return time.time() - t0
+
+
+def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed: int = 0,
+        image_size: int = 128, radius: float = 0.03, max_attempts_per_demo: float = 3.0,
+        name: str | None = None, force: bool = False, console=None) -> Artifact:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from savla_cli.sim.env import task_info
+    from savla_cli.sim.expert import covered
+
+    infos = [task_info(suite, t) for t in tasks]
+    missing = [t for t in tasks if not covered(suite, t)]
+    if missing:
+        raise UserError(f"--tasks: the scripted expert does not cover {suite} task(s) "
+                        f"{','.join(map(str, missing))} (not a single pick-and-place)")
+    if demos_per_task < 1:
+        raise UserError("--demos-per-task: must be at least 1")
+    params = {"suite": suite, "tasks": list(tasks), "demos_per_task": demos_per_task, "seed": seed,
+              "image_size": image_size, "layout_radius": radius, "max_attempts_per_demo": max_attempts_per_demo,
+              "expert": "pick-place-v1"}
+    max_attempts = int(np.ceil(max_attempts_per_demo * demos_per_task)) + 2
+
+    def work(tmp: Path, ctx: BuildContext) -> dict:
+        done_dir = tmp / "progress"
+        done_dir.mkdir(exist_ok=True)
+        entries, per_task = [], {}
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, transient=False) as bar:
+            for info in infos:
+                rel = f"tasks/{info.name}_demo.hdf5"
+                marker = done_dir / f"{info.task_index}.json"
+                if marker.is_file() and (tmp / rel).is_file():  # finished before an interruption
+                    per_task[info.task_index] = json.loads(marker.read_text())
+                else:
+                    label = f"{suite} {info.task_index}"
+                    b1 = bar.add_task(f"{label} rollouts", total=demos_per_task)
+                    kept, m = collect_states(suite, info.task_index, demos_per_task, seed, max_attempts=max_attempts,
+                                             radius=radius, progress=lambda k: bar.update(b1, completed=k))
+                    if not kept:
+                        raise RuntimeError(f"{suite} task {info.task_index}: the expert kept no demo in "
+                                           f"{m['attempts']} attempts ({m['outcomes']})")
+                    b2 = bar.add_task(f"{label} rendering", total=len(kept))
+                    secs = write_task_file(tmp / rel, suite, info.task_index, kept, image_size,
+                                           progress=lambda k: bar.update(b2, completed=k))
+                    frames = int(sum(len(d["actions"]) for d in kept))
+                    m.update({"seconds_render": round(secs, 2), "frames": frames,
+                              "seconds_per_demo_render": round(secs / len(kept), 3),
+                              "seconds_per_demo": round((m["seconds_states"] + secs) / len(kept), 3),
+                              "attempts_per_demo": round(m["attempts"] / len(kept), 3),
+                              "min_layout_distance_m": round(min(d["layout_distance"] for d in kept), 4)})
+                    write_json_atomic(marker, m)
+                    per_task[info.task_index] = m
+                entries.append(D.task_entry(D.validate_demo_file(tmp / rel), rel, suite=suite,
+                                            task_index=info.task_index))
+        D.write_demos_index(tmp, entries)
+        demos = sum(m["successes"] for m in per_task.values())
+        s_states = sum(m["seconds_states"] for m in per_task.values())
+        s_render = sum(m["seconds_render"] for m in per_task.values())
+        return {"tasks": len(entries), "demos": demos, "frames": sum(m["frames"] for m in per_task.values()),
+                "attempts": sum(m["attempts"] for m in per_task.values()),
+                "demos_per_hour_states_only": round(3600 * demos / max(s_states, 1e-9), 1),
+                "demos_per_hour_with_rendering": round(3600 * demos / max(s_states + s_render, 1e-9), 1),
+                "per_task": {str(k): v for k, v in sorted(per_task.items())}}
+
+    return store.build(STAGE, version=VERSION, kind=D.KIND, params=params, inputs={}, work=work, name=name,
+                       force=force, resumable=True)
