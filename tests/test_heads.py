@@ -54,6 +54,10 @@ def _call(m, *a):
     return m(*a)
 
 
+def _block_call(m, h, V, t, ch, cV, mask):
+    return m(h, V, t, m.attn.keys_values(ch, cV) if m.cross else None, mask)
+
+
 # --- every layer -----------------------------------------------------------------------------
 
 def _layer_cases():
@@ -66,15 +70,16 @@ def _layer_cases():
         "vn_linear": (VNLinear(C1, 7), _call, [V], ["1c"], ["1c"]),
         "vector_norms": (None, lambda m, V: vector_norms(V, 1e-6), [V], ["1c"], ["0"]),
         "norm_modulation": (EqNormModulation(C0, C1, 1e-6), _call, [h, V, t], ["0", "1c", "0"], ["0", "1c"]),
-        "self_attention": (EqAttention(C0, C1, 2), lambda m, h, V: m(h, V, h, V),
+        "self_attention": (EqAttention(C0, C1, 2), lambda m, h, V: m(h, V, m.keys_values(h, V)),
                            [h, V], ["0", "1c"], ["0", "1c"]),
-        "cross_attention": (EqAttention(C0, C1, 2), _call, [h, V, ch, cV, mask],
-                            ["0", "1c", "0", "1c", "0"], ["0", "1c"]),
+        "cross_attention": (EqAttention(C0, C1, 2), lambda m, h, V, ch, cV, mask: m(
+            h, V, m.keys_values(ch, cV), mask), [h, V, ch, cV, mask], ["0", "1c", "0", "1c", "0"],
+            ["0", "1c"]),
         "ffn": (EqFFN(C0, C1, 24, 24, 1e-6), _call, [h, V], ["0", "1c"], ["0", "1c"]),
-        "block_cross": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=True), _call, [h, V, t, ch, cV, mask],
-                        ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
-        "block_self": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=False), _call, [h, V, t, ch, cV, None],
-                       ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
+        "block_cross": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=True), _block_call,
+                        [h, V, t, ch, cV, mask], ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
+        "block_self": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=False), _block_call,
+                       [h, V, t, ch, cV, None], ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
     }
 
 

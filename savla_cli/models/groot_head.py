@@ -31,12 +31,19 @@ class Attention(nn.Module):
         self.q, self.k, self.v = nn.Linear(dim, inner), nn.Linear(kv_dim, inner), nn.Linear(kv_dim, inner)
         self.o, self.drop = nn.Linear(inner, dim), nn.Dropout(dropout)
 
+    def keys_values(self, c):
+        """Per-head keys and values (B, H, N, d) each of c (B, N, kv_dim); cross-attention computes
+        them once per chunk, shared by the K Euler steps."""
+        B, N = c.shape[:2]
+        k = self.k(c).view(B, N, self.heads, self.head_dim).transpose(1, 2)  # (B, H, N, d)
+        v = self.v(c).view(B, N, self.heads, self.head_dim).transpose(1, 2)  # (B, H, N, d)
+        return k, v
+
     def forward(self, x, kv, mask=None):
-        # x (B, T, dim), kv (B, N, kv_dim), mask (B, N) True = keep
-        B, T, N = x.shape[0], x.shape[1], kv.shape[1]
+        # x (B, T, dim), kv = keys_values(...), mask (B, N) True = keep
+        B, T = x.shape[:2]
         q = self.q(x).view(B, T, self.heads, self.head_dim).transpose(1, 2)  # (B, H, T, d)
-        k = self.k(kv).view(B, N, self.heads, self.head_dim).transpose(1, 2)  # (B, H, N, d)
-        v = self.v(kv).view(B, N, self.heads, self.head_dim).transpose(1, 2)  # (B, H, N, d)
+        k, v = kv
         m = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N)
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=m).transpose(1, 2).reshape(B, T, -1)
         return self.drop(self.o(o))  # (B, T, dim)
@@ -59,7 +66,7 @@ class VLBlock(nn.Module):
 
     def forward(self, x, mask):
         y = self.norm1(x)
-        x = x + self.attn(y, y, mask)
+        x = x + self.attn(y, self.attn.keys_values(y), mask)
         return x + self.ff(self.norm2(x))
 
 
@@ -74,10 +81,11 @@ class DiTBlock(nn.Module):
         self.attn = Attention(dim, cond_dim if cross else dim, heads, head_dim, dropout)
         self.norm2, self.ff = nn.LayerNorm(dim, elementwise_affine=False), _ff(dim, dropout)
 
-    def forward(self, x, t_emb, c, c_mask):
+    def forward(self, x, t_emb, c_kv, c_mask):
+        # x (B, T, dim); c_kv = attn.keys_values(condition) in cross blocks (else unused)
         scale, shift = self.ada(F.silu(t_emb)).unsqueeze(1).chunk(2, -1)  # (B, 1, dim) each
         y = self.norm1(x) * (1 + scale) + shift
-        x = x + (self.attn(y, c, c_mask) if self.cross else self.attn(y, y))
+        x = x + (self.attn(y, c_kv, c_mask) if self.cross else self.attn(y, self.attn.keys_values(y)))
         return x + self.ff(self.norm2(x))
 
 
@@ -117,7 +125,9 @@ class GrootHead(FlowHead):
         for block in self.vl_enc:
             c = block(c, c_mask)
         state = torch.cat([s_vec.flatten(1), s_sca], -1)  # (B, 14) untyped
-        return dict(s=self.state_enc(state).unsqueeze(1), c=c, c_mask=c_mask)  # s (B, 1, D)
+        return dict(s=self.state_enc(state).unsqueeze(1),  # (B, 1, D)
+                    c_kv=[b.attn.keys_values(c) if b.cross else None for b in self.blocks],
+                    c_mask=c_mask)
 
     def velocity(self, z_vec, z_sca, tau, ctx):
         B, T = z_vec.shape[:2]
@@ -128,8 +138,8 @@ class GrootHead(FlowHead):
         a = self.act_w3(F.silu(self.act_w2(torch.cat([self.act_w1(a), a_t], -1)))) + self.pos
         x = torch.cat([ctx["s"], self.future.expand(B, -1, -1), a], 1)  # (B, 1 + 32 + T_p, D)
         t_emb = self.time(sinusoidal_embedding(t, TIME_FREQS))  # (B, D)
-        for block in self.blocks:
-            x = block(x, t_emb, ctx["c"], ctx["c_mask"])
+        for block, c_kv in zip(self.blocks, ctx["c_kv"]):
+            x = block(x, t_emb, c_kv, ctx["c_mask"])
         shift, scale = self.ada_out(F.silu(t_emb)).unsqueeze(1).chunk(2, -1)
         x = self.out(self.norm_out(x[:, -T:]) * (1 + scale) + shift)  # (B, T_p, D)
         v = self.decoder(x)  # (B, T_p, 7)

@@ -95,17 +95,23 @@ class EqAttention(nn.Module):
         V = V.view(B, T, 3, self.heads, self.d_v).transpose(2, 3).reshape(B, T, self.heads, 3 * self.d_v)
         return torch.cat([s, V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
 
-    def forward(self, h, V, h_kv, V_kv, mask=None):
-        # h (B, T, C0), V (B, T, 3, C1); h_kv (B, N, C0), V_kv (B, N, 3, C1); mask (B, N) True = keep
+    def keys_values(self, h_kv, V_kv):
+        """Joint per-head keys and values, each (B, H, N, d_s + 3 d_v), from h_kv (B, N, C0) and
+        V_kv (B, N, 3, C1). Cross-attention computes them once per chunk: the condition tokens do
+        not depend on (Z, tau), so the K Euler steps share them."""
+        k_s, v_s = self.kv_s(h_kv).chunk(2, -1)  # (B, N, C0) each
+        k_V, v_V = self.kv_V(V_kv).chunk(2, -1)  # (B, N, 3, C1) each
+        return self._split(k_s, k_V), self._split(v_s, v_V)
+
+    def forward(self, h, V, kv, mask=None):
+        # h (B, T, C0), V (B, T, 3, C1); kv = keys_values(...); mask (B, N) True = keep
         B, T, _ = h.shape
         H, d_s, d_v = self.heads, self.d_s, self.d_v
         q_s = self.q_s(h).view(B, T, H, d_s) * d_s ** -0.5  # (B, T, H, d_s)
         q_V = self.q_V(V).view(B, T, 3, H, d_v).transpose(2, 3)  # (B, T, H, 3, d_v)
         q_V = q_V.reshape(B, T, H, 3 * d_v) * (self.lam.view(H, 1) * (3 * d_v) ** -0.5)
         q = torch.cat([q_s, q_V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
-        k_s, v_s = self.kv_s(h_kv).chunk(2, -1)  # (B, N, C0) each
-        k_V, v_V = self.kv_V(V_kv).chunk(2, -1)  # (B, N, 3, C1) each
-        k, v = self._split(k_s, k_V), self._split(v_s, v_V)  # (B, H, N, d_s + 3 d_v)
+        k, v = kv  # (B, H, N, d_s + 3 d_v) each
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N)
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=1.0)
         o = o.transpose(1, 2)  # (B, T, H, d_s + 3 d_v)
@@ -158,13 +164,14 @@ class EqBlock(nn.Module):
         self.norm1, self.attn = EqNormModulation(c0, c1, eps), EqAttention(c0, c1, heads)
         self.norm2, self.ffn = EqNormModulation(c0, c1, eps), EqFFN(c0, c1, f0, f1, eps)
 
-    def forward(self, h, V, t_emb, c_h, c_V, c_mask):
-        # h (B, T, C0), V (B, T, 3, C1); c_h (B, N, C0), c_V (B, N, 3, C1); c_mask (B, N) or None
+    def forward(self, h, V, t_emb, c_kv, c_mask):
+        # h (B, T, C0), V (B, T, 3, C1); c_kv = attn.keys_values(condition) in cross blocks
+        # (else unused), c_mask (B, N) or None
         a_h, a_V = self.norm1(h, V, t_emb)
         if self.cross:
-            a_h, a_V = self.attn(a_h, a_V, c_h, c_V, c_mask)
+            a_h, a_V = self.attn(a_h, a_V, c_kv, c_mask)
         else:
-            a_h, a_V = self.attn(a_h, a_V, a_h, a_V)
+            a_h, a_V = self.attn(a_h, a_V, self.attn.keys_values(a_h, a_V))
         h, V = h + a_h, V + a_V
         f_h, f_V = self.ffn(*self.norm2(h, V, t_emb))
         return h + f_h, V + f_V

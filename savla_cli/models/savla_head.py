@@ -49,20 +49,22 @@ class SavlaHead(FlowHead):
         self.out_h, self.out_V = nn.Linear(C0, 1), VNLinear(C1, 2)
 
     def encode(self, s_vec, s_sca, c_sca, c_vec, c_mask):
-        """State token and condition tokens, independent of (Z, tau): embedded once per chunk."""
+        """State token and the blocks' condition keys/values, independent of (Z, tau): computed
+        once per chunk, shared by the K Euler steps."""
         self._check_mask(c_mask)
+        c_h = self.cond_h(self.cond_ln(c_sca))  # (B, N, C0) C^(0) embedded
+        c_V = self.cond_V(c_vec.unsqueeze(-1))  # (B, N, 3, C1) C^(1) embedded from 1 channel
         return dict(
             s_h=self.state_h(s_sca).unsqueeze(1),  # (B, 1, C0)
             s_V=self.state_V(s_vec.transpose(-1, -2)).unsqueeze(1),  # (B, 1, 3, C1)
-            c_h=self.cond_h(self.cond_ln(c_sca)),  # (B, N, C0) C^(0) embedded
-            c_V=self.cond_V(c_vec.unsqueeze(-1)),  # (B, N, 3, C1) C^(1) embedded from 1 channel
+            c_kv=[b.attn.keys_values(c_h, c_V) if b.cross else None for b in self.blocks],
             c_mask=c_mask)
 
     def velocity(self, z_vec, z_sca, tau, ctx):
         t_emb = self.time(sinusoidal_embedding(tau * self.cfg.time_scale, self.cfg.c0))  # (B, C0)
         h = torch.cat([ctx["s_h"], self.action_h(z_sca)], 1) + self.pos  # (B, 1 + T_p, C0)
         V = torch.cat([ctx["s_V"], self.action_V(z_vec.transpose(-1, -2))], 1)  # (B, 1 + T_p, 3, C1)
-        for block in self.blocks:
-            h, V = block(h, V, t_emb, ctx["c_h"], ctx["c_V"], ctx["c_mask"])
+        for block, c_kv in zip(self.blocks, ctx["c_kv"]):
+            h, V = block(h, V, t_emb, c_kv, ctx["c_mask"])
         h, V = self.norm_out(h[:, 1:], V[:, 1:], t_emb)  # action tokens only
         return self.out_V(V).transpose(-1, -2), self.out_h(h)  # (B, T_p, 2, 3), (B, T_p, 1)
