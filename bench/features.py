@@ -78,7 +78,8 @@ def main() -> None:
         art = cache_features.run(store, demos, backbone=args.backbone, c_ws=[0, 0, 0.9], batch_size=args.batch_size,
                                  threads=args.threads, bench_batches=args.bench_batches, force=True, progress=False)
         m = art.metrics
-        keys = ("frames", "seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "forward_fraction",
+        keys = ("frames", "seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "raw_bench_frames_per_s",
+                "throughput_ratio_vs_bench",
                 "s_per_10k_frames", "batch_size", "threads", "tokens_per_frame", "dim", "token_dtype")
         print(json.dumps({k: m.get(k) for k in keys}, indent=2))
         size = sum(f["size"] for f in art.manifest["files"])

@@ -280,14 +280,18 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
              "frames_this_run": n_done, "parts": n_parts, "resumed_parts": len(done),
              "seconds": round(seconds, 3), "frames_per_s": fps, "forward_s": round(forward_s, 3),
              "forward_fraction": forward_s / seconds if seconds > 0 else None,
-             "forward_frames_per_s": n_done / forward_s if forward_s > 0 else None,
+             # the backbone's own forward rate on the same batches in the same window: on a shared
+             # machine this is the fair "raw" rate; the separate bench below sees other load
+             "raw_frames_per_s": n_done / forward_s if forward_s > 0 else None,
              "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": backbone,
              "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype}
+        if fps:
+            m["throughput_ratio"] = fps / m["raw_frames_per_s"]
+            m["s_per_10k_frames"] = 1e4 / fps
         if raw:
             m.update(raw)
             if fps:
-                m["throughput_ratio"] = fps / raw["raw_frames_per_s"]
-                m["s_per_10k_frames"] = 1e4 / fps
+                m["throughput_ratio_vs_bench"] = fps / raw["raw_bench_frames_per_s"]
         return m
 
     return store.build(STAGE, version=VERSION, kind=F.KIND, params=params, inputs=inputs, work=work,
@@ -301,7 +305,7 @@ def _json(v) -> str:
 
 
 def _raw_throughput(bb, frames: _Frames, tasks, batch_size: int, n_batches: int) -> dict | None:
-    """The backbone's forward throughput alone (frames/s) on one real batch, after a warm-up."""
+    """The backbone's forward throughput alone (frames/s), one real batch repeated after a warm-up."""
     if n_batches <= 0:
         return None
     ti, rr = next(_batches(frames, 0, len(frames.rows["step"]), batch_size))
@@ -312,7 +316,7 @@ def _raw_throughput(bb, frames: _Frames, tasks, batch_size: int, n_batches: int)
     for _ in range(n_batches):
         bb.encode(tp, wr, lang)
     dt = time.perf_counter() - t0
-    return {"raw_frames_per_s": n_batches * len(rr) / dt, "raw_bench_frames": n_batches * len(rr),
+    return {"raw_bench_frames_per_s": n_batches * len(rr) / dt, "raw_bench_frames": n_batches * len(rr),
             "raw_bench_s": round(dt, 3)}
 
 

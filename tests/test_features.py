@@ -49,7 +49,8 @@ def test_writes_documented_layout_and_reader_matches_backbone(store, demos):
     assert art.kind == "features" and not art.cached
     m = art.metrics
     assert m["frames"] == m["steps"] == 2 * (6 + 7) and m["parts"] == 6 and m["frames_this_run"] == 26
-    for k in ("seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "forward_s"):
+    for k in ("seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "forward_s",
+              "raw_bench_frames_per_s", "s_per_10k_frames"):
         assert m[k] > 0
     with h5py.File(art.path / F.MAIN, "r") as f:
         assert f.attrs["format"] == F.FORMAT and f.attrs["backbone"] == "tiny"
