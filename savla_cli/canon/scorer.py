@@ -1,0 +1,284 @@
+"""The canonicalizer of Sec. IV-C: a 0.09 M-parameter CNN scores M candidate canonical views, a
+circular mean of the candidate angles gives theta_hat, a scalar gain calibrates it.
+
+    x_k = warp(x, H(theta_k)), theta_k = 2 pi k / M            (Eq. canon-candidate)
+    p = softmax_k(score(x_k));  theta_hat = atan2(sum p sin, sum p cos)   (Eq. canon-mean)
+    L = (1 - cos theta_hat_0) + lam (1 - cos(theta_hat_D - sg(theta_hat_0) - D)),
+        x_D = warp(x, H(D)^-1), D ~ U(-pi, pi)                  (L_canon, self-supervised)
+
+Why a circular mean over 8 candidates 45 degrees apart can be continuous: candidate k of an image
+at rotation theta shows the scene at the residual rotation theta - theta_k, so p_k = g(theta -
+theta_k) / Z for one learned score profile g. For a smooth, unimodal g (e.g. exp(kappa cos phi))
+sum_k g(theta - theta_k) e^{i theta_k} = M sum_{n = 1 mod M} g_n e^{i n theta}: only harmonics
+n = 1, -7, 9, ... of g survive, and for a smooth g everything but n = 1 is tiny, so theta_hat
+follows theta continuously. A too-peaked g (large harmonics) snaps theta_hat toward the nearest
+candidate; the calibrated gain undoes the remaining shrinkage of its magnitude.
+Geometry conventions: `savla_cli.canon.geometry`. This module knows nothing of the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from savla_cli.canon.geometry import PlaneCamera, max_disk_radius, plane_disk_mask, warp, warp_torch
+
+
+@dataclass
+class CanonConfig:
+    """The canonicalizer's settings; defaults are the paper's recipe (Sec. IV-C, V)."""
+
+    image_size: int = 48  # candidate views are image_size^2 (equi_gr00t uses 64 px; 48 fits a 2-core CPU)
+    M: int = 8  # candidates theta_k = 2 pi k / M (paper)
+    widths: tuple[int, int, int] = (32, 64, 128)  # 3 strided 3x3 convs 3->32->64->128 (ANCHORS: 0.09 M)
+    lam: float = 1.0  # lambda of L_canon (the paper gives no value)
+    steps: int = 3000  # paper Sec. V
+    lr: float = 1e-4  # paper Sec. V
+    batch: int = 32  # paper Sec. V
+    weight_decay: float = 0.01  # AdamW's default (the paper gives none)
+    passes: int = 1  # refinement (not the paper): >1 re-centres the candidates on theta_hat and repeats
+    disk: float = 0.0  # refinement (not the paper): >0 scores only the plane disk about c_ws of this
+    # fraction of the largest in-view radius; it maps onto itself under rotation, so no view has borders
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["widths"] = list(self.widths)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CanonConfig":
+        d = dict(d)
+        d["widths"] = tuple(d["widths"])
+        return cls(**d)
+
+
+class Scorer(nn.Module):
+    """Three strided conv-BN-GELU layers, global average pool, a linear head: one score per view."""
+
+    def __init__(self, widths=(32, 64, 128)):
+        super().__init__()
+        layers, c = [], 3
+        for w in widths:
+            layers += [nn.Conv2d(c, w, 3, stride=2, padding=1), nn.BatchNorm2d(w), nn.GELU()]
+            c = w
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Linear(c, 1)
+
+    def forward(self, views: torch.Tensor) -> torch.Tensor:
+        """views (N, 3, s, s) in [0, 1] -> scores (N,)."""
+        h = self.features((views - 0.5) / 0.25)  # (N, 128, s/8, s/8)
+        return self.head(h.mean(dim=(2, 3))).squeeze(-1)
+
+
+def count_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def candidate_thetas(M: int) -> torch.Tensor:
+    """theta_k = 2 pi k / M, (M,) float64."""
+    return torch.arange(M, dtype=torch.float64) * (2 * math.pi / M)
+
+
+def circular_mean(p: torch.Tensor, thetas: torch.Tensor) -> torch.Tensor:
+    """theta_hat = atan2(sum_k p_k sin theta_k, sum_k p_k cos theta_k); p (..., M), thetas (..., M) or (M,)."""
+    thetas = thetas.to(p.dtype)
+    return torch.atan2((p * torch.sin(thetas)).sum(-1), (p * torch.cos(thetas)).sum(-1))
+
+
+def wrap(a):
+    """Angles into [-pi, pi) (numpy or torch)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def resize_upright(images: np.ndarray, size: int) -> np.ndarray:
+    """(B, H, W, 3) uint8 upright -> (B, size, size, 3) with area averaging (geometry: PlaneCamera.resized)."""
+    import cv2
+
+    images = np.asarray(images)
+    if images.shape[1] == size and images.shape[2] == size:
+        return images
+    return np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images])
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """(B, s, s, 3) uint8 -> (B, 3, s, s) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+class Canonicalizer(nn.Module):
+    """Scorer + candidate geometry + gain. `theta_hat` and `canonical_view` are the inference API."""
+
+    def __init__(self, config: CanonConfig | None = None, gain: float = 1.0):
+        super().__init__()
+        self.config = config or CanonConfig()
+        self.scorer = Scorer(self.config.widths)
+        self.gain = float(gain)
+        self._cache: dict = {}
+
+    # --- geometry at the scorer's resolution ------------------------------------------------
+    def _small(self, camera: PlaneCamera) -> PlaneCamera:
+        s = self.config.image_size
+        return camera.resized(s, s)
+
+    def _mask(self, camera: PlaneCamera) -> torch.Tensor | None:
+        """(1, 1, s, s) disk mask of the `disk` refinement, or None."""
+        if self.config.disk <= 0:
+            return None
+        key = ("mask", camera.to_dict().__repr__())
+        if key not in self._cache:
+            cam = self._small(camera)
+            m = plane_disk_mask(cam, self.config.disk * max_disk_radius(cam))
+            self._cache[key] = torch.from_numpy(m.astype(np.float32))[None, None]
+        return self._cache[key]
+
+    def homographies(self, cameras: list[PlaneCamera], theta: np.ndarray) -> torch.Tensor:
+        """H(theta) at the scorer's resolution for per-sample cameras: theta (B, ...) -> (B, ..., 3, 3)."""
+        theta = np.asarray(theta, float)
+        out = np.stack([self._small(c).homography(t) for c, t in zip(cameras, theta)])
+        return torch.from_numpy(out).float()
+
+    # --- scoring ------------------------------------------------------------------------------
+    def scores(self, x: torch.Tensor, H: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Scores (B, K) of the candidate views warp(x, H[:, k]); x (B, 3, s, s), H (B, K, 3, 3)."""
+        B, K = H.shape[:2]
+        views = warp_torch(x.repeat_interleave(K, 0), H.reshape(B * K, 3, 3))  # (B*K, 3, s, s)
+        if mask is not None:
+            views = views * mask
+        return self.scorer(views).reshape(B, K)
+
+    def raw_theta(self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None,
+                  passes: int | None = None) -> torch.Tensor:
+        """Ungained theta_hat (B,) of images x (B, 3, s, s) in [0, 1] (Eq. canon-mean). `centre`
+        (B,) shifts the candidates to centre + theta_k; each extra pass re-centres on the estimate."""
+        M = self.config.M
+        thetas = candidate_thetas(M)
+        centre = np.zeros(len(x)) if centre is None else np.asarray(centre, float)
+        mask = self._mask(cameras[0]) if self.config.disk > 0 else None
+        for _ in range(passes or self.config.passes):
+            cand = centre[:, None] + thetas.numpy()[None]  # (B, M)
+            p = F.softmax(self.scores(x, self.homographies(cameras, cand), mask), dim=-1)
+            est = circular_mean(p, thetas.to(p.dtype))  # relative to centre
+            theta = torch.from_numpy(centre).to(est.dtype) + est
+            centre = wrap(theta.detach().double().numpy())
+        return wrap(theta)
+
+    # --- inference API ------------------------------------------------------------------------
+    @torch.no_grad()
+    def theta_hat(self, images: np.ndarray, camera: PlaneCamera) -> np.ndarray:
+        """Calibrated scene-rotation estimates (B,) radians for upright uint8 images (B, H, W, 3)
+        (or one (H, W, 3)) seen by the canonical `camera` (its size must be the images')."""
+        images = np.asarray(images)
+        single = images.ndim == 3
+        images = images[None] if single else images
+        if images.shape[1:3] != (camera.height, camera.width):
+            raise ValueError(f"images are {images.shape[2]}x{images.shape[1]} but the camera is "
+                             f"{camera.width}x{camera.height}; pass camera.resized(...)")
+        was = self.training
+        self.eval()
+        x = to_tensor(resize_upright(images, self.config.image_size))
+        theta = wrap(self.gain * self.raw_theta(x, [camera] * len(x)).double().numpy())
+        self.train(was)
+        return theta[0] if single else theta
+
+    @staticmethod
+    def canonical_view(image: np.ndarray, theta_hat: float, camera: PlaneCamera) -> np.ndarray:
+        """warp(x, H(theta_hat)): the canonical view of one upright uint8 image at full resolution."""
+        return warp(image, camera.homography(float(theta_hat)))
+
+    # --- training -----------------------------------------------------------------------------
+    def loss(self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray) -> tuple[torch.Tensor, dict]:
+        """L_canon on canonical frames x (B, 3, s, s) with offsets delta (B,) radians.
+
+        Returns the loss and the per-batch mean abs errors of theta_hat_0 and of the offset (deg)."""
+        HDinv = self.homographies(cameras, -np.asarray(delta))  # H(D)^-1 = H(-D)
+        x_delta = warp_torch(x, HDinv)  # (B, 3, s, s): the frame at scene rotation D
+        th0 = self.raw_theta(x, cameras, passes=1)
+        thD = self.raw_theta(x_delta, cameras, passes=1)
+        d = torch.as_tensor(delta, dtype=thD.dtype)
+        l0 = 1 - torch.cos(th0)
+        l1 = 1 - torch.cos(thD - th0.detach() - d)
+        loss = (l0 + self.config.lam * l1).mean()
+        with torch.no_grad():
+            stats = {"err0_deg": float(torch.rad2deg(wrap(th0).abs()).mean()),
+                     "errD_deg": float(torch.rad2deg(wrap(thD - d).abs()).mean())}
+        return loss, stats
+
+
+def fit_gain(raw: np.ndarray, true: np.ndarray) -> float:
+    """The scalar g minimising sum (g raw - true)^2 (least squares through 0, angles in radians)."""
+    raw, true = np.asarray(raw, float), np.asarray(true, float)
+    den = float(raw @ raw)
+    return float(raw @ true / den) if den > 1e-12 else 1.0
+
+
+def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], camera_index: np.ndarray, *,
+          seed: int = 0, on_step=None) -> list[float]:
+    """Self-supervised training on canonical frames (N, s, s, 3) uint8 (already at image_size).
+
+    camera_index (N,) picks each frame's camera. on_step(step, loss, stats) is called every step.
+    Returns the loss per step."""
+    cfg = model.config
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model.train()
+    losses = []
+    for step in range(cfg.steps):
+        idx = rng.integers(0, len(frames), cfg.batch)
+        x = to_tensor(frames[idx])
+        delta = rng.uniform(-math.pi, math.pi, cfg.batch)
+        loss, stats = model.loss(x, [cameras[i] for i in camera_index[idx]], delta)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        if on_step is not None:
+            on_step(step, losses[-1], stats)
+    model.eval()
+    return losses
+
+
+def save(model: Canonicalizer, folder, cameras: dict[str, PlaneCamera], gains: dict[str, float] | None = None) -> None:
+    """weights.safetensors + canon.json: config, gain (for config.passes), gains per pass count,
+    and the canonical camera of each task by key ("suite/task_index")."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    save_file({k: v.contiguous() for k, v in model.scorer.state_dict().items()}, folder / "weights.safetensors")
+    (folder / "canon.json").write_text(json.dumps(
+        {"config": model.config.to_dict(), "gain": model.gain, "gains": gains or {str(model.config.passes): model.gain},
+         "cameras": {k: c.to_dict() for k, c in cameras.items()}}, indent=2) + "\n")
+
+
+def load(folder, passes: int | None = None) -> tuple[Canonicalizer, dict[str, PlaneCamera]]:
+    """The trained Canonicalizer (eval mode) and its cameras by "suite/task_index", from a fit-canon
+    artifact folder. passes: override the artifact's pass count (1 = the paper's recipe) and its gain."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    meta = json.loads((folder / "canon.json").read_text())
+    config = CanonConfig.from_dict(meta["config"])
+    gain = meta["gain"]
+    if passes is not None:
+        if str(passes) not in meta.get("gains", {}):
+            raise ValueError(f"no gain calibrated for passes={passes} in {folder} (have {sorted(meta.get('gains', {}))})")
+        config.passes, gain = int(passes), meta["gains"][str(passes)]
+    model = Canonicalizer(config, gain=gain)
+    model.scorer.load_state_dict(load_file(folder / "weights.safetensors"))
+    model.eval()
+    return model, {k: PlaneCamera.from_dict(c) for k, c in meta["cameras"].items()}
+
+
+__all__ = ["CanonConfig", "Scorer", "Canonicalizer", "candidate_thetas", "circular_mean", "count_params",
+           "fit_gain", "train", "save", "load", "wrap", "resize_upright", "to_tensor"]

@@ -1,0 +1,64 @@
+"""CLI for `fit-canon`: train the canonicalizer's scorer, calibrate its gain, report its accuracy."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+
+
+@app.command("fit-canon", rich_help_panel=PIPELINE)
+def fit_canon(
+    demos: Annotated[str, typer.Option("--demos", help="Demos artifact (name, id or prefix) whose third-person "
+                                       "frames are the canonical views to train on.", show_default=False)],
+    steps: Annotated[int, typer.Option("--steps", help="Training steps (paper: 3,000).")] = 3000,
+    batch: Annotated[int, typer.Option("--batch", help="Frames per step (paper: 32).")] = 32,
+    lr: Annotated[float, typer.Option("--lr", help="AdamW learning rate (paper: 1e-4).")] = 1e-4,
+    lam: Annotated[float, typer.Option("--lam", help="Weight of the rotation-consistency term of L_canon.")] = 1.0,
+    image_size: Annotated[int, typer.Option("--image-size", help="Side of the candidate views in pixels.")] = 48,
+    passes: Annotated[int, typer.Option("--passes", help="Candidate passes at inference: 1 is the paper's circular "
+                                        "mean; 2 re-centres the 8 candidates on the first estimate (refinement). "
+                                        "Both are calibrated and reported either way.")] = 1,
+    disk: Annotated[float, typer.Option("--disk", help="Refinement: score only the support-plane disk about c_ws "
+                                        "(this fraction of the largest in-view radius; 0 = off, the paper).")] = 0.0,
+    max_frames: Annotated[int, typer.Option("--max-frames", help="Training frames, evenly spaced over the demos.")] = 4000,
+    n_cal: Annotated[int, typer.Option("--n-cal", help="Calibration frames at known angles (paper: 12).")] = 12,
+    n_eval: Annotated[int, typer.Option("--n-eval", help="Held-out fixed init states rendered for the report.")] = 3,
+    eval_task: Annotated[int, typer.Option("--eval-task", help="Which task of the demos artifact (0-based) is "
+                                           "rendered for calibration and the report.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, batches and angles.")] = 0,
+    data_dir: DataDir = None, name: Name = None, force: Force = False,
+) -> None:
+    """Fit the canonicalizer (paper Sec. IV-C) and report its angle error on held-out rendered frames."""
+    from savla_cli import ui
+    from savla_cli.canon.scorer import CanonConfig
+    from stages import fit_canon as stage
+
+    store = get_store(data_dir)
+    art_in = store.resolve(demos, kind="demos", flag="--demos")
+    config = CanonConfig(image_size=image_size, steps=steps, batch=batch, lr=lr, lam=lam, passes=passes, disk=disk)
+    with ui.progress("fit-canon") as bar:
+        task = bar.add_task("train", total=steps, info="")
+        run = {"avg": None}
+
+        def on_step(step: int, loss: float, stats: dict) -> None:
+            run["avg"] = loss if run["avg"] is None else 0.98 * run["avg"] + 0.02 * loss
+            bar.update(task, advance=1, info=f"loss {run['avg']:.4f}  err0 {stats['err0_deg']:.1f} deg  "
+                                             f"errD {stats['errD_deg']:.1f} deg")
+
+        art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, n_eval=n_eval,
+                        eval_task=eval_task, seed=seed, name=name, force=force, on_step=on_step, log=ui.log)
+    m = art.metrics
+    out.print(f"scorer: {m['params']:,} parameters, {m['frames']} frames, {m['steps']} steps, "
+              f"loss {m['loss_first']:.4f} -> {m['loss_last']:.4f}")
+    for p, r in m["report"]["passes"].items():
+        s = r["summary"]
+        what = "paper recipe, 1 pass" if p == "1" else f"refined, {p} passes"
+        out.print(f"{what}: gain {r['gain']:.4f}; mean|max abs error (deg) after gain: "
+                  f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, "
+                  f"-45..45 {s['pm45']['cal']['mean_abs_deg']:.2f}|{s['pm45']['cal']['max_abs_deg']:.2f}, "
+                  f"circle {s['circle']['cal']['mean_abs_deg']:.2f}|{s['circle']['cal']['max_abs_deg']:.2f}; "
+                  f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}")
+    report(art, store)

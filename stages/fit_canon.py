@@ -1,0 +1,281 @@
+"""`fit-canon`: train the canonicalizer's scorer on demo frames, calibrate its gain, report accuracy.
+
+Inputs: a demos artifact (its third-person frames are the canonical views). Simulator renders at
+known scene rotations serve twice: N_cal calibration frames from layouts sampled by seeded resets
+(not LIBERO's fixed init states, which evaluation uses), and the held-out accuracy report on fixed
+init states at -45..45 (5 deg) and the full circle (30 deg). Writes weights.safetensors,
+canon.json (config, gains, canonical cameras per task), metrics.json and accuracy.png.
+The renders come from a `Views` object (default `SimViews`, one rendering env per process).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from savla_cli import demos as D
+from savla_cli.canon.geometry import PlaneCamera
+from savla_cli.canon.scorer import CanonConfig, Canonicalizer, count_params, fit_gain, resize_upright, save, train, wrap
+from savla_cli.errors import UserError
+from savla_cli.store import Artifact, BuildContext, Store
+
+STAGE = "fit-canon"
+KIND = "canon"
+VERSION = 1
+SWEEP_DEG = [float(a) for a in range(-45, 50, 5)]  # the held-out sweep of the report
+CIRCLE_DEG = [float(a) for a in range(-180, 180, 30)]
+PASSES = (1, 2)  # 1 = the paper's single circular mean; 2 = re-centred second pass (refinement)
+
+
+class Views(Protocol):
+    """Where canonical cameras and frames at known rotations come from."""
+
+    def cameras(self, tasks: list[D.TaskDemos]) -> list[PlaneCamera]:
+        """The canonical third-person camera of each task (at the demos' image size)."""
+
+    def eval_camera(self) -> PlaneCamera:
+        """The canonical camera of the rendering task."""
+
+    def render(self, layout: tuple[str, int], theta_deg: float) -> np.ndarray:
+        """Upright uint8 third-person image of layout ('cal', i) or ('eval', i) at scene rotation theta."""
+
+
+class SimViews:
+    """Views from `savla_cli.sim`: cameras from render-free envs, renders from ONE rendering env
+    (a second GL context in a process breaks robosuite's renderer). ('eval', i) is LIBERO's fixed
+    init state i; ('cal', i) the layout a reset samples after np.random.seed(CAL_SEED + i)."""
+
+    CAL_SEED = 10_000
+
+    def __init__(self, suite: str, task_index: int, image_size: int):
+        self.suite, self.task_index, self.image_size = suite, task_index, image_size
+        self._env = None
+        self._layout = None
+
+    def cameras(self, tasks: list[D.TaskDemos]) -> list[PlaneCamera]:
+        from savla_cli.sim import make_env
+
+        out, seen = [], {}
+        for t in tasks:
+            key = (t.suite, t.task_index)
+            if key not in seen:
+                with make_env(t.suite, t.task_index, render=False, image_size=self.image_size) as env:
+                    seen[key] = PlaneCamera.from_geometry(env.camera_geometry())
+            out.append(seen[key])
+        return out
+
+    def _env_ready(self):
+        if self._env is None:
+            from savla_cli.sim import make_env
+
+            self._env = make_env(self.suite, self.task_index, image_size=self.image_size)
+            self._camera = PlaneCamera.from_geometry(self._env.camera_geometry())  # before any orbit
+        return self._env
+
+    def eval_camera(self) -> PlaneCamera:
+        self._env_ready()
+        return self._camera
+
+    def render(self, layout: tuple[str, int], theta_deg: float) -> np.ndarray:
+        from savla_cli.sim.rotation import RotatedScene
+
+        env = self._env_ready()
+        if layout != self._layout:
+            kind, i = layout
+            if kind == "eval":
+                env.reset(int(i))
+            else:
+                np.random.seed(self.CAL_SEED + int(i))
+                env.reset()
+            self._layout = layout
+        sim = env.sim
+        cid = sim.model.camera_name2id("agentview")
+        pose = sim.model._model.cam_pos[cid].copy(), sim.model._model.cam_quat[cid].copy()
+        try:
+            RotatedScene(env, theta_deg)
+            return env.render("agentview")
+        finally:  # RotatedScene orbits from the camera's current pose: put the canonical one back
+            sim.model._model.cam_pos[cid], sim.model._model.cam_quat[cid] = pose
+            sim.forward()
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+
+
+def _with_task_index(t: D.TaskDemos) -> D.TaskDemos:
+    """The task with its LIBERO suite and task index (looked up by BDDL file name if the index lacks it):
+    the canonical camera comes from the simulator's scene of that task."""
+    if t.suite is not None and t.task_index is not None:
+        return t
+    if t.suite is None:
+        raise UserError(f"--demos: task '{t.language}' has no LIBERO suite (its BDDL path "
+                        f"'{t.bddl_file_name}' names none); fit-canon needs the task's simulator scene")
+    from savla_cli.sim.env import num_tasks, task_info
+
+    want = Path(t.bddl_file_name).name
+    for i in range(num_tasks(t.suite)):
+        if Path(task_info(t.suite, i).bddl_file).name == want:
+            t.task_index = i
+            return t
+    raise UserError(f"--demos: task '{t.language}' ({want}) is not a task of {t.suite}")
+
+
+def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to max_frames upright third-person frames (N, size, size, 3), evenly spaced over all demos,
+    and the task index of each."""
+    total = sum(t.frames for t in tasks)
+    if total == 0:
+        raise UserError("--demos: the artifact has no frames")
+    stride = max(1, math.ceil(total / max_frames))
+    imgs, owner, k = [], [], 0
+    for ti, t in enumerate(tasks):
+        with t.open() as f:
+            for d in t.demos:
+                ds = f[f"data/{d}/obs/agentview_rgb"]
+                n = ds.shape[0]
+                pick = [i for i in range(n) if (k + i) % stride == 0]
+                k += n
+                if pick:
+                    x = ds[pick][:, ::-1]  # stored bottom-up: flip rows for upright
+                    imgs.append(resize_upright(x, size))
+                    owner += [ti] * len(pick)
+    return np.concatenate(imgs)[:max_frames], np.asarray(owner[:max_frames])
+
+
+def _estimate(model: Canonicalizer, images: np.ndarray, camera: PlaneCamera, passes: int) -> np.ndarray:
+    """Raw (ungained) estimates in radians."""
+    import torch
+
+    from savla_cli.canon.scorer import to_tensor
+
+    with torch.no_grad():
+        x = to_tensor(resize_upright(images, model.config.image_size))
+        return model.raw_theta(x, [camera] * len(x), passes=passes).double().numpy()
+
+
+def _summary(true_deg: np.ndarray, est_deg: np.ndarray, lo: float | None = None, hi: float | None = None) -> dict:
+    err = np.abs(np.degrees(wrap(np.radians(est_deg - true_deg))))
+    sel = np.ones_like(err, bool) if lo is None else (true_deg >= lo) & (true_deg <= hi)
+    return {"mean_abs_deg": round(float(err[sel].mean()), 3), "max_abs_deg": round(float(err[sel].max()), 3)}
+
+
+def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: int, seed: int,
+                    log: Callable[[str], None] = lambda m: None, passes=PASSES) -> dict:
+    """Calibrate a gain per pass count on n_cal frames, then measure the held-out sweep and circle."""
+    camera = views.eval_camera()
+    rng = np.random.default_rng(seed)
+    cal_layouts = max(1, n_cal // 3)
+    cal_theta = rng.uniform(-45.0, 45.0, n_cal)  # degrees, one known angle per frame
+    cal_imgs = np.stack([views.render(("cal", i % cal_layouts), t) for i, t in enumerate(cal_theta)])
+    log(f"rendered {n_cal} calibration frames")
+    angles = SWEEP_DEG + [a for a in CIRCLE_DEG if a not in SWEEP_DEG]
+    ev_true, ev_imgs = [], []
+    for i in range(n_eval):
+        for a in angles:
+            ev_imgs.append(views.render(("eval", i), a))
+            ev_true.append(a)
+    ev_true, ev_imgs = np.asarray(ev_true), np.stack(ev_imgs)
+    log(f"rendered {len(ev_imgs)} held-out frames ({n_eval} init states x {len(angles)} angles)")
+
+    report = {"calibration": {"frames": n_cal, "layouts": cal_layouts, "angles_deg": np.round(cal_theta, 3).tolist()},
+              "heldout": {"init_states": list(range(n_eval)), "angles_deg": angles}, "passes": {}}
+    for n_pass in passes:
+        gain = fit_gain(_estimate(model, cal_imgs, camera, n_pass), np.radians(cal_theta))
+        raw = np.degrees(_estimate(model, ev_imgs, camera, n_pass))
+        cal = np.degrees(wrap(gain * np.radians(raw)))
+        per_angle = []
+        for a in angles:
+            s = ev_true == a
+            per_angle.append({"true_deg": a, "raw_deg": np.round(raw[s], 3).tolist(), "cal_deg": np.round(cal[s], 3).tolist(),
+                              "abs_err_raw_deg": round(float(np.abs(np.degrees(wrap(np.radians(raw[s] - a)))).mean()), 3),
+                              "abs_err_cal_deg": round(float(np.abs(np.degrees(wrap(np.radians(cal[s] - a)))).mean()), 3)})
+        summ = {}
+        for name, lo, hi in (("pm30", -30, 30), ("pm45", -45, 45), ("circle", None, None)):
+            pick = np.isin(ev_true, CIRCLE_DEG) if name == "circle" else np.ones_like(ev_true, bool)
+            summ[name] = {"raw": _summary(ev_true[pick], raw[pick], lo, hi), "cal": _summary(ev_true[pick], cal[pick], lo, hi)}
+        report["passes"][str(n_pass)] = {"gain": round(gain, 6), "summary": summ, "per_angle": per_angle}
+    return report
+
+
+def plot(path: Path, report: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    for passes, style in zip(report["passes"], ("o-", "s--", "^:")):
+        rows = report["passes"][passes]["per_angle"]
+        label = "paper (1 pass)" if passes == "1" else f"refined ({passes} passes)"
+        t = np.array([r["true_deg"] for r in rows])
+        est = np.array([np.mean(r["cal_deg"]) for r in rows])
+        raw = np.array([np.mean(r["raw_deg"]) for r in rows])
+        sw = np.abs(t) <= 45
+        axes[0].plot(t[sw], est[sw], style, ms=3, label=f"{label}, gain")
+        axes[0].plot(t[sw], raw[sw], style, ms=2, alpha=0.4, label=f"{label}, raw")
+        axes[1].plot(t[sw], [r["abs_err_cal_deg"] for r, s in zip(rows, sw) if s], style, ms=3, label=label)
+        c = np.isin(t, CIRCLE_DEG)
+        axes[2].plot(t[c], est[c], style, ms=3, label=label)
+    axes[0].plot([-45, 45], [-45, 45], "k:", lw=1)
+    axes[2].plot([-180, 150], [-180, 150], "k:", lw=1)
+    axes[0].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="estimate vs. true, -45..45")
+    axes[1].set(xlabel="true scene rotation (deg)", ylabel="mean abs error after gain (deg)", title="error")
+    axes[2].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="full circle")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max_frames: int = 4000,
+        n_cal: int = 12, n_eval: int = 3, eval_task: int = 0, seed: int = 0, views: Views | None = None,
+        name: str | None = None, force: bool = False, on_step=None, log: Callable[[str], None] = lambda m: None,
+        ) -> Artifact:
+    """Train, calibrate and report; `eval_task` indexes the demos artifact's tasks (the rendering task)."""
+    config = config or CanonConfig()
+    tasks = D.load_demos(store, demos)
+    if not 0 <= eval_task < len(tasks):
+        raise UserError(f"--eval-task: {eval_task} is out of range; the demos artifact has {len(tasks)} task(s)")
+    tasks = [_with_task_index(t) for t in tasks]
+    if n_cal < 1 or n_eval < 1 or max_frames < 1:
+        raise UserError("--n-cal, --n-eval and --max-frames must be at least 1")
+    image_size = int(tasks[0].entry.get("image_size", [128])[0])
+    et = tasks[eval_task]
+    params = {"config": config.to_dict(), "max_frames": max_frames, "n_cal": n_cal, "n_eval": n_eval,
+              "eval_task": [et.suite, et.task_index], "seed": seed}
+
+    def work(tmp: Path, ctx: BuildContext) -> dict:
+        v = views if views is not None else SimViews(et.suite, et.task_index, image_size)
+        try:
+            cameras = v.cameras(tasks)
+            frames, owner = _frames(tasks, max_frames, config.image_size)
+            log(f"{len(frames)} canonical frames from {len(tasks)} task(s); scorer "
+                f"{count_params(Canonicalizer(config).scorer)} parameters")
+            model = Canonicalizer(config)
+            losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step)
+            report = accuracy_report(model, v, n_cal=n_cal, n_eval=n_eval, seed=seed + 1, log=log,
+                                     passes=sorted({*PASSES, config.passes}))
+        finally:
+            if hasattr(v, "close"):
+                v.close()
+        gains = {p: r["gain"] for p, r in report["passes"].items()}
+        model.gain = gains[str(config.passes)]
+        by_task = {f"{t.suite}/{t.task_index}": c for t, c in zip(tasks, cameras)}
+        save(model, tmp, by_task, gains)
+        plot(tmp / "accuracy.png", report)
+        k = max(1, len(losses) // 20)
+        head = report["passes"]
+        return {"params": count_params(model.scorer), "frames": len(frames), "steps": config.steps,
+                "loss_first": round(float(np.mean(losses[:k])), 5), "loss_last": round(float(np.mean(losses[-k:])), 5),
+                "gain": model.gain, "passes_default": config.passes,
+                "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
+                "report": report}
+
+    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": demos}, work=work,
+                       name=name, force=force)
