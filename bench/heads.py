@@ -1,7 +1,7 @@
 """Benchmark both action heads side by side on this CPU: training step (forward + backward of the
 flow-matching loss, batch 16), sampling latency of one chunk (K = 4, batch 1 and 16), and FLOPs
 counted by torch's FlopCounterMode (matmuls and attention; elementwise ops are not counted, so
-time / FLOPs exposes waste in the equivariant operations).
+time / FLOPs exposes waste in the equivariant operations). No optimizer step is timed.
 
     python bench/heads.py            # paper config (cond_dim 2048) and the small CPU config
     python bench/heads.py --quick    # small config only, fewer repeats
@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import statistics
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import (FlopCounterMode, sdpa_backward_flop_count,
+                                      sdpa_flop_count)
 
 from savla_cli.models import SMALL_CPU, GrootHead, HeadConfig, SavlaHead, param_count
 
@@ -46,8 +46,9 @@ def inputs(cfg: HeadConfig, batch: int, n: int, seed: int = 0):
 
 
 def timed(fns: dict, repeats: int) -> dict:
-    """Median wall time in ms of each callable after one warm-up call each. The callables are
-    interleaved in every repeat, so a load change on a shared machine hits both heads alike."""
+    """Fastest wall time in ms of each callable after one warm-up call each (the minimum, as
+    timeit advises: on a shared CPU other processes only ever add time). The callables are
+    interleaved in every repeat, so a load change hits both heads alike."""
     times = {k: [] for k in fns}
     for fn in fns.values():
         fn()
@@ -56,11 +57,24 @@ def timed(fns: dict, repeats: int) -> dict:
             t0 = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t0)
-    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    return {k: 1e3 * min(v) for k, v in times.items()}
+
+
+def _cpu_sdpa(q, k, v, *args, out_shape=None, **kwargs):
+    return sdpa_flop_count(q, k, v)
+
+
+def _cpu_sdpa_backward(grad_out, q, k, v, *args, out_shape=None, **kwargs):
+    return sdpa_backward_flop_count(grad_out, q, k, v)
+
+
+# torch counts the CUDA attention kernels but not the CPU flash kernel: count it the same way.
+CPU_ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
+                 torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward}
 
 
 def flops(fn) -> float:
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping=CPU_ATTENTION) as counter:
         fn()
     return counter.get_total_flops()
 
@@ -107,7 +121,7 @@ def main():
     malloc = "default malloc" if args.default_malloc or not keep_freed_memory() else "malloc keeps freed memory"
     repeats = args.repeats or (2 if args.quick else 3)
     configs = [("small", SMALL_CPU)] if args.quick else [("paper", HeadConfig()), ("small", SMALL_CPU)]
-    print(f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, median of {repeats}; "
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, best of {repeats}; "
           f"train step = loss forward + backward at batch 16, sample = K = 4 Euler steps")
     head = (f"{'config':<6} {'head':<6} {'params':>8} {'step ms':>9} {'step GF':>8} {'GF/s':>6} "
             f"{'smp1 ms':>8} {'smp16 ms':>9} {'smp16 GF':>9}")

@@ -10,7 +10,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from equivariance import TOL, equivariance_error
-from savla_cli.models import GrootHead, HeadConfig, SavlaHead, flow
+from savla_cli.models import GrootHead, HeadConfig, SavlaHead, budget_matched, flow, param_count
 from savla_cli.models.layers import EqAttention, EqBlock, EqFFN, EqNormModulation, VNLinear, vector_norms
 
 torch.set_num_threads(1)
@@ -248,3 +248,17 @@ def test_loss_trains_and_sample_is_reproducible(cls):
     s1 = head.sample(*conds, generator=torch.Generator().manual_seed(5))
     s2 = head.sample(*conds, generator=torch.Generator().manual_seed(5))
     assert torch.equal(s1[0], s2[0]) and s1[0].shape == a_vec.shape and s1[1].shape == a_sca.shape
+
+
+# --- parameter budget (counted on the meta device: no memory) --------------------------------
+
+def test_paper_config_parameter_budget():
+    """Sec. V: SAVLA 103.3 M, the budget-matched GR00T head 100.8 M."""
+    s, g = param_count(SavlaHead, HeadConfig()), param_count(GrootHead, HeadConfig())
+    assert abs(s / 103.3e6 - 1) < 0.10 and abs(g / s - 1) < 0.05, (s, g)
+
+
+def test_budget_matched_baseline_for_another_width():
+    cfg = HeadConfig(depth=2, c0=32, c1=32, heads=4, horizon=4, cond_dim=48, groot_heads=2)
+    matched = budget_matched(cfg)
+    assert abs(param_count(GrootHead, matched) / param_count(SavlaHead, cfg) - 1) < 0.05

@@ -24,4 +24,22 @@ def param_count(head_cls, cfg: HeadConfig) -> int:
 
 
 __all__ = ["HeadConfig", "SMALL_CPU", "SavlaHead", "GrootHead", "FlowHead", "HEADS", "euler_sample",
-           "flow_matching_loss", "sample_tau", "param_count"]
+           "flow_matching_loss", "sample_tau", "param_count", "budget_matched"]
+
+
+def budget_matched(cfg: HeadConfig) -> HeadConfig:
+    """cfg with groot_head_dim chosen so GrootHead has as many parameters as SavlaHead (the
+    paper's budget matching, for any cond_dim or width; the defaults are already matched)."""
+    import dataclasses
+
+    target = param_count(SavlaHead, cfg)
+    lo, hi = 1, 1024  # GrootHead's count grows with its head width: bisect
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if param_count(GrootHead, dataclasses.replace(cfg, groot_head_dim=mid)) < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    best = min((max(lo - 1, 1), lo), key=lambda d: abs(
+        param_count(GrootHead, dataclasses.replace(cfg, groot_head_dim=d)) - target))
+    return dataclasses.replace(cfg, groot_head_dim=best)

@@ -124,10 +124,10 @@ class EqFFN(nn.Module):
     """Equivariant FFN with cross-track exchange (Eq. eqffn and "Cross-track interaction").
 
     Scalars: MLP with GELU on [h, Inv(V)] -- vector -> scalar through invariant norms.
-    Vectors: U = W_up V; K = W_k U; with k_hat = K/|K| (guarded) each channel becomes
+    Vectors: U = W_up V; k = W_k U; with k_hat = k/|k| (guarded) each channel becomes
     GELU(<u, k_hat>) k_hat + (u - <u, k_hat> k_hat) = u + (GELU(x) - x) k_hat, x = <u, k_hat>;
     then scalar -> vector: a gate sigmoid(W_g h) rescales each channel; then W_down.
-    U, K rotate with V (VN maps), x and |K| are invariant, the gate is invariant: equivariant.
+    U, k rotate with V (VN maps), x and |k| are invariant, the gate is invariant: equivariant.
     """
 
     def __init__(self, c0: int, c1: int, f0: int, f1: int, eps: float):
@@ -141,12 +141,12 @@ class EqFFN(nn.Module):
         # h (B, T, C0), V (B, T, 3, C1)
         s = self.down_s(F.gelu(self.up_s(torch.cat([h, vector_norms(V, self.eps)], -1))))  # (B, T, C0)
         U = self.up_V(V)  # (B, T, 3, F1)
-        K = self.k_V(U)  # (B, T, 3, F1) learned directions
-        inv_n = torch.rsqrt(torch.linalg.vecdot(K, K, dim=-2) + self.eps)  # (B, T, F1) 1/|K|
-        x = torch.linalg.vecdot(U, K, dim=-2) * inv_n  # (B, T, F1) <u, k_hat>
+        k = self.k_V(U)  # (B, T, 3, F1) learned directions k_c
+        inv_n = torch.rsqrt(torch.linalg.vecdot(k, k, dim=-2) + self.eps)  # (B, T, F1) 1/|k_c|
+        x = torch.linalg.vecdot(U, k, dim=-2) * inv_n  # (B, T, F1) <u_c, k_hat_c>
         gate = torch.sigmoid(self.gate(h))  # (B, T, F1) invariant gate per channel
         # gate * (u + (GELU(x) - x) k_hat), fused into one pass over the (B, T, 3, F1) tensors
-        U = torch.addcmul(U * gate.unsqueeze(-2), ((F.gelu(x) - x) * inv_n * gate).unsqueeze(-2), K)
+        U = torch.addcmul(U * gate.unsqueeze(-2), ((F.gelu(x) - x) * inv_n * gate).unsqueeze(-2), k)
         return s, self.down_V(U)  # (B, T, C0), (B, T, 3, C1)
 
 
