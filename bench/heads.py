@@ -22,6 +22,7 @@ from savla_cli.models import SMALL_CPU, GrootHead, HeadConfig, SavlaHead, param_
 # Condition tokens per sample. Paper config: 2 cameras x 64 visual tokens + 32 language tokens
 # (GR00T N1.5's Eagle backbone gives 64 tokens per image); small config: a quarter of that.
 N_TOKENS = {"paper": 160, "small": 40}
+REPEATS = {"paper": 3, "small": 10}
 
 
 def keep_freed_memory() -> bool:
@@ -95,8 +96,7 @@ def bench_pair(cfg: HeadConfig, n: int, repeats: int) -> dict:
     def sample(head, c):
         head.sample(*c, generator=torch.Generator().manual_seed(0), steps=4)
 
-    work = {"step": lambda h: step(h), "sample1": lambda h: sample(h, conds1),
-            "sample16": lambda h: sample(h, conds)}
+    work = {"step": step, "sample1": lambda h: sample(h, conds1), "sample16": lambda h: sample(h, conds)}
     rows = {label: dict(params=param_count(type(h), cfg)) for label, h in heads.items()}
     for what, fn in work.items():
         for h in heads.values():
@@ -111,23 +111,25 @@ def bench_pair(cfg: HeadConfig, n: int, repeats: int) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small config only, 2 repeats")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: stable on a shared 2-core CPU)")
+    ap.add_argument("--quick", action="store_true", help="the small config only")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: stable on a shared 2-core CPU)")
     ap.add_argument("--default-malloc", action="store_true",
                     help="leave glibc's allocator as it is (see keep_freed_memory)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement (default 3, quick 2)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="timed repeats per measurement (default: 3 at the paper config, 10 small)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    malloc = "default malloc" if args.default_malloc or not keep_freed_memory() else "malloc keeps freed memory"
-    repeats = args.repeats or (2 if args.quick else 3)
+    kept = not args.default_malloc and keep_freed_memory()
+    malloc = "malloc keeps freed memory" if kept else "default malloc"
     configs = [("small", SMALL_CPU)] if args.quick else [("paper", HeadConfig()), ("small", SMALL_CPU)]
-    print(f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, best of {repeats}; "
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, best of repeats; "
           f"train step = loss forward + backward at batch 16, sample = K = 4 Euler steps")
     head = (f"{'config':<6} {'head':<6} {'params':>8} {'step ms':>9} {'step GF':>8} {'GF/s':>6} "
             f"{'smp1 ms':>8} {'smp16 ms':>9} {'smp16 GF':>9}")
     print(head + "\n" + "-" * len(head))
     for name, cfg in configs:
-        rows = bench_pair(cfg, N_TOKENS[name], repeats)
+        rows = bench_pair(cfg, N_TOKENS[name], args.repeats or REPEATS[name])
         for label, r in rows.items():
             print(f"{name:<6} {label:<6} {r['params'] / 1e6:>7.2f}M {r['step_ms']:>9.1f} "
                   f"{r['step_flops'] / 1e9:>8.2f} {r['step_flops'] / r['step_ms'] / 1e6:>6.1f} "

@@ -60,8 +60,8 @@ class EqNormModulation(nn.Module):
     def forward(self, h, V, t_emb):
         # h (B, T, C0), V (B, T, 3, C1), t_emb (B, C0)
         gamma0, beta0, g = self.mod(F.silu(t_emb)).unsqueeze(1).split([self.c0, self.c0, self.c1], -1)
-        W = V.flatten(-2)  # (B, T, 3 C1)
-        q = torch.sqrt(torch.linalg.vecdot(W, W) / self.c1 + self.eps)  # (B, T) invariant scale
+        flat = V.flatten(-2)  # (B, T, 3 C1)
+        q = torch.sqrt(torch.linalg.vecdot(flat, flat) / self.c1 + self.eps)  # (B, T) invariant scale
         h = self.ln(h) * (1 + gamma0) + beta0  # (B, T, C0)
         V = V * ((1 + g) / q.unsqueeze(-1)).unsqueeze(-2)  # (B, T, 3, C1)
         return h, V
