@@ -3,9 +3,9 @@
 Recipe (paper Sec. V, GR00T N1.5 per ANCHORS.md): AdamW (betas 0.95, 0.999, weight decay 1e-5),
 lr 1e-4, batch 16, 5 % linear warm-up then cosine decay to 0, seeded. The SAVLA head is
 conditioned on C0 and the reference points xi(theta_hat) = Rz(theta_hat) xi0 of the features'
-canonicalizer (theta_hat = 0 without one); the baseline on C0 and the state, which it sees in
-the canonical frame Rz(-theta_hat) when the features were canonicalized (the paper's full
-canonicalization wrapper), as plain GR00T otherwise.
+canonicalizer (theta_hat = 0 without one); the baseline on C0 and the state of the demo frame,
+which is its canonical frame: the paper's full canonicalization wrapper for it acts only at test
+time (`savla_cli.policy`).
 
 Determinism and resuming: the batch, the flow noise and dropout of step k are drawn from
 generators seeded by (seed, k, rank), so a run resumed from its last saved state reproduces the
@@ -87,7 +87,7 @@ class TrainingData:
     def batch(self, rows: np.ndarray, horizon: int):
         import torch
 
-        from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
+        from savla_cli.geometry import rz
         from savla_cli.policy import condition_vectors
 
         b = self.r.batch(rows, horizon=horizon)
@@ -95,12 +95,8 @@ class TrainingData:
         s_vec, s_sca, a_vec, a_sca = b["state_vec"], b["state_sca"], b["action_vec"], b["action_sca"]
         if self.kind == "savla":
             xi = np.einsum("bij,bnj->bni", rz(th), self.xi0[b["task"]])  # Eq. anchors, (B, N_3p, 3)
-        else:
+        else:  # the baseline ignores C1; demo frames are its canonical frame (the wrapper acts at test time)
             xi = self.xi0[b["task"]]
-            if np.any(th != 0):  # the full canonicalization wrapper: state and actions in the canonical frame
-                R = rz(-th)
-                s_vec, s_sca = typed_state(rotate_raw_state(b["state_raw"], R, b["c_ws"]), b["c_ws"])
-                a_vec, a_sca = typed_action(rotate_raw_action(b["action_raw"], R[:, None]))
         c_vec = condition_vectors(b["C0"].shape[1], self.tp_index, xi)
         f = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))  # noqa: E731
         n = self.norm
