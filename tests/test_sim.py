@@ -164,3 +164,31 @@ def test_state_and_action_transforms_round_trip_and_commute_with_stepping(object
         np.testing.assert_allclose(env.get_state(), plain_next, atol=1e-9)
         np.testing.assert_allclose(rotated.state, scene.state_to_policy(plain.state), atol=1e-9)
     RotatedScene(env, 0.0)
+
+
+@pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8)])
+def test_scripted_episode_succeeds_by_the_env_check(suite, task):
+    from savla_cli.sim import make_env
+    from savla_cli.sim.expert import PickPlaceExpert
+
+    with make_env(suite, task, init_state=0, render=False) as env:
+        ep = PickPlaceExpert().rollout(env, seed=0)
+        assert ep.success and env.check_success(), ep.reason
+        assert ep.actions.shape == (ep.steps, 7) and ep.states.shape[0] == ep.steps
+        if suite == "libero_object":  # deterministic given seed and init state
+            env.reset(0)
+            again = PickPlaceExpert().rollout(env, seed=0)
+            np.testing.assert_array_equal(again.actions, ep.actions)
+
+
+def test_demo_layouts_stay_away_from_the_fixed_init_states():
+    from savla_cli.sim import make_env
+    from savla_cli.sim.expert import layout_distance, perturb_layout
+
+    with make_env("libero_spatial", 2, render=False, hard_reset=False) as env:
+        np.random.seed(3)
+        env.reset()
+        d = perturb_layout(env, np.random.default_rng(3))
+        state = env.get_state()
+        assert d >= 0.01
+        assert min(layout_distance(env, state, f) for f in env.init_states) == pytest.approx(d)

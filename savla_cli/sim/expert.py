@@ -251,9 +251,9 @@ class PickPlaceExpert:
         if not done:
             return finish(False, "not placed")
         hold(grip, self.cfg.settle_after_success)
-        states.append(env.get_state())
-        return Episode(env.check_success(), np.array(actions), np.array(states[:-1]), len(actions),
-                       "ok", {"final_state": states[-1]})
+        if not env.check_success():
+            return finish(False, "undone after release")
+        return finish(True, "ok")
 
 
 # --- demonstration layouts ---------------------------------------------------------------
@@ -281,17 +281,25 @@ def layout_distance(env: LiberoEnv, state_a: np.ndarray, state_b: np.ndarray) ->
     return float(np.max(np.linalg.norm(a - b, axis=-1)))
 
 
-def _interpenetrating(env: LiberoEnv, bodies: set[int], tol: float = 0.002) -> bool:
+def _penetrations(env: LiberoEnv, bodies: set[int]) -> dict[tuple[int, int], float]:
+    """Deepest contact distance (< 0) per pair of distinct movable bodies (static ones excluded:
+    objects start slightly sunk into the floor or table)."""
     m, d = env.sim.model._model, env.sim.data._data
     root, weld = m.body_rootid, m.body_weldid
+    out: dict[tuple[int, int], float] = {}
     for i in range(d.ncon):
         c = d.contact[i]
         g1, g2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-        b1, b2 = root[g1], root[g2]
-        static = weld[g1] == 0 or weld[g2] == 0  # floor, table: objects start slightly sunk in
-        if b1 != b2 and (b1 in bodies or b2 in bodies) and not static and c.dist < -tol:
-            return True
-    return False
+        b1, b2 = int(root[g1]), int(root[g2])
+        if b1 != b2 and (b1 in bodies or b2 in bodies) and weld[g1] != 0 and weld[g2] != 0 and c.dist < 0:
+            key = (min(b1, b2), max(b1, b2))
+            out[key] = min(out.get(key, 0.0), float(c.dist))
+    return out
+
+
+def _interpenetrating(env: LiberoEnv, bodies: set[int], baseline: dict, tol: float = 0.002) -> bool:
+    """New or deeper interpenetration than LIBERO's own sampled layout had."""
+    return any(dist < min(-tol, baseline.get(k, 0.0) - 0.001) for k, dist in _penetrations(env, bodies).items())
 
 
 def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 0.03,
@@ -305,23 +313,30 @@ def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 
     boxes = {n: b.aabb() for n, b in bodies.items()}
     centres = {n: b.pos for n, b in bodies.items()}
 
-    def free(n):
-        lo, hi = boxes[n]
-        on_plane = lo[2] < plane + 0.015
-        stacked = any(o != n and np.all(lo[:2] <= centres[o][:2]) and np.all(centres[o][:2] <= hi[:2])
-                      and centres[o][2] > hi[2] - 0.01 for o in bodies)
-        return on_plane and not stacked
+    fixtures = [_Body(env, n).aabb() for n in env.raw.env.fixtures_dict]
+
+    def over(p, box):
+        return bool(np.all(box[0][:2] <= p[:2]) and np.all(p[:2] <= box[1][:2]))
+
+    def free(n):  # spawned (or resting) near the plane, not stacked on or under anything
+        lo, _ = boxes[n]
+        near_plane = lo[2] < plane + 0.1
+        under = any(o != n and over(centres[o], boxes[n]) for o in bodies)
+        on = any(o != n and over(centres[n], boxes[o]) for o in bodies) or any(over(centres[n], f) for f in fixtures)
+        return near_plane and not under and not on
 
     movable = [n for n in adr if free(n)]
     root_ids = {int(sim.model._model.body_rootid[b.body]) for b in bodies.values()}
     qpos0 = sim.data.qpos.copy()
+    sim.forward()
+    baseline = _penetrations(env, root_ids)
     fixed = env.init_states
     for _ in range(tries):
         sim.data.qpos[:] = qpos0
         for n in movable:
             sim.data.qpos[adr[n]:adr[n] + 2] += rng.uniform(-radius, radius, 2)
         sim.forward()
-        if _interpenetrating(env, root_ids):
+        if _interpenetrating(env, root_ids, baseline):
             continue
         state = env.get_state()
         dist = min(layout_distance(env, state, f) for f in fixed)

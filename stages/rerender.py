@@ -1,0 +1,123 @@
+"""`rerender`: every frame's third-person image again from agentview orbited by -theta about
+the vertical axis through c_ws, with state and actions transformed into each rotated frame
+(the paper's re-rendered rotation augmentation and the canonicalizer's calibration frames).
+
+Output: a "rerender" artifact (its `parent` is the demos artifact) holding
+    index.json                  {kind: "rerender", parent, rotations_deg, tasks: [{file, source, suite,
+                                 task_index, language, demos}]}
+    tasks/<task>_rerender.hdf5  attrs rotations_deg (R,), c_ws (3,), image_size, source (demo file name)
+      data/<demo>/agentview_rgb (R, T, H, W, 3) uint8, BOTTOM-UP like the LIBERO demo files
+      data/<demo>/states8       (R, T, 8) raw state [eef pos, eef axis-angle, gripper] in each rotated frame
+      data/<demo>/actions       (R, T, 7) [R dp, R omega, gripper] in each rotated frame
+Index r of the leading axis is rotations_deg[r]; theta = 0 reproduces the original render.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from savla_cli import demos as D
+from savla_cli.errors import UserError
+from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
+
+STAGE = "rerender"
+VERSION = 1
+KIND = "rerender"
+
+
+def _task_index(td: D.TaskDemos) -> tuple[str, int]:
+    """Suite and task index of a demos task (imported files may only name their BDDL file)."""
+    from savla_cli.sim.env import SUITES, num_tasks, task_info
+
+    suite = td.suite or D.suite_from_bddl(td.bddl_file_name)
+    if suite not in SUITES:
+        raise UserError(f"{td.file.name}: cannot tell its LIBERO suite from '{td.bddl_file_name}'")
+    if td.task_index is not None:
+        return suite, int(td.task_index)
+    base = os.path.basename(td.bddl_file_name)
+    for i in range(num_tasks(suite)):
+        if os.path.basename(task_info(suite, i).bddl_file) == base:
+            return suite, i
+    raise UserError(f"{td.file.name}: BDDL file '{base}' is not a task of {suite}")
+
+
+def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[float], out: Path,
+                  progress=None) -> int:
+    from savla_cli.sim import make_env
+    from savla_cli.sim.rotation import RotatedScene
+
+    h5py = D._h5py()
+    frames = 0
+    with td.open() as src:
+        size = int(src[f"data/{td.demos[0]}/obs/agentview_rgb"].shape[1])
+        env = make_env(suite, task_index, image_size=size, render=True, cameras=("agentview",))
+        tmp = out.with_name(f".{out.name}.tmp")
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.attrs["rotations_deg"] = np.asarray(rotations, dtype=np.float64)
+                f.attrs["image_size"] = size
+                f.attrs["source"] = td.file.name
+                for k, key in enumerate(td.demos):
+                    g = src[f"data/{key}"]
+                    states = np.asarray(g["states"], dtype=np.float64)
+                    actions = np.asarray(g["actions"], dtype=np.float64)
+                    if "model_file" in g.attrs:
+                        env.reset_from_model_xml(D._str(g.attrs["model_file"]))
+                    T = len(states)
+                    imgs = np.zeros((len(rotations), T, size, size, 3), dtype=np.uint8)
+                    s8 = np.zeros((len(rotations), T, 8))
+                    acts = np.zeros((len(rotations), T, 7))
+                    for r, theta in enumerate(rotations):
+                        scene = RotatedScene(env, theta)
+                        acts[r] = scene.action_to_policy(actions)
+                        for t in range(T):
+                            env.set_state(states[t])
+                            imgs[r, t] = env.render("agentview")[::-1]  # stored bottom-up like LIBERO
+                            s8[r, t] = scene.state_to_policy(env.observe().state)
+                    RotatedScene(env, 0.0)
+                    d = f.create_group(f"data/{key}")
+                    d.create_dataset("agentview_rgb", data=imgs, compression="gzip", chunks=(1, 1, size, size, 3))
+                    d.create_dataset("states8", data=s8)
+                    d.create_dataset("actions", data=acts)
+                    frames += T
+                    if progress:
+                        progress(k + 1)
+                f.attrs["c_ws"] = env.c_ws
+            os.replace(tmp, out)
+        finally:
+            env.close()
+    return frames
+
+
+def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | None = None,
+        force: bool = False, console=None) -> Artifact:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    tasks = D.load_demos(store, parent)
+    resolved = [_task_index(td) for td in tasks]
+    params = {"rotations_deg": [float(r) for r in rotations], "camera": "agentview"}
+
+    def work(tmp: Path, ctx: BuildContext) -> dict:
+        (tmp / "tasks").mkdir(exist_ok=True)
+        entries, frames, t0 = [], 0, time.time()
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console) as bar:
+            for td, (suite, ti) in zip(tasks, resolved):
+                rel = f"tasks/{Path(td.file).stem.removesuffix('_demo')}_rerender.hdf5"
+                if not (tmp / rel).is_file():  # resume: finished task files are kept
+                    b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos))
+                    rerender_task(td, suite, ti, rotations, tmp / rel, progress=lambda k: bar.update(b, completed=k))
+                frames += sum(td.lengths.get(d, 0) for d in td.demos)
+                entries.append({"file": rel, "source": td.file.name, "suite": suite, "task_index": ti,
+                                "language": td.language, "demos": list(td.demos)})
+        write_json_atomic(tmp / "index.json", {"kind": KIND, "parent": parent.id,
+                                               "rotations_deg": params["rotations_deg"], "tasks": entries})
+        return {"tasks": len(entries), "frames": frames, "rotations": params["rotations_deg"],
+                "renders": frames * len(rotations), "seconds": round(time.time() - t0, 1)}
+
+    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": parent}, work=work,
+                       name=name, force=force, resumable=True)

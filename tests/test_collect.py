@@ -1,0 +1,63 @@
+"""`collect` and `rerender` end to end on one tiny task (slow: runs LIBERO)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero")
+
+from savla_cli import demos as D  # noqa: E402
+from savla_cli.errors import UserError  # noqa: E402
+from savla_cli.store import Store  # noqa: E402
+
+
+def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path):
+    from stages import collect
+
+    with pytest.raises(UserError, match="does not cover libero_goal task"):
+        collect.run(Store(tmp_path), suite="libero_goal", tasks=[0], demos_per_task=1)
+    with pytest.raises(UserError, match="unknown suite"):
+        collect.run(Store(tmp_path), suite="libero_nope", tasks=[0], demos_per_task=1)
+
+
+@pytest.mark.slow
+def test_collected_file_has_the_official_layout_and_rerenders(tmp_path):
+    from stages import collect, rerender
+
+    store = Store(tmp_path)
+    art = collect.run(store, suite="libero_object", tasks=[3], demos_per_task=1, seed=0, image_size=32)
+    assert art.kind == "demos" and art.metrics["per_task"]["3"]["successes"] == 1
+    (td,) = D.load_demos(store, art)
+    info = D.validate_demo_file(td.file)
+    assert info.suite == "libero_object" and info.image_size == (32, 32)
+    with td.open() as f:
+        data = f["data"]
+        for a in ("env_name", "problem_info", "bddl_file_name", "bddl_file_content", "env_args", "num_demos", "total"):
+            assert a in data.attrs
+        g = data["demo_0"]
+        T = g["actions"].shape[0]
+        for k, shape in {"agentview_rgb": (32, 32, 3), "eye_in_hand_rgb": (32, 32, 3), "ee_pos": (3,),
+                         "ee_ori": (3,), "ee_states": (6,), "gripper_states": (2,), "joint_states": (7,)}.items():
+            assert g["obs"][k].shape == (T, *shape)
+        assert g["obs/agentview_rgb"].dtype == np.uint8 and g["actions"].dtype == np.float64
+        assert g["states"].shape == (T, 110) and g["dones"][-1] == 1
+        assert g.attrs["num_samples"] == T and "model_file" in g.attrs
+        frame0 = g["obs/agentview_rgb"][0]
+        ee0 = g["obs/ee_pos"][0]
+    # a resumed or repeated call is a cache hit
+    assert collect.run(store, suite="libero_object", tasks=[3], demos_per_task=1, seed=0, image_size=32).cached
+
+    rr = rerender.run(store, art, rotations=[0.0, 20.0])
+    assert rr.kind == "rerender" and rr.metrics["frames"] == T
+    import h5py
+
+    with h5py.File(rr.path / "tasks" / (td.file.stem.removesuffix("_demo") + "_rerender.hdf5")) as f:
+        d = f["data/demo_0"]
+        assert d["agentview_rgb"].shape == (2, T, 32, 32, 3)
+        np.testing.assert_array_equal(d["agentview_rgb"][0, 0], frame0)  # theta = 0 is the original render
+        assert not np.array_equal(d["agentview_rgb"][1, 0], frame0)
+        np.testing.assert_allclose(d["states8"][0, 0, :3], ee0, atol=1e-12)
+        c = f.attrs["c_ws"]
+        R = np.array([[np.cos(0.349066), -np.sin(0.349066), 0], [np.sin(0.349066), np.cos(0.349066), 0], [0, 0, 1]])
+        np.testing.assert_allclose(d["states8"][1, 0, :3], c + R @ (ee0 - c), atol=1e-5)
