@@ -89,11 +89,11 @@ class EqAttention(nn.Module):
         self.lam = nn.Parameter(torch.ones(heads))  # lambda_h, one per head
 
     def _split(self, s, V):
-        """(B, T, C0), (B, T, 3, C1) -> (B, H, T, d_s + 3 d_v): per-head [scalar | flat vector]."""
+        """(B, T, C0), (B, T, 3, C1) -> (B, H, T, d_s + 3 d_v): per head [scalar | x | y | z], the
+        vector rows as strided views, so a single cat copies the data once."""
         B, T, _ = s.shape
-        s = s.view(B, T, self.heads, self.d_s)  # (B, T, H, d_s)
-        V = V.view(B, T, 3, self.heads, self.d_v).transpose(2, 3).reshape(B, T, self.heads, 3 * self.d_v)
-        return torch.cat([s, V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
+        rows = V.view(B, T, 3, self.heads, self.d_v).unbind(2)  # 3 x (B, T, H, d_v)
+        return torch.cat([s.view(B, T, self.heads, self.d_s), *rows], -1).transpose(1, 2)
 
     def keys_values(self, h_kv, V_kv):
         """Joint per-head keys and values, each (B, H, N, d_s + 3 d_v), from h_kv (B, N, C0) and
@@ -107,16 +107,14 @@ class EqAttention(nn.Module):
         # h (B, T, C0), V (B, T, 3, C1); kv = keys_values(...); mask (B, N) True = keep
         B, T, _ = h.shape
         H, d_s, d_v = self.heads, self.d_s, self.d_v
-        q_s = self.q_s(h).view(B, T, H, d_s) * d_s ** -0.5  # (B, T, H, d_s)
-        q_V = self.q_V(V).view(B, T, 3, H, d_v).transpose(2, 3)  # (B, T, H, 3, d_v)
-        q_V = q_V.reshape(B, T, H, 3 * d_v) * (self.lam.view(H, 1) * (3 * d_v) ** -0.5)
-        q = torch.cat([q_s, q_V], -1).transpose(1, 2)  # (B, H, T, d_s + 3 d_v)
+        q = self._split(self.q_s(h) * d_s ** -0.5,  # (B, H, T, d_s + 3 d_v), pre-scaled parts
+                        self.q_V(V) * (self.lam.repeat_interleave(d_v) * (3 * d_v) ** -0.5))
         k, v = kv  # (B, H, N, d_s + 3 d_v) each
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N)
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=1.0)
         o = o.transpose(1, 2)  # (B, T, H, d_s + 3 d_v)
         o_s = o[..., :d_s].reshape(B, T, self.c0)  # (B, T, C0)
-        o_V = o[..., d_s:].reshape(B, T, H, 3, d_v).transpose(2, 3).reshape(B, T, 3, self.c1)
+        o_V = o[..., d_s:].unflatten(-1, (3, d_v)).transpose(2, 3).reshape(B, T, 3, self.c1)
         return self.o_s(o_s), self.o_V(o_V)
 
 
@@ -145,7 +143,7 @@ class EqFFN(nn.Module):
         inv_n = torch.rsqrt(torch.linalg.vecdot(k, k, dim=-2) + self.eps)  # (B, T, F1) 1/|k_c|
         x = torch.linalg.vecdot(U, k, dim=-2) * inv_n  # (B, T, F1) <u_c, k_hat_c>
         gate = torch.sigmoid(self.gate(h))  # (B, T, F1) invariant gate per channel
-        # gate * (u + (GELU(x) - x) k_hat), fused into one pass over the (B, T, 3, F1) tensors
+        # gate * (u + (GELU(x) - x) k_hat): one addcmul over the (B, T, 3, F1) tensors
         U = torch.addcmul(U * gate.unsqueeze(-2), ((F.gelu(x) - x) * inv_n * gate).unsqueeze(-2), k)
         return s, self.down_V(U)  # (B, T, C0), (B, T, 3, C1)
 
