@@ -91,15 +91,11 @@ class SimViews:
                 np.random.seed(self.CAL_SEED + int(i))
                 env.reset()
             self._layout = layout
-        sim = env.sim
-        cid = sim.model.camera_name2id("agentview")
-        pose = sim.model._model.cam_pos[cid].copy(), sim.model._model.cam_quat[cid].copy()
         try:
-            RotatedScene(env, theta_deg)
+            RotatedScene(env, theta_deg)  # orbits agentview by -theta from its home pose
             return env.render("agentview")
-        finally:  # RotatedScene orbits from the camera's current pose: put the canonical one back
-            sim.model._model.cam_pos[cid], sim.model._model.cam_quat[cid] = pose
-            sim.forward()
+        finally:
+            RotatedScene(env, 0.0)  # back to the canonical camera
 
     def close(self) -> None:
         if self._env is not None:
@@ -172,7 +168,7 @@ def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: i
     cal_theta = rng.uniform(-45.0, 45.0, n_cal)  # degrees, one known angle per frame
     cal_imgs = np.stack([views.render(("cal", i % cal_layouts), t) for i, t in enumerate(cal_theta)])
     log(f"rendered {n_cal} calibration frames")
-    angles = SWEEP_DEG + [a for a in CIRCLE_DEG if a not in SWEEP_DEG]
+    angles = sorted(set(SWEEP_DEG) | set(CIRCLE_DEG))
     ev_true, ev_imgs = [], []
     for i in range(n_eval):
         for a in angles:
@@ -219,7 +215,7 @@ def plot(path: Path, report: dict) -> None:
         axes[0].plot(t[sw], raw[sw], style, ms=2, alpha=0.4, label=f"{label}, raw")
         axes[1].plot(t[sw], [r["abs_err_cal_deg"] for r, s in zip(rows, sw) if s], style, ms=3, label=label)
         c = np.isin(t, CIRCLE_DEG)
-        axes[2].plot(t[c], est[c], style, ms=3, label=label)
+        axes[2].plot(t[c], est[c], style[0], ms=4, label=label)  # markers only: estimates wrap at +-180
     axes[0].plot([-45, 45], [-45, 45], "k:", lw=1)
     axes[2].plot([-180, 150], [-180, 150], "k:", lw=1)
     axes[0].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="estimate vs. true, -45..45")

@@ -335,7 +335,7 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
     rep = m["report"]
     assert set(rep["passes"]) == {"1", "2"}
     angles = [r["true_deg"] for r in rep["passes"]["1"]["per_angle"]]
-    assert angles[:19] == list(range(-45, 50, 5)) and -180 in angles and 150 in angles and len(angles) == 19 + 12 - 3
+    assert set(range(-45, 50, 5)) | set(range(-180, 180, 30)) == set(angles) and angles == sorted(angles)
     for key in ("pm30", "pm45", "circle"):
         for stage in ("raw", "cal"):
             assert set(rep["passes"]["1"]["summary"][key][stage]) == {"mean_abs_deg", "max_abs_deg"}
@@ -381,13 +381,9 @@ def _render_at(env, theta_deg):
     """agentview at scene rotation theta, the canonical camera pose restored afterwards."""
     from savla_cli.sim.rotation import RotatedScene
 
-    sim = env.sim
-    cid = sim.model.camera_name2id("agentview")
-    pose = sim.model._model.cam_pos[cid].copy(), sim.model._model.cam_quat[cid].copy()
     RotatedScene(env, theta_deg)
     img = env.render("agentview")
-    sim.model._model.cam_pos[cid], sim.model._model.cam_quat[cid] = pose
-    sim.forward()
+    RotatedScene(env, 0.0)
     return img
 
 
@@ -431,6 +427,9 @@ def test_homography_warp_beats_naive_rotation_on_libero_renders(object_env):
 
 @pytest.mark.slow
 def test_reference_points_match_rendered_plane_points(object_env):
+    """Back-projected patch centres vs the renderer's depth on floor pixels: the plane depth that
+    the geometry predicts at an integer pixel centre is the depth MuJoCo rendered there. A half-pixel
+    slip of the convention moves the plane point by a sizeable part of a pixel footprint."""
     env = object_env
     env.reset(0)
     cam = G.PlaneCamera.from_geometry(env.camera_geometry())
@@ -439,10 +438,15 @@ def test_reference_points_match_rendered_plane_points(object_env):
     px = np.rint(centres).astype(int)
     keep = floor[px[:, 1], px[:, 0]]
     assert keep.sum() > 50
-    xi0 = G.reference_points(cam, px[keep].astype(float))
+    uv = px[keep].astype(float)
     truth = X[px[keep, 1], px[keep, 0]] - cam.c_ws
-    foot = np.linalg.norm(cam.back_project(px[keep] + [1, 0]) - cam.back_project(px[keep].astype(float)), axis=1)
-    err = np.linalg.norm(xi0 - truth, axis=1)
-    print(f"reference points vs rendered floor: median {np.median(err) * 1000:.1f} mm, max/footprint "
-          f"{(err / foot).max():.2f}")
-    assert (err < foot).all()
+
+    def ratio(offset):
+        xi0 = G.reference_points(cam, uv + offset)
+        foot = np.linalg.norm(cam.back_project(uv + [1, 0]) - cam.back_project(uv), axis=1)
+        return np.linalg.norm(xi0 - truth, axis=1) / foot
+
+    ok, slipped = ratio(0.0), ratio(np.array([0.0, 0.5]))
+    print(f"reference points vs rendered floor: error / pixel footprint median {np.median(ok):.3f}, max "
+          f"{ok.max():.3f}; with a half-pixel slip median {np.median(slipped):.3f}")
+    assert ok.max() < 0.25 and np.median(slipped) > 0.3

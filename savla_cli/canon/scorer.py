@@ -13,6 +13,8 @@ sum_k g(theta - theta_k) e^{i theta_k} = M sum_{n = 1 mod M} g_n e^{i n theta}: 
 n = 1, -7, 9, ... of g survive, and for a smooth g everything but n = 1 is tiny, so theta_hat
 follows theta continuously. A too-peaked g (large harmonics) snaps theta_hat toward the nearest
 candidate; the calibrated gain undoes the remaining shrinkage of its magnitude.
+Two documented refinements, off by default (the paper's recipe): `passes` > 1 re-centres the M
+candidates on the previous estimate, and `disk` scores only the rotation-invariant plane disk.
 Geometry conventions: `savla_cli.canon.geometry`. This module knows nothing of the simulator.
 """
 
@@ -43,7 +45,9 @@ class CanonConfig:
     weight_decay: float = 0.01  # AdamW's default (the paper gives none)
     passes: int = 1  # refinement (not the paper): >1 re-centres the candidates on theta_hat and repeats
     disk: float = 0.0  # refinement (not the paper): >0 scores only the plane disk about c_ws of this
-    # fraction of the largest in-view radius; it maps onto itself under rotation, so no view has borders
+    # fraction of the largest in-view radius. The disk maps onto itself under rotation, so no candidate
+    # shows the black wedges that the training warps x_D leave and real renders lack (without it the
+    # scorer learns the wedges: tests/test_canon.py, bench numbers in the fit-canon report)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -125,16 +129,19 @@ class Canonicalizer(nn.Module):
         s = self.config.image_size
         return camera.resized(s, s)
 
-    def _mask(self, camera: PlaneCamera) -> torch.Tensor | None:
-        """(1, 1, s, s) disk mask of the `disk` refinement, or None."""
+    def _masks(self, cameras: list[PlaneCamera]) -> torch.Tensor | None:
+        """(B, 1, s, s) plane-disk masks of the `disk` refinement (one per sample's camera), or None."""
         if self.config.disk <= 0:
             return None
-        key = ("mask", camera.to_dict().__repr__())
-        if key not in self._cache:
-            cam = self._small(camera)
-            m = plane_disk_mask(cam, self.config.disk * max_disk_radius(cam))
-            self._cache[key] = torch.from_numpy(m.astype(np.float32))[None, None]
-        return self._cache[key]
+        out = []
+        for camera in cameras:
+            key = repr(camera.to_dict())
+            if key not in self._cache:
+                cam = self._small(camera)
+                m = plane_disk_mask(cam, self.config.disk * max_disk_radius(cam))
+                self._cache[key] = torch.from_numpy(m.astype(np.float32))[None]
+            out.append(self._cache[key])
+        return torch.stack(out)
 
     def homographies(self, cameras: list[PlaneCamera], theta: np.ndarray) -> torch.Tensor:
         """H(theta) at the scorer's resolution for per-sample cameras: theta (B, ...) -> (B, ..., 3, 3)."""
@@ -144,11 +151,12 @@ class Canonicalizer(nn.Module):
 
     # --- scoring ------------------------------------------------------------------------------
     def scores(self, x: torch.Tensor, H: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Scores (B, K) of the candidate views warp(x, H[:, k]); x (B, 3, s, s), H (B, K, 3, 3)."""
+        """Scores (B, K) of the candidate views warp(x, H[:, k]); x (B, 3, s, s), H (B, K, 3, 3),
+        mask (B, 1, s, s) or None."""
         B, K = H.shape[:2]
         views = warp_torch(x.repeat_interleave(K, 0), H.reshape(B * K, 3, 3))  # (B*K, 3, s, s)
         if mask is not None:
-            views = views * mask
+            views = views * mask.repeat_interleave(K, 0)
         return self.scorer(views).reshape(B, K)
 
     def raw_theta(self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None,
@@ -158,7 +166,7 @@ class Canonicalizer(nn.Module):
         M = self.config.M
         thetas = candidate_thetas(M)
         centre = np.zeros(len(x)) if centre is None else np.asarray(centre, float)
-        mask = self._mask(cameras[0]) if self.config.disk > 0 else None
+        mask = self._masks(cameras)
         for _ in range(passes or self.config.passes):
             cand = centre[:, None] + thetas.numpy()[None]  # (B, M)
             p = F.softmax(self.scores(x, self.homographies(cameras, cand), mask), dim=-1)
