@@ -15,6 +15,7 @@ action chunk in that same rotated frame:
 canon_mode: learned (the fitted canonicalizer), none (theta_hat = 0, no warp: "w/o
 canonicalization"), oracle-angle (the true angle, image still warped), oracle-view (the true
 angle and the true canonical render; the simulator must render the unrotated camera).
+The theta_hat + warp step is `savla_cli.frontend`, shared with cache-features' consistent recipe.
 This module assembles parts; it knows nothing of the store layout or of the simulator.
 """
 
@@ -25,12 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from savla_cli import frontend
 from savla_cli.backbones.base import THIRD_PERSON, Backbone
-from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_reference_points, warp
+from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_reference_points
+from savla_cli.frontend import CANON_MODES
 from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state, untyped_action
 from savla_cli.normalize import Normalizer
-
-CANON_MODES = ("learned", "none", "oracle-angle", "oracle-view")
 
 
 def condition_vectors(n_tokens: int, tp_index: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -77,16 +78,10 @@ class Policy:
         return self.task
 
     def estimate_theta(self, image: np.ndarray, theta_true: float) -> float:
-        if self.canon_mode == "learned":
-            return float(self.canon.theta_hat(image, self.task.camera))
-        if self.canon_mode == "none":
-            return 0.0
-        return float(theta_true)
+        return frontend.estimate_theta(self.canon_mode, self.canon, image, self.task.camera, theta_true)
 
     def canonical_image(self, image: np.ndarray, theta_hat: float) -> np.ndarray:
-        if self.canon_mode in ("none", "oracle-view"):
-            return image  # none: no warp; oracle-view: the render already is the canonical view
-        return warp(image, self.task.camera.homography(theta_hat))
+        return frontend.canonical_image(self.canon_mode, image, theta_hat, self.task.camera)
 
     @torch.no_grad()
     def act(self, third_person: np.ndarray, wrist: np.ndarray, state8: np.ndarray, theta_true: float = 0.0,
@@ -94,8 +89,9 @@ class Policy:
         """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
         chunk (T_p, 7) in the rotated frame and {theta_hat}."""
         t = self.task
-        theta_hat = self.estimate_theta(third_person, theta_true)
-        cond = self.backbone.encode(self.canonical_image(third_person, theta_hat), wrist, t.instruction)
+        view, theta_hat = frontend.front_end(third_person, t.camera, mode=self.canon_mode, canonicalizer=self.canon,
+                                             theta_true=theta_true)
+        cond = self.backbone.encode(view, wrist, t.instruction)
         c_sca = cond.tokens().float()  # (1, N_c, D0)
         c_mask = cond.mask()
         if self.kind == "savla":

@@ -1,10 +1,19 @@
 """`cache-features`: run the frozen backbone once over a demos artifact into a features artifact.
 
-Rows are the recorded frames, each optionally followed by `augment_warped` copies at a scene
-rotation theta ~ U(-augment_deg, augment_deg): the third-person image warped by the plane
-homography, warp(x, H(theta)^-1), and the state and actions rotated exactly by R_z(theta) about
-c_ws (Table 2's warped baseline). With a canonicalizer (`canon`), every third-person image is
-replaced by its canonical view warp(x, H(theta_hat)) before the backbone, and theta_hat is kept.
+Rows are the recorded frames (copy 0), each optionally followed by rotated copies:
+- `augment_warped` copies at theta ~ U(-augment_deg, augment_deg): the third-person image warped
+  by the plane homography, warp(x, H(theta)^-1), state and actions rotated by R_z(theta) about
+  c_ws (Table 2's warped baseline);
+- or, with `rerendered` (a rerender artifact of these demos), one copy per non-zero angle of the
+  rerender: its third-person render at that angle, the wrist image and instruction of the demo,
+  the state as rerender recorded it in the rotated frame (`states8`), the actions rotated by
+  R_z(theta) (checked against rerender's `actions`) (Table 2's re-rendered baseline). The
+  recording stays in as copy 0, as with warped copies: rerender's 0 degree render is that frame.
+With a canonicalizer (`canon`), every third-person image goes through eval's front end
+(`savla_cli.frontend.front_end`: theta_hat, then warp(x, H(theta_hat))) before the backbone, and
+theta_hat is kept. recipe="consistent" (issue 8) is that front end applied to the re-rendered
+rows: the head trains on the views it meets at test time; `consistent_angle="true"` warps with
+the true angle instead of theta_hat (the front end's oracle-angle mode).
 Work is written in parts of `rows_per_part` rows; an interrupted build resumes at the first
 missing part. The format is documented in `savla_cli/features.py`.
 """
@@ -12,6 +21,7 @@ missing part. The format is documented in `savla_cli/features.py`.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import time
@@ -21,6 +31,7 @@ import numpy as np
 
 from savla_cli import demos as D
 from savla_cli import features as F
+from savla_cli import frontend
 from savla_cli.errors import UserError
 from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
 from savla_cli.store import Artifact, BuildContext, Store
@@ -28,6 +39,9 @@ from savla_cli.store import Artifact, BuildContext, Store
 STAGE = "cache-features"
 VERSION = 1
 TOKEN_DTYPES = ("float16", "float32")
+RECIPES = ("paper", "consistent")  # paper: the frames as given; consistent: re-rendered views through eval's front end
+CONSISTENT_ANGLES = ("estimated", "true")  # theta_hat of the canonicalizer, or the rerender's true angle
+_ACTION_TOL = 1e-9  # rerender's actions are rotate_raw_action(actions, R_z(theta)), the reader's function
 
 
 # ------------------------------------------------------------------ per-task geometry
@@ -66,9 +80,10 @@ def _theta(seed: int, step: int, copy: int, max_deg: float) -> float:
     return math.radians((2 * u - 1) * max_deg)
 
 
-def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warped: int, augment_deg: float,
-                 seed: int) -> tuple[dict, dict, dict]:
-    """(episodes, steps, rows) arrays of the features file, computed from the demos alone."""
+def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warped: int = 0, augment_deg: float = 30.0,
+                 seed: int = 0, copies_deg: list[float] | None = None) -> tuple[dict, dict, dict]:
+    """(episodes, steps, rows) arrays of the features file, computed from the demos alone.
+    copies_deg: fixed angles (degrees) of the copies of every step instead of random warped ones."""
     ep = {"task": [], "start": [], "length": [], "demo": []}
     st_state, st_action, st_ep, st_t = [], [], [], []
     n = 0
@@ -90,10 +105,13 @@ def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warp
                 n += T
     steps = {"state_raw": np.concatenate(st_state), "action_raw": np.concatenate(st_action),
              "episode": np.concatenate(st_ep).astype(np.int32), "t": np.concatenate(st_t).astype(np.int32)}
-    S, k = n, 1 + augment_warped
+    S, k = n, 1 + (augment_warped if copies_deg is None else len(copies_deg))
     step = np.repeat(np.arange(S), k)
     copy = np.tile(np.arange(k), S).astype(np.int16)
-    theta = np.array([_theta(seed, s, c, augment_deg) if c else 0.0 for s, c in zip(step, copy)])
+    if copies_deg is None:
+        theta = np.array([_theta(seed, s, c, augment_deg) if c else 0.0 for s, c in zip(step, copy)])
+    else:  # math.radians, as RotatedScene converts rerender's angles
+        theta = np.tile([0.0] + [math.radians(a) for a in copies_deg], S)
     c_ws = np.array([geometry[i]["c_ws"] for i in range(len(tasks))], np.float64)
     cw = c_ws[np.asarray(ep["task"])[steps["episode"][step]]]  # (N, 3)
     state, action = steps["state_raw"][step], steps["action_raw"][step]
@@ -109,13 +127,88 @@ def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warp
     return {k: np.asarray(v) if k != "demo" else v for k, v in ep.items()}, steps, rows
 
 
-class _Frames:
-    """Upright (third-person, wrist) images of rows, warped as the row asks."""
+class Rerendered:
+    """The rerender artifact's view of these demos (layout: `stages/rerender.py`'s docstring):
+    one file per task, the non-zero angles that become copies, each copy's index in the file."""
 
-    def __init__(self, tasks, episodes, steps, rows, geometry, canon):
+    def __init__(self, art: Artifact, tasks: list[D.TaskDemos]):
+        index_path = art.path / "index.json"
+        index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+        if art.kind != "rerender" or index.get("kind") != "rerender":
+            raise UserError(f"--rerendered: {art.stage}/{art.id[:12]} is not a rerender artifact; "
+                            f"give the output of 'savla rerender'")
+        self.art = art
+        self.rotations_deg = [float(a) for a in index["rotations_deg"]]
+        self.copies_deg = list(dict.fromkeys(a for a in self.rotations_deg if a != 0.0))
+        self.rot_index = [None] + [self.rotations_deg.index(a) for a in self.copies_deg]  # copy -> leading axis
+        by_source = {e["source"]: e for e in index["tasks"]}
+        self.paths = []
+        for t in tasks:
+            e = by_source.get(t.file.name)
+            missing = [d for d in t.demos if e is None or d not in e["demos"]]
+            if missing:
+                raise UserError(f"--rerendered: {art.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
+                                f"rerender these demos (savla rerender --demos ...) or pass the demos it was made from")
+            self.paths.append(art.path / e["file"])
+        if not self.copies_deg:
+            raise UserError(f"--rerendered: {art.id[:12]} has only 0 degree renders (rotations {self.rotations_deg}); "
+                            f"rerender at non-zero angles")
+        self._files: dict[int, object] = {}
+
+    def file(self, ti: int):
+        if ti not in self._files:
+            self._files[ti] = D._h5py().File(self.paths[ti], "r")
+        return self._files[ti]
+
+    def c_ws(self, ti: int) -> np.ndarray:
+        return np.asarray(self.file(ti).attrs["c_ws"], np.float64)
+
+    def close(self):
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+
+def apply_rerendered(src: Rerendered, episodes: dict, steps: dict, rows: dict, c_ws: np.ndarray) -> dict:
+    """Give the re-rendered copies rerender's own rotated state (`states8`) and check that its
+    `actions` are the rows' (the reader rotates chunks by rows/theta). Returns the deviations."""
+    copy, step = rows["copy"], rows["step"]
+    state = rows["state_raw"]
+    act_dev = state_dev = 0.0
+    for e, (ti, start, T, demo) in enumerate(zip(episodes["task"], episodes["start"], episodes["length"],
+                                                 episodes["demo"])):
+        g = src.file(int(ti))[f"data/{demo}"]
+        s8, acts = g["states8"], g["actions"]
+        if s8.shape[1] != T:
+            raise UserError(f"--rerendered: {demo} of {src.paths[ti].name} has {s8.shape[1]} frames, the demo {T}; "
+                            f"the rerender was made from other demos")
+        s8, acts = s8[()], acts[()]
+        in_ep = (step >= start) & (step < start + T)
+        for k in range(1, len(src.rot_index)):
+            r = np.flatnonzero(in_ep & (copy == k))  # ordered by step
+            ri, t = src.rot_index[k], step[r] - start
+            act_dev = max(act_dev, float(np.abs(acts[ri, t] - rows["action_raw"][r]).max()))
+            rotated = state[r].copy()
+            state[r] = s8[ri, t]
+            state_dev = max(state_dev, float(np.abs(state[r] - rotated).max()))
+    if act_dev > _ACTION_TOL:
+        raise UserError(f"--rerendered: its actions differ from the demos' actions rotated by R_z(theta) by up to "
+                        f"{act_dev:.3g}; it was made from other demos or by another rotation convention")
+    cw = c_ws[episodes["task"][steps["episode"][step]]]
+    s_vec, s_sca = typed_state(state, cw)
+    rows.update(state_raw=state, state_vec=s_vec.astype(np.float32), state_sca=s_sca.astype(np.float32))
+    return {"rerender_action_max_dev": act_dev, "rerender_state_max_dev": state_dev}
+
+
+class _Frames:
+    """Upright (third-person, wrist) images of rows, rotated and canonicalized as the row asks.
+    mode: the front end's canon mode for every row (None: no front end)."""
+
+    def __init__(self, tasks, episodes, steps, rows, geometry, canon, *, mode: str | None = None,
+                 rerendered: Rerendered | None = None):
         self.tasks, self.episodes, self.steps, self.rows = tasks, episodes, steps, rows
         self.cams = [g.get("camera") for g in geometry]
-        self.canon = canon
+        self.canon, self.mode, self.rerendered = canon, mode, rerendered
         self._files: dict[int, object] = {}
 
     def _file(self, ti):
@@ -135,19 +228,26 @@ class _Frames:
             s = int(self.rows["step"][r])
             e = int(self.steps["episode"][s])
             ti, t = int(self.episodes["task"][e]), int(self.steps["t"][s])
-            o = self._file(ti)[f"data/{self.episodes['demo'][e]}/obs"]
-            tp = o["agentview_rgb"][t][::-1]  # stored bottom-up
+            demo = self.episodes["demo"][e]
+            o = self._file(ti)[f"data/{demo}/obs"]
+            copy, theta = int(self.rows["copy"][r]), float(self.rows["theta"][r])
+            if copy and self.rerendered is not None:
+                rr = self.rerendered
+                tp = rr.file(ti)[f"data/{demo}/agentview_rgb"][rr.rot_index[copy], t][::-1]  # stored bottom-up
+            else:
+                tp = o["agentview_rgb"][t][::-1]  # stored bottom-up
+            tp = np.ascontiguousarray(tp)
             wr = o["eye_in_hand_rgb"][t][::-1]
-            theta = float(self.rows["theta"][r])
-            if theta or self.canon is not None:
+            warped = theta and self.rerendered is None
+            if warped or self.mode is not None:
                 cam = PlaneCamera.from_dict(self.cams[ti])
                 if cam.width != tp.shape[1] or cam.height != tp.shape[0]:
                     cam = cam.resized(tp.shape[1], tp.shape[0])
-                if theta:
-                    tp = warp(np.ascontiguousarray(tp), cam.homography(-theta))  # H(theta)^-1 = H(-theta)
-                if self.canon is not None:
-                    th[i] = float(self.canon.theta_hat(np.ascontiguousarray(tp), cam))
-                    tp = warp(np.ascontiguousarray(tp), cam.homography(float(th[i])))
+                if warped:
+                    tp = warp(tp, cam.homography(-theta))  # H(theta)^-1 = H(-theta)
+                if self.mode is not None:  # eval's front end, the very function Policy calls
+                    tp, th[i] = frontend.front_end(tp, cam, mode=self.mode, canonicalizer=self.canon,
+                                                   theta_true=theta)
             tps.append(tp)
             wrs.append(wr)
         return np.ascontiguousarray(np.stack(tps)), np.ascontiguousarray(np.stack(wrs)), th
@@ -155,6 +255,7 @@ class _Frames:
     def close(self):
         for f in self._files.values():
             f.close()
+        self._files = {}
 
 
 def _batches(frames: _Frames, lo: int, hi: int, batch_size: int):
@@ -175,11 +276,13 @@ def _batches(frames: _Frames, lo: int, hi: int, batch_size: int):
 def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_options: dict | None = None,
         token_dtype: str = "float16", batch_size: int = 16, c_ws: list[float] | None = None,
         geometry: list[dict] | None = None, augment_warped: int = 0, augment_deg: float = 30.0, seed: int = 0,
-        canon: Artifact | None = None, rerendered: Artifact | None = None, rows_per_part: int = 512,
+        canon: Artifact | None = None, rerendered: Artifact | None = None, recipe: str = "paper",
+        consistent_angle: str = "estimated", rows_per_part: int = 512,
         threads: int | None = None, bench_batches: int = 3, progress: bool = True,
         name: str | None = None, force: bool = False) -> Artifact:
     """Build (or find) the features artifact. `geometry` gives per task {"c_ws", "camera"
-    (PlaneCamera dict or None)}; without it, `c_ws` for every task, or else the simulator."""
+    (PlaneCamera dict or None)}; without it, `c_ws` for every task, or else the simulator.
+    recipe="consistent" needs `rerendered`, and `canon` unless consistent_angle="true"."""
     import torch
 
     from savla_cli.backbones import get_backbone
@@ -190,18 +293,20 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
         raise UserError("--batch-size and rows per part must be at least 1")
     if augment_warped < 0:
         raise UserError(f"--augment-warped: {augment_warped} must be >= 0 (copies per frame)")
-    if rerendered is not None:
-        raise UserError("--rerendered: no rerender artifact format exists yet in this savla; "
-                        "it will read frames from the rerender stage once that lands")
+    mode = _front_end_mode(recipe, consistent_angle, canon=canon, rerendered=rerendered,
+                           augment_warped=augment_warped)
     torch.set_num_threads(threads or min(2, os.cpu_count() or 1))
     tasks = D.load_demos(store, demos)
+    source = Rerendered(rerendered, tasks) if rerendered is not None else None
     sizes = {tuple(t.entry.get("image_size") or ()) for t in tasks}
     if len(sizes) != 1:
         raise UserError(f"--demos: tasks have different image sizes {sorted(sizes)}; cache them separately")
     size = int(next(iter(sizes))[0]) if next(iter(sizes)) else 128
-    need_camera = augment_warped > 0 or canon is not None
+    need_camera = augment_warped > 0 or mode is not None
     if geometry is None:
-        if c_ws is not None and not need_camera:
+        if source is not None and c_ws is None and not need_camera:  # the rerender knows its c_ws
+            geometry = [{"c_ws": source.c_ws(i).tolist(), "camera": None} for i in range(len(tasks))]
+        elif c_ws is not None and not need_camera:
             geometry = [{"c_ws": [float(x) for x in c_ws], "camera": None} for _ in tasks]
         else:
             geometry = [sim_geometry(t, size) for t in tasks]
@@ -210,7 +315,13 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
     if len(geometry) != len(tasks):
         raise ValueError(f"geometry has {len(geometry)} entries for {len(tasks)} tasks")
     if need_camera and any(g.get("camera") is None for g in geometry):
-        raise UserError("--augment-warped/--canon need each task's camera; it could not be determined")
+        raise UserError("--augment-warped/--canon/--recipe consistent need each task's camera; it could not be "
+                        "determined")
+    if source is not None:
+        for i, (t, g) in enumerate(zip(tasks, geometry)):
+            if not np.allclose(g["c_ws"], source.c_ws(i), atol=1e-9, rtol=0):
+                raise UserError(f"--rerendered: {t.file.name} was re-rendered about c_ws {source.c_ws(i).tolist()}, "
+                                f"not {list(g['c_ws'])} (--c-ws); leave --c-ws out")
     canonicalizer = None
     if canon is not None:
         from savla_cli.canon import load as load_canon
@@ -227,19 +338,24 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
               "geometry": geometry, "augment_warped": augment_warped,
               "augment_deg": augment_deg if augment_warped else None,
               "seed": seed if augment_warped else None, "rows_per_part": rows_per_part}
+    if recipe != "paper":  # only non-default keys, so the paper recipe's artifact ids stay as they were
+        params.update(recipe=recipe, consistent_angle=consistent_angle)
     inputs = {"demos": demos, **getattr(bb, "inputs", {})}
     if canon is not None:
         inputs["canon"] = canon
+    if rerendered is not None:
+        inputs["rerendered"] = rerendered
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         nonlocal layout
-        episodes, steps, rows = build_tables(tasks, geometry, augment_warped=augment_warped,
-                                             augment_deg=augment_deg, seed=seed)
+        episodes, steps, rows = build_tables(tasks, geometry, augment_warped=augment_warped, augment_deg=augment_deg,
+                                             seed=seed, copies_deg=source.copies_deg if source else None)
+        dev = apply_rerendered(source, episodes, steps, rows, np.array([g["c_ws"] for g in geometry])) if source else {}
         N = len(rows["step"])
         n_parts = math.ceil(N / rows_per_part)
         done = F.done_parts(tmp) if ctx.resumed else set()
         todo = [k for k in range(n_parts) if k not in done]
-        frames = _Frames(tasks, episodes, steps, rows, geometry, canonicalizer)
+        frames = _Frames(tasks, episodes, steps, rows, geometry, canonicalizer, mode=mode, rerendered=source)
         try:
             layout = bb.layout((size, size))
             raw = _raw_throughput(bb, frames, tasks, batch_size, bench_batches) if todo else None
@@ -263,6 +379,8 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
             seconds = time.perf_counter() - t0
         finally:
             frames.close()
+            if source is not None:
+                source.close()
         task_tok = [bb.task_tokens(t.language) for t in tasks]
         tasks_arr = {"language": [t.language for t in tasks], "file": [t.file.name for t in tasks],
                      "suite": [t.suite or "" for t in tasks],
@@ -273,7 +391,10 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
         attrs = {"backbone": backbone, "backbone_options": options, "backbone_params": bb.params,
                  "dim": bb.dim, "token_dtype": token_dtype, "n_rows": N, "rows_per_part": rows_per_part,
                  "n_parts": n_parts, "demos": demos.id, "canon": canon.id if canon else "",
-                 "augment": {"warped": augment_warped, "deg": augment_deg, "seed": seed}}
+                 "augment": {"warped": augment_warped, "deg": augment_deg, "seed": seed},
+                 "recipe": recipe, "consistent_angle": consistent_angle if recipe == "consistent" else "",
+                 "rerendered": rerendered.id if rerendered else "",
+                 "rerendered_deg": source.copies_deg if source else []}
         F.write_main(tmp, attrs=attrs, layout=layout, tasks=tasks_arr, episodes=episodes, steps=steps, rows=rows)
         fps = n_done / seconds if n_done and seconds > 0 else None
         m = {"frames": N, "steps": len(steps["t"]), "episodes": len(episodes["demo"]), "tasks": len(tasks),
@@ -284,7 +405,8 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
              # machine this is the fair "raw" rate; the separate bench below sees other load
              "raw_frames_per_s": n_done / forward_s if forward_s > 0 else None,
              "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": backbone,
-             "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype}
+             "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype,
+             "recipe": recipe, "copies_per_step": N // max(len(steps["t"]), 1) - 1, **dev}
         if fps:
             m["throughput_ratio"] = fps / m["raw_frames_per_s"]
             m["s_per_10k_frames"] = 1e4 / fps
@@ -298,9 +420,34 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
                        name=name, force=force, resumable=True)
 
 
-def _json(v) -> str:
-    import json
+def _front_end_mode(recipe: str, consistent_angle: str, *, canon, rerendered, augment_warped: int) -> str | None:
+    """The front-end canon mode every row goes through (None: none), after checking the flags."""
+    if recipe not in RECIPES:
+        raise UserError(f"--recipe: '{recipe}' must be one of {', '.join(RECIPES)}")
+    if consistent_angle not in CONSISTENT_ANGLES:
+        raise UserError(f"--consistent-angle: '{consistent_angle}' must be one of {', '.join(CONSISTENT_ANGLES)}")
+    if rerendered is not None and augment_warped:
+        raise UserError("--rerendered and --augment-warped both add rotated copies; pick one")
+    if recipe == "paper":
+        if rerendered is not None and canon is not None:
+            raise UserError("--rerendered with --canon is canonicalization-consistent training: "
+                            "say so with --recipe consistent")
+        return "learned" if canon is not None else None
+    if rerendered is None:
+        raise UserError("--recipe consistent needs --rerendered REF (a rerender artifact of the demos)")
+    if augment_warped:
+        raise UserError("--recipe consistent takes its rotated views from --rerendered; drop --augment-warped")
+    if consistent_angle == "true":
+        if canon is not None:
+            raise UserError("--consistent-angle true warps with the true angle; drop --canon (or use estimated)")
+        return "oracle-angle"
+    if canon is None:
+        raise UserError("--recipe consistent needs --canon REF (whose theta_hat warps each view back), "
+                        "or --consistent-angle true")
+    return "learned"
 
+
+def _json(v) -> str:
     return json.dumps(v) if v else ""
 
 

@@ -31,13 +31,27 @@ def episode_seed(seed: int, task_index: int, attempt: int) -> int:
     return int(np.random.SeedSequence([seed, task_index, attempt]).generate_state(1)[0])
 
 
+def demo_layout(env, seed: int, *, radius: float = 0.03) -> float:
+    """Reset `env` to the demo layout of episode seed `seed`; returns its distance (m) to the
+    nearest fixed init state. The env must do HARD resets (`make_env(..., hard_reset=True)`):
+    a soft reset keeps the first model's fixture placement while LIBERO re-samples the objects
+    placed on fixtures (a bowl on the stove or cabinet, in the drawer), which then land tens of
+    cm from where they belong (~0.25-0.4 m from every fixed init state, measured on Spatial 4
+    and 7). `perturb_layout` refuses such layouts."""
+    from savla_cli.sim.expert import perturb_layout
+
+    np.random.seed(seed % (2**32))  # LIBERO's placement sampler draws from the global np.random
+    env.reset()
+    return perturb_layout(env, np.random.default_rng(seed), radius=radius)
+
+
 def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_attempts: int,
                    radius: float, progress=None) -> tuple[list[dict], dict]:
     """Pass 1: successful expert episodes (states, actions, model XML), no renderer."""
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert, perturb_layout
+    from savla_cli.sim.expert import PickPlaceExpert
 
-    env = make_env(suite, task_index, render=False, hard_reset=False)
+    env = make_env(suite, task_index, render=False, hard_reset=True)
     expert = PickPlaceExpert()
     kept, reasons, attempts = [], Counter(), 0
     t0 = time.time()
@@ -45,10 +59,8 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
         while len(kept) < n_demos and attempts < max_attempts:
             s = episode_seed(seed, task_index, attempts)
             attempts += 1
-            np.random.seed(s % (2**32))  # LIBERO's placement sampler draws from the global np.random
-            env.reset()
             try:
-                dist = perturb_layout(env, np.random.default_rng(s), radius=radius)
+                dist = demo_layout(env, s, radius=radius)
             except RuntimeError:
                 reasons["no layout"] += 1
                 continue

@@ -196,7 +196,7 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
                 now = time.perf_counter()
                 rate = (state["step"] - s_last) / max(now - t_last, 1e-9)
                 bar.update(tid, completed=state["step"],
-                           info=f"loss {state['losses'][-1][1] if state["losses"] else float(loss.detach()):.4f}  {rate:.1f} steps/s")
+                           info=f"loss {state['losses'][-1][1] if state['losses'] else float(loss.detach()):.4f}  {rate:.1f} steps/s")
             if rank == 0 and out is not None:
                 if state["step"] in keep:
                     save_head(out / "checkpoints" / f"step_{state['step']:07d}", head, kind, head_cfg, norm,

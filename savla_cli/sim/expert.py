@@ -303,9 +303,17 @@ def _interpenetrating(env: LiberoEnv, bodies: set[int], baseline: dict, tol: flo
 
 
 def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 0.03,
-                   min_distance: float = 0.01, tries: int = 50) -> float:
+                   min_distance: float = 0.01, tries: int = 50, max_base_distance: float = 0.08) -> float:
     """Shift the current (just reset) layout as described above; returns its distance to the
-    nearest fixed init state. Raises RuntimeError if no valid layout is found."""
+    nearest fixed init state. Raises RuntimeError if no valid layout is found, and if LIBERO's
+    sampled layout itself lies more than `max_base_distance` from every fixed init state: the
+    fixed states come from the same sampler (1-4 cm away on a hard reset), so that means a
+    broken reset (a soft reset misplaces objects that start on fixtures by 25-40 cm)."""
+    fixed = env.init_states
+    base = min(layout_distance(env, env.get_state(), f) for f in fixed)
+    if base > max_base_distance:
+        raise RuntimeError(f"{env.info.name}: the sampled layout lies {base:.3f} m from every fixed init "
+                           "state; reset with hard_reset=True")
     sim = env.sim
     plane = env.plane_z
     adr = _free_xy_addresses(env)
@@ -330,7 +338,6 @@ def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 
     qpos0 = sim.data.qpos.copy()
     sim.forward()
     baseline = _penetrations(env, root_ids)
-    fixed = env.init_states
     for _ in range(tries):
         sim.data.qpos[:] = qpos0
         for n in movable:
