@@ -9,7 +9,10 @@ features.h5 (N rows; S recorded steps; E episodes; T tasks; N_c = n_frame + n_ta
 
     attrs   format="savla-features", format_version, backbone (name), backbone_options (JSON: the
             get_backbone kwargs that rebuild it), backbone_params (JSON), dim (D0), token_dtype,
-            n_rows, rows_per_part, n_parts, augment (JSON), demos (artifact id)
+            n_rows, rows_per_part, n_parts, augment (JSON), demos (artifact id), canon (id or ""),
+            recipe ("paper": the frames as given; "consistent": re-rendered views through eval's
+            front end), consistent_angle ("estimated" | "true" | ""), rerendered (rerender artifact
+            id or ""), rerendered_deg (JSON: the rerender's non-zero angles, copy k = k-th of them)
     layout/kinds (N_c,) int8           0 third-person patch, 1 wrist, 2 language (backbones.base)
     layout/patch_centers (N_3p, 2)     (u, v) of third-person patch centres in input-image pixels
     layout/patch_size (2,)             attrs image_size (H, W), n_frame
@@ -23,11 +26,15 @@ features.h5 (N rows; S recorded steps; E episodes; T tasks; N_c = n_frame + n_ta
     steps/state_raw (S, 8) f64         the recorded demo: [eef pos, eef axis-angle, gripper (2)]
     steps/action_raw (S, 7) f64        [dpos, daxis-angle, gripper]; steps/episode, steps/t (S,)
     rows/step (N,) i64                 the recorded step a row shows
-    rows/copy (N,) i16                 0 = the recording, k >= 1 = k-th augmented copy
+    rows/copy (N,) i16                 0 = the recording, k >= 1 = k-th augmented copy (warped, or
+                                       re-rendered at rerendered_deg[k-1])
     rows/theta (N,) f64                scene rotation of the row vs the recording (radians, CCW
                                        about +z through c_ws); its state and actions are the step's
-                                       rotated by R_z(theta) (0 for the recording)
-    rows/theta_hat (N,) f32            canonicalizer estimate used to warp the image (NaN: none)
+                                       rotated by R_z(theta) (0 for the recording; re-rendered rows
+                                       keep rerender's own rotated state `states8`)
+    rows/theta_hat (N,) f32            angle the front end warped the image back with: the
+                                       canonicalizer's estimate, or theta for consistent_angle
+                                       "true" (NaN: no front end)
     rows/state_raw (N, 8), rows/action_raw (N, 7)          rotated raw state / action of the row
     rows/state_vec (N, 4, 3), rows/state_sca (N, 2)        typed (geometry.typed_state), f32
     rows/action_vec (N, 2, 3), rows/action_sca (N, 1)      typed (geometry.typed_action), f32

@@ -435,8 +435,6 @@ def _front_end_mode(recipe: str, consistent_angle: str, *, canon, rerendered, au
         return "learned" if canon is not None else None
     if rerendered is None:
         raise UserError("--recipe consistent needs --rerendered REF (a rerender artifact of the demos)")
-    if augment_warped:
-        raise UserError("--recipe consistent takes its rotated views from --rerendered; drop --augment-warped")
     if consistent_angle == "true":
         if canon is not None:
             raise UserError("--consistent-angle true warps with the true angle; drop --canon (or use estimated)")

@@ -177,11 +177,216 @@ def test_warped_augmentation_rotates_states_and_actions_exactly(store, demos):
     assert r.camera(0) is not None and r.camera(0).width == 32
 
 
-def test_rerendered_is_reported_not_silently_ignored(store, demos):
+class _PlaneEnv:
+    """Just enough of a LiberoEnv for RotatedScene's frame maps (no simulator)."""
+
+    c_ws = np.array(C_WS)
+
+    def camera_home(self, camera):
+        return np.zeros(3), np.array([1.0, 0, 0, 0])
+
+    def place_camera(self, camera, pos, quat):
+        pass
+
+
+def hand_rerender(store, demos, rotations, *, sign=1.0):
+    """A rerender artifact in the layout `stages/rerender.py` documents, built by hand: states
+    and actions mapped by RotatedScene itself (sign=-1: the opposite convention, to be rejected),
+    "renders" = the recording warped to theta by the plane homography (exact on the plane)."""
+    import json
+
+    from savla_cli import demos as D
+    from savla_cli.canon.geometry import warp
+    from savla_cli.sim.rotation import RotatedScene
+
+    cam = plane_camera()
+
+    def work(tmp, ctx):
+        entries = []
+        for td in D.load_demos(store, demos):
+            rel = f"tasks/{td.file.stem}_rerender.hdf5"
+            (tmp / "tasks").mkdir(exist_ok=True)
+            with td.open() as src, h5py.File(tmp / rel, "w") as f:
+                f.attrs.update(rotations_deg=np.asarray(rotations, float), c_ws=np.array(C_WS), image_size=32,
+                               source=td.file.name)
+                for key in td.demos:
+                    o = src[f"data/{key}/obs"]
+                    up = o["agentview_rgb"][()][:, ::-1]
+                    state = np.concatenate([o["ee_pos"][()], o["ee_ori"][()], o["gripper_states"][()]], -1)
+                    actions = src[f"data/{key}/actions"][()]
+                    imgs, s8, acts = [], [], []
+                    for deg in rotations:
+                        scene = RotatedScene(_PlaneEnv(), sign * deg)
+                        th = np.radians(deg)
+                        imgs.append([warp(np.ascontiguousarray(x), cam.homography(-th))[::-1] for x in up])
+                        s8.append(scene.state_to_policy(state))
+                        acts.append(scene.action_to_policy(actions))
+                    g = f.create_group(f"data/{key}")
+                    g["agentview_rgb"], g["states8"], g["actions"] = np.asarray(imgs, np.uint8), np.stack(s8), np.stack(acts)
+                entries.append({"file": rel, "source": td.file.name, "suite": td.suite, "task_index": 0,
+                                "language": td.language, "demos": list(td.demos)})
+        (tmp / "index.json").write_text(json.dumps({"kind": "rerender", "parent": demos.id,
+                                                    "rotations_deg": list(rotations), "tasks": entries}))
+
+    return store.build("rerender", version=1, kind="rerender", params={"rotations_deg": list(rotations), "sign": sign},
+                       inputs={"demos": demos}, work=work)
+
+
+def rerender_arrays(art, task_file, demo):
+    with h5py.File(art.path / "tasks" / f"{task_file.stem}_rerender.hdf5", "r") as f:
+        g = f[f"data/{demo}"]
+        return g["agentview_rgb"][()], g["states8"][()], g["actions"][()]
+
+
+def check_rows_match_rerender(r, rr, tasks, horizon=4):
+    """Every re-rendered row: the reader's state and action chunk are rerender's stored arrays
+    (its index along rotations_deg from rows/theta), the recorded rows are the recording's."""
+    rot = list(rr.params["rotations_deg"]) if "rotations_deg" in rr.params else None
+    rows = np.arange(len(r))
+    b = r.batch(rows, horizon=horizon)
+    for i in rows:
+        s = r.rows["step"][i]
+        e = r.steps["episode"][s]
+        ti, t, demo = r.episodes["task"][e], r.steps["t"][s], r.episodes["demo"][e]
+        _, s8, acts = rerender_arrays(rr, tasks[ti].file, demo)
+        deg = np.degrees(r.rows["theta"][i])
+        ri = int(np.argmin(np.abs(np.asarray(rot) - deg)))
+        assert abs(rot[ri] - deg) < 1e-9
+        T = len(s8[0])
+        idx = np.minimum(np.arange(t, t + horizon), T - 1)
+        if r.rows["copy"][i] == 0:
+            assert r.rows["theta"][i] == 0 and np.array_equal(b["state_raw"][i], r.steps["state_raw"][s])
+            np.testing.assert_allclose(b["state_raw"][i], s8[ri, t], atol=1e-12)
+        else:
+            assert np.array_equal(b["state_raw"][i], s8[ri, t])
+        np.testing.assert_allclose(b["action_raw"][i], acts[ri, idx], rtol=0, atol=1e-12)
+
+
+def test_rerendered_rows_carry_rerenders_image_state_and_actions(store, demos):
+    from savla_cli import demos as D
+
+    rr = hand_rerender(store, demos, [0.0, 20.0, -30.0])
+    art = cache_features.run(store, demos, **KW, rerendered=rr)
+    assert art.inputs["rerendered"] == rr.id and "recipe" not in art.params
+    r = FeatureReader(art.path)
+    assert len(r) == 3 * 26 and r.attrs["rerendered"] == rr.id and r.attrs["recipe"] == "paper"
+    copy, theta = r.rows["copy"], r.rows["theta"]
+    assert (theta[copy == 0] == 0).all()  # the recording stays in; rerender's 0 deg is that frame
+    assert np.array_equal(np.unique(np.round(np.degrees(theta[copy > 0]), 9)), [-30.0, 20.0])
+    assert np.isnan(r.rows["theta_hat"]).all()
+    assert art.metrics["rerender_action_max_dev"] <= 1e-12 and art.metrics["copies_per_step"] == 2
+    tasks = D.load_demos(store, demos)
+    check_rows_match_rerender(r, rr, tasks)
+    # tokens: the re-rendered image as is (no warp, no front end), the recording's wrist image
+    i = int(np.flatnonzero((r.rows["step"] == 14) & (copy == 2))[0])  # task 1, demo_0, t = 1, -30 deg
+    imgs, _, _ = rerender_arrays(rr, tasks[1].file, "demo_0")
+    with tasks[1].open() as f:
+        wr = f["data/demo_0/obs/eye_in_hand_rgb"][1][::-1]
+    tok = get_backbone("tiny").encode(np.ascontiguousarray(imgs[2, 1][::-1]), wr, tasks[1].language).frame_tokens[0]
+    assert np.allclose(r.frame_tokens([i])[0][0].astype(np.float32), tok.numpy(), atol=2e-3)
+    # the recorded rows are exactly the plain features' rows
+    plain = FeatureReader(cache_features.run(store, demos, **KW).path)
+    rec = np.flatnonzero(copy == 0)
+    assert np.array_equal(r.frame_tokens(rec)[0], plain.frame_tokens(np.arange(26))[0])
+
+
+def test_rerendered_with_the_opposite_rotation_sign_is_rejected(store, demos):
     from savla_cli.errors import UserError
 
-    with pytest.raises(UserError, match="--rerendered"):
+    rr = hand_rerender(store, demos, [0.0, 20.0], sign=-1.0)
+    with pytest.raises(UserError, match="rotation convention"):
+        cache_features.run(store, demos, **KW, rerendered=rr)
+    with pytest.raises(UserError, match="not a rerender artifact"):
         cache_features.run(store, demos, **KW, rerendered=demos)
+
+
+def random_canon(store, cam):
+    from savla_cli.canon import Canonicalizer
+    from savla_cli.canon.scorer import save
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    model = Canonicalizer()
+    return store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
+                       work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}))
+
+
+def eval_policy(store, canon, cam, mode, language):
+    """The Policy eval runs (any head: only its front end and backbone are used here)."""
+    import torch
+
+    from savla_cli.canon import load
+    from savla_cli.policy import Policy
+
+    canonicalizer = load(canon.path)[0] if canon is not None else None
+    p = Policy(torch.nn.Identity(), "savla", get_backbone("tiny"), None, canonicalizer=canonicalizer, canon_mode=mode)
+    p.bind_task(language, cam, np.array(C_WS))
+    return p
+
+
+def check_consistent_rows_are_evals_front_end(r, policy, rows, image_of):
+    """Row tokens = backbone(warp(x_theta, H(theta_hat))) with theta_hat and the warp from the
+    Policy's own front end, x_theta the re-rendered view (`image_of(row)`: upright view, wrist)."""
+    for i in rows:
+        x, wr = image_of(i)
+        theta = float(r.rows["theta"][i])
+        th = policy.estimate_theta(x, theta)
+        assert abs(r.rows["theta_hat"][i] - th) < 1e-6
+        view = policy.canonical_image(x, th)
+        tok = policy.backbone.encode(view, wr, policy.task.instruction).frame_tokens[0].numpy()
+        assert np.allclose(r.frame_tokens([i])[0][0].astype(np.float32), tok, atol=2e-3)
+
+
+@pytest.mark.parametrize("angle", ["estimated", "true"])
+def test_consistent_recipe_features_are_evals_front_end_on_the_rerendered_view(store, demos, angle):
+    from savla_cli import demos as D
+
+    cam = plane_camera()
+    rr = hand_rerender(store, demos, [0.0, 20.0, -30.0])
+    canon = random_canon(store, cam) if angle == "estimated" else None
+    geometry = [{"c_ws": C_WS, "camera": cam.to_dict()}] * 2
+    art = cache_features.run(store, demos, **dict(KW, c_ws=None, geometry=geometry, canon=canon, rerendered=rr,
+                                                  recipe="consistent", consistent_angle=angle))
+    assert art.params["recipe"] == "consistent" and art.params["consistent_angle"] == angle
+    assert art.inputs["rerendered"] == rr.id
+    r = FeatureReader(art.path)
+    assert r.attrs["recipe"] == "consistent" and len(r) == 3 * 26 and np.isfinite(r.rows["theta_hat"]).all()
+    if angle == "true":
+        assert np.array_equal(r.rows["theta_hat"], r.rows["theta"].astype(np.float32))
+    tasks = D.load_demos(store, demos)
+    check_rows_match_rerender(r, rr, tasks)  # states and actions as in the re-rendered baseline
+    policy = eval_policy(store, canon, cam, "learned" if canon else "oracle-angle", tasks[1].language)
+
+    def image_of(i):
+        s = r.rows["step"][i]
+        e, t = r.steps["episode"][s], r.steps["t"][s]
+        imgs, _, _ = rerender_arrays(rr, tasks[1].file, r.episodes["demo"][e])
+        with tasks[1].open() as f:
+            o = f[f"data/{r.episodes['demo'][e]}/obs"]
+            wr = o["eye_in_hand_rgb"][t][::-1]
+            rec = o["agentview_rgb"][t][::-1]
+        k = r.rows["copy"][i]
+        return np.ascontiguousarray(imgs[k, t][::-1] if k else rec), wr  # copy k = rotations_deg[k] here
+
+    rows = np.flatnonzero(r.row_task == 1)[:6]  # steps 13, 14 of task 1 at 0, 20, -30 deg
+    check_consistent_rows_are_evals_front_end(r, policy, rows, image_of)
+
+
+def test_recipe_flags_are_checked(store, demos):
+    from savla_cli.errors import UserError
+
+    rr = hand_rerender(store, demos, [0.0, 20.0])
+    canon = random_canon(store, plane_camera())
+    with pytest.raises(UserError, match="--rerendered"):
+        cache_features.run(store, demos, **KW, recipe="consistent")
+    with pytest.raises(UserError, match="--recipe consistent"):
+        cache_features.run(store, demos, **KW, rerendered=rr, canon=canon)
+    with pytest.raises(UserError, match="--canon"):
+        cache_features.run(store, demos, **KW, rerendered=rr, recipe="consistent")
+    with pytest.raises(UserError, match="pick one"):
+        cache_features.run(store, demos, **KW, rerendered=rr, augment_warped=1)
+    with pytest.raises(UserError, match="--recipe"):
+        cache_features.run(store, demos, **KW, recipe="nope")
 
 
 def test_cli_cache_features(store, demos, capsys):

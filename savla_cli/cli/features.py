@@ -22,8 +22,9 @@ def _floats(text: str, flag: str, n: int) -> list[float]:
 
 @app.command("cache-features", rich_help_panel=PIPELINE)
 def cache_features(
-    demos: Annotated[str, typer.Option("--demos", help="Demos artifact (name, id or id prefix) to encode.",
-                                       show_default=False)],
+    demos: Annotated[Optional[str], typer.Option("--demos", help="Demos artifact (name, id or id prefix) to encode "
+                                                 "(default with --rerendered: the demos it re-rendered).",
+                                                 show_default=False)] = None,
     backbone: Annotated[str, typer.Option("--backbone", help="Frozen backbone: default (DINOv2 layer 8 + MiniLM, "
                                           "offline), eagle (GR00T N1.5 backbone, needs --eagle-path), tiny (tests).")] = "default",
     eagle_path: Annotated[Optional[str], typer.Option("--eagle-path", help="Local GR00T N1.5 / Eagle checkpoint "
@@ -40,8 +41,16 @@ def cache_features(
                                                 "U(-30, 30) deg: image warped by the plane homography, state and "
                                                 "actions rotated exactly.")] = 0,
     augment_seed: Annotated[int, typer.Option("--augment-seed", help="Seed of the augmentation angles.")] = 0,
-    rerendered: Annotated[Optional[str], typer.Option("--rerendered", help="Rerender artifact to take rotated "
-                                                      "frames from (not available yet).", show_default=False)] = None,
+    rerendered: Annotated[Optional[str], typer.Option("--rerendered", help="Rerender artifact: add one copy of each "
+                                                      "frame per non-zero angle it rendered (its image, its rotated "
+                                                      "state and actions); the recorded frames stay in.",
+                                                      show_default=False)] = None,
+    recipe: Annotated[str, typer.Option("--recipe", help="paper: the frames as given; consistent: canonicalization-"
+                                        "consistent training, every --rerendered view (and the recording) through "
+                                        "eval's front end warp(x, H(theta_hat)) with --canon's theta_hat.")] = "paper",
+    consistent_angle: Annotated[str, typer.Option("--consistent-angle", help="--recipe consistent: estimated "
+                                                  "(--canon's theta_hat) or true (warp with the rendered angle; "
+                                                  "no --canon).")] = "estimated",
     threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: min(2, CPUs)).",
                                                    show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
@@ -50,7 +59,11 @@ def cache_features(
     from stages import cache_features as stage
 
     store = get_store(data_dir)
-    art_demos = store.resolve(demos, kind="demos", flag="--demos")
+    art_rr = store.resolve(rerendered, kind="rerender", flag="--rerendered") if rerendered else None
+    if demos is None and art_rr is None:
+        raise UserError("--demos REF is needed (or --rerendered REF, whose demos are then used)")
+    art_demos = (store.resolve(demos, kind="demos", flag="--demos") if demos is not None
+                 else store.get(art_rr.inputs["demos"]))
     options: dict = {}
     if backbone == "eagle":
         if not eagle_path:
@@ -62,7 +75,7 @@ def cache_features(
                     batch_size=batch_size, c_ws=_floats(c_ws, "--c-ws", 3) if c_ws else None,
                     augment_warped=augment_warped, seed=augment_seed,
                     canon=store.resolve(canon, flag="--canon") if canon else None,
-                    rerendered=store.resolve(rerendered, flag="--rerendered") if rerendered else None,
+                    rerendered=art_rr, recipe=recipe, consistent_angle=consistent_angle,
                     threads=threads, name=name, force=force)
     m = art.metrics
     fps = m.get("frames_per_s")
