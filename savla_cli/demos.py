@@ -60,6 +60,11 @@ def _h5py():
     return h5py
 
 
+def open_h5(path: Path | str, mode: str = "r"):
+    """An `h5py.File` (h5py imported lazily); use as a context manager."""
+    return _h5py().File(path, mode)
+
+
 def _bad(path: Path, what: str) -> UserError:
     return UserError(f"{path}: {what}")
 
@@ -170,6 +175,11 @@ def validate_demo_file(path: Path | str) -> TaskFileInfo:
 
 def _str(v: Any) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def attr_str(v: Any) -> str:
+    """An HDF5 string attribute as `str` (h5py returns `bytes` or `str` depending on how it was written)."""
+    return _str(v)
 
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")

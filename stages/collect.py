@@ -23,7 +23,7 @@ from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
 
 STAGE = "collect"
-VERSION = 1
+VERSION = 2  # 2: hard resets for demo layouts, grasp retries
 CAMERA_KEYS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 
 
@@ -156,7 +156,7 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
         raise UserError("--demos-per-task: must be at least 1")
     params = {"suite": suite, "tasks": list(tasks), "demos_per_task": demos_per_task, "seed": seed,
               "image_size": image_size, "layout_radius": radius, "max_attempts_per_demo": max_attempts_per_demo,
-              "expert": "pick-place-v1"}
+              "expert": "pick-place-v2"}
     max_attempts = int(np.ceil(max_attempts_per_demo * demos_per_task)) + 2
 
     def work(tmp: Path, ctx: BuildContext) -> dict:

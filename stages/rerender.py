@@ -50,14 +50,13 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
-    h5py = D._h5py()
     frames = 0
     with td.open() as src:
         size = int(src[f"data/{td.demos[0]}/obs/agentview_rgb"].shape[1])
         env = make_env(suite, task_index, image_size=size, render=True, cameras=("agentview",))
         tmp = out.with_name(f".{out.name}.tmp")
         try:
-            with h5py.File(tmp, "w") as f:
+            with D.open_h5(tmp, "w") as f:
                 f.attrs["rotations_deg"] = np.asarray(rotations, dtype=np.float64)
                 f.attrs["image_size"] = size
                 f.attrs["source"] = td.file.name
@@ -66,7 +65,7 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
                     states = np.asarray(g["states"], dtype=np.float64)
                     actions = np.asarray(g["actions"], dtype=np.float64)
                     if "model_file" in g.attrs:
-                        env.reset_from_model_xml(D._str(g.attrs["model_file"]))
+                        env.reset_from_model_xml(D.attr_str(g.attrs["model_file"]))
                     T = len(states)
                     imgs = np.zeros((len(rotations), T, size, size, 3), dtype=np.uint8)
                     s8 = np.zeros((len(rotations), T, 8))

@@ -3,6 +3,13 @@ pick-and-place tasks of LIBERO-Goal. It reads the task's goal (In/On obj target)
 moves the grip site through waypoints with a saturated proportional controller, and succeeds by
 the env's own check. It must not look at images; it is only for making demonstrations.
 
+Grasps: candidates (hand yaw, whole-object or rim grasp, open or pre-shaped fingers) are ranked
+by how much of the gripper's collision volume, swept down to the grasp, would enter other
+objects or fixtures (a bowl in an open drawer needs the fingers pre-closed to fit between the
+bowl and the drawer walls). A grasp counts when both fingers touch the object after closing and
+after a short lift that raised it; on a miss the hand opens, rises and tries the next candidate
+(`ExpertConfig.grasp_tries`).
+
 Deterministic given (seed, init state): the only randomness is a seeded generator for the small
 Gaussian action noise and the waypoint jitter that make demonstrations diverse.
 """
@@ -34,7 +41,8 @@ def covered(suite: str, task_index: int) -> bool:
 class ExpertConfig:
     noise: float = 0.03  # std of Gaussian noise on the position action (action units)
     jitter: float = 0.004  # std (m) of the random offset of grasp and release waypoints
-    max_steps: int = 400
+    max_steps: int = 600
+    grasp_tries: int = 3  # grasp attempts (a detected miss opens, rises and tries the next candidate)
     settle_steps: int = 10  # like the 10 no-op wait steps of LIBERO evaluation
     settle_after_success: int = 5  # steps recorded after success with the gripper open
 
@@ -92,6 +100,153 @@ class _Body:
             pts.append(d.geom_xpos[g] + (c + signs * h) @ R.T)
         return np.concatenate(pts)
 
+
+def _finger_geoms(env: LiberoEnv) -> tuple[set[int], set[int]]:
+    """Collision geom ids of the left and right finger (finger and pad) of the gripper."""
+    groups = env.raw.env.robots[0].gripper.important_geoms
+    m = env.sim.model
+    return tuple({m.geom_name2id(n) for n in groups[k]} for k in ("left_finger", "right_finger"))
+
+
+def _touching(env: LiberoEnv, fingers: tuple[set[int], set[int]], obj: "_Body") -> tuple[bool, bool]:
+    """Whether the left / right finger is in contact with the object's geoms."""
+    d = env.sim.data._data
+    geoms = set(obj.geoms)
+    out = [False, False]
+    for i in range(d.ncon):
+        c = d.contact[i]
+        g1, g2 = int(c.geom1), int(c.geom2)
+        for k in (0, 1):
+            if (g1 in fingers[k] and g2 in geoms) or (g2 in fingers[k] and g1 in geoms):
+                out[k] = True
+    return out[0], out[1]
+
+
+def _obstacle_boxes(bodies: list["_Body"], margin: float = 0.002) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oriented boxes (centres (B, 3), rotations (B, 3, 3), half sizes (B, 3)) of the bodies'
+    collision geoms' local bounding boxes, inflated by `margin`."""
+    cs, Rs, hs = [], [], []
+    for b in bodies:
+        m, d = b.env.sim.model._model, b.env.sim.data._data
+        for g in b.geoms:
+            R = d.geom_xmat[g].reshape(3, 3)
+            cs.append(d.geom_xpos[g] + R @ m.geom_aabb[g][:3])
+            Rs.append(R)
+            hs.append(m.geom_aabb[g][3:] + margin)
+    if not cs:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.array(cs), np.array(Rs), np.array(hs)
+
+
+def _box_points(lo: np.ndarray, hi: np.ndarray, step: float = 0.012) -> np.ndarray:
+    """Points on the surface of the axis-aligned box [lo, hi], about `step` apart."""
+    axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / step)) + 1)) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    on_face = np.any(np.isclose(grid, lo) | np.isclose(grid, hi), -1)
+    return grid[on_face]
+
+
+class _HandModel:
+    """The gripper's collision volume as points in the grip-site frame (fingers open), measured
+    from the sim: the hand box and the two finger boxes, the latter movable along the closing
+    axis (site x) for a pre-shaped opening."""
+
+    def __init__(self, env: LiberoEnv):
+        m, d = env.sim.model._model, env.sim.data._data
+        robot = env.raw.env.robots[0]
+        site = robot.eef_site_id
+        p, Rs = d.site_xpos[site], d.site_xmat[site].reshape(3, 3)
+        self.R_site = Rs.copy()
+        groups = robot.gripper.important_geoms
+        finger_ids = [{env.sim.model.geom_name2id(n) for n in groups[k]} for k in ("left_finger", "right_finger")]
+        signs = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=float)
+        self.hand, self.fingers = [], [[], []]
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            name = m.body(body).name
+            if not name.startswith(robot.gripper.naming_prefix) or not (m.geom_contype[g] or m.geom_conaffinity[g]):
+                continue
+            R = d.geom_xmat[g].reshape(3, 3)
+            corners = (d.geom_xpos[g] + (m.geom_aabb[g][:3] + signs * m.geom_aabb[g][3:]) @ R.T - p) @ Rs
+            box = (corners.min(0), corners.max(0))
+            for k in (0, 1):
+                if g in finger_ids[k]:
+                    self.fingers[k].append(box)
+                    break
+            else:
+                self.hand.append(box)
+        q = env.robot_arrays()["gripper_qpos"]
+        self.opening = float(abs(q[0] - q[1]))  # pad-to-pad opening (m) when open
+
+    def points(self, opening: float | None, sweep: float) -> np.ndarray:
+        """Site-frame points of the hand and fingers (closed to `opening`, None = open), each box
+        swept up by `sweep` (m; site -z is world up) to cover the vertical descent."""
+        shift = 0.0 if opening is None else max(0.0, (self.opening - opening) / 2)
+        out = []
+        for boxes, sign in ((self.hand, 0.0), (self.fingers[0], None), (self.fingers[1], None)):
+            for lo, hi in boxes:
+                lo, hi = lo.copy(), hi.copy()
+                if sign is None:  # move the finger towards the centre along x
+                    dx = -shift if (lo[0] + hi[0]) > 0 else shift
+                    lo[0] += dx
+                    hi[0] += dx
+                lo[2] -= sweep
+                out.append(_box_points(lo, hi))
+        return np.concatenate(out)
+
+
+def _collisions(points_world: np.ndarray, boxes) -> int:
+    """Number of points inside any of the oriented boxes."""
+    c, R, h = boxes
+    centre, radius = points_world.mean(0), np.linalg.norm(np.ptp(points_world, 0)) / 2
+    near = np.linalg.norm(c - centre, axis=-1) <= radius + np.linalg.norm(h, axis=-1)
+    c, R, h = c[near], R[near], h[near]
+    if not len(c):
+        return 0
+    local = np.einsum("pbi,bij->pbj", points_world[:, None, :] - c[None], R)
+    return int(np.any(np.all(np.abs(local) <= h[None], -1), -1).sum())
+
+
+RIM_OPENING = 0.045  # pad-to-pad opening (m) a rim grasp pre-shapes to, for tight spots
+
+
+def _grasp_candidates(obj: "_Body", others: list["_Body"], eef: np.ndarray, hand: _HandModel,
+                      R_start: np.ndarray) -> list[tuple]:
+    """Grasp candidates (score, phi, grip-site point, rim?, opening) best first: the fingers
+    close along u = Rz(phi) y; an object that fits the opening is grasped across its middle,
+    otherwise by its rim on either side, open or pre-shaped to RIM_OPENING. The score counts
+    points of the hand's volume, swept 8 cm up from the grasp, inside other objects' and
+    fixtures' collision boxes, then prefers whole-object grasps, the open hand, small turns and
+    the rim side nearer the hand."""
+    lo, hi = obj.aabb()
+    size = hi - lo
+    centre = obj.pos.copy()
+    centre[:2] = (lo[:2] + hi[:2]) / 2
+    pts = obj.corners()
+    boxes = _obstacle_boxes(others)
+    clouds = {o: hand.points(o, 0.08) for o in (None, RIM_OPENING)}
+    out = []
+    for phi in np.radians([0, 20, -20, 45, -45, 70, -70, 90]):
+        u = rz(phi)[:2, 1]
+        w = np.array([-u[1], u[0]])
+        width = np.ptp(pts[:, :2] @ u)
+        rim = width > OPENING
+        if rim and np.ptp(pts[:, :2] @ w) <= OPENING:
+            continue  # turning the hand would fit it
+        R_site = rz(phi) @ hand.R_site  # the hand turns with R_hold = Rz(phi) R_start
+        for side in ((1.0, -1.0) if rim else (0.0,)):
+            for opening in ((None, RIM_OPENING) if rim else (None,)):
+                g = centre.copy()
+                if rim:
+                    g[:2] += side * (width / 2 - 0.012) * u
+                    g[2] = hi[2] - 0.02
+                else:
+                    g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+                hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
+                score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]))
+                out.append((score, phi, g, rim, opening))
+    out.sort(key=lambda c: c[0])
+    return out
 
 def _goal(env: LiberoEnv) -> tuple[str, str, str]:
     goal = env.raw.env.parsed_problem["goal_state"]
@@ -168,55 +323,67 @@ class PickPlaceExpert:
                 _, done = act(p, grip_cmd, gain=0.0)
             return done
 
-        def finish(success: bool, reason: str) -> Episode:
-            return Episode(success, np.array(actions), np.array(states), len(actions), reason)
+        def finish(success: bool, reason: str, info: dict | None = None) -> Episode:
+            return Episode(success, np.array(actions), np.array(states), len(actions), reason, info or {})
 
         # --- grasp: fingers close along u = Rz(phi) y; choose phi so the object fits the
         # opening (or, if nothing fits, pinch its rim) and the 20 cm palm clears its neighbours.
-        lo, hi = obj.aabb()
-        size = hi - lo
-        eef = env.robot_arrays()["eef_pos"]
-        centre = obj.pos.copy()
-        centre[:2] = (lo[:2] + hi[:2]) / 2
-        pts = obj.corners()
+        # A grasp is checked by finger contacts (both fingers touching the object) after
+        # closing and after a short lift that must raise the object; on a miss the hand opens,
+        # rises and tries the next candidate, recomputed from the object's current pose.
         others = [b for b in (_Body(env, n) for n in {**raw.objects_dict, **raw.fixtures_dict}) if b.name != obj.name]
-        obstacles = np.concatenate([b.corners() for b in others]) if others else np.zeros((0, 3))
-        best = None
-        for phi in np.radians([0, 20, -20, 45, -45, 70, -70, 90]):
-            u = rz(phi)[:2, 1]
-            w = np.array([-u[1], u[0]])
-            width = np.ptp(pts[:, :2] @ u)
-            rim = width > OPENING
-            if rim and np.ptp(pts[:, :2] @ w) <= OPENING:
-                continue  # turning the hand would fit it
-            for side in ((1.0, -1.0) if rim else (0.0,)):
-                g = centre.copy()
-                if rim:
-                    g[:2] += side * (width / 2 - 0.012) * u
-                    g[2] = hi[2] - 0.02
-                else:
-                    g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
-                rel = obstacles - g
-                hit = (np.abs(rel[:, :2] @ u) < 0.11) & (np.abs(rel[:, :2] @ w) < 0.045) & (rel[:, 2] > 0.02)
-                score = (int(hit.sum()), rim, abs(phi), -side * np.sign(eef[1] - g[1]))
-                if best is None or score < best[0]:
-                    best = (score, phi, g)
-        _, phi, grasp = best
-        R_hold = rz(phi) @ R_hold
-        grasp[:2] += rng.normal(0, self.cfg.jitter, 2)
-        clear = max(hi[2], eef[2] - 0.25) + 0.08
-        above = lambda: np.array([grasp[0], grasp[1], max(clear, grasp[2] + 0.10)])  # noqa: E731
-
-        move(lambda: np.array([eef[0], eef[1], max(eef[2], above()[2])]), grip, max_steps=30)
-        move(above, grip, tol=0.008)
-        move(lambda: grasp, grip, tol=0.005, max_steps=60)
-        grip = GRIP_CLOSE
-        hold(grip, 12)
-        z0 = obj.aabb()[0][2]
-        lift = env.robot_arrays()["eef_pos"] + np.array([0, 0, 0.08])
-        move(lambda: lift, grip, tol=0.01, max_steps=30)
-        if obj.aabb()[0][2] - z0 < 0.03:
-            return finish(False, "grasp missed")
+        fingers = _finger_geoms(env)
+        hand = _HandModel(env)
+        R_start = R_hold
+        trace = []
+        held = False
+        for attempt in range(self.cfg.grasp_tries):
+            if len(actions) >= self.cfg.max_steps:
+                break
+            eef = env.robot_arrays()["eef_pos"]
+            lo, hi = obj.aabb()
+            cands = _grasp_candidates(obj, others, eef, hand, R_start)
+            score, phi, grasp, rim, opening = cands[min(attempt, len(cands) - 1)]
+            R_hold = rz(phi) @ R_start
+            grasp = grasp.copy()
+            grasp[:2] += rng.normal(0, self.cfg.jitter, 2)
+            clear = max(hi[2], eef[2] - 0.25) + 0.08
+            above = lambda: np.array([grasp[0], grasp[1], max(clear, grasp[2] + 0.10)])  # noqa: E731
+            grip = GRIP_OPEN
+            if attempt:
+                hold(grip, 6)
+            move(lambda: np.array([eef[0], eef[1], max(eef[2], above()[2])]), grip, max_steps=30)
+            move(above, grip, tol=0.008)
+            if opening is not None:  # pre-shape: close to the opening, then hold the fingers
+                for _ in range(8):
+                    q = env.robot_arrays()["gripper_qpos"]
+                    if abs(q[0] - q[1]) <= opening:
+                        break
+                    act(above(), GRIP_CLOSE)
+                grip = 0.0
+            move(lambda: grasp, grip, tol=0.005, max_steps=60)
+            reached = env.robot_arrays()["eef_pos"]
+            grip = GRIP_CLOSE
+            hold(grip, 12)
+            touch = _touching(env, fingers, obj)
+            z0 = obj.aabb()[0][2]
+            lift = env.robot_arrays()["eef_pos"] + np.array([0, 0, 0.08])
+            move(lambda: lift, grip, tol=0.01, max_steps=30)
+            rose = obj.aabb()[0][2] - z0
+            trace.append({"phi_deg": round(float(np.degrees(phi)), 1), "rim": bool(rim), "opening": opening,
+                          "hits": score[0],
+                          "grasp": np.round(grasp, 4).tolist(), "reached": np.round(reached, 4).tolist(),
+                          "touch": touch, "touch_lifted": _touching(env, fingers, obj), "rose": round(float(rose), 4)})
+            if all(touch) and all(_touching(env, fingers, obj)) and rose > 0.03:
+                held = True
+                break
+            grip = GRIP_OPEN
+            hold(grip, 6)
+            up = env.robot_arrays()["eef_pos"] + np.array([0, 0, 0.06])
+            move(lambda: up, grip, tol=0.01, max_steps=15)
+        info = {"grasp_tries": trace}
+        if not held:
+            return finish(False, "grasp missed", info)
 
         # --- carry: the held object's origin over the target, its bottom above the holder
         t_lo, t_hi = holder.aabb() if holder is not None else (None, None)
@@ -249,11 +416,11 @@ class PickPlaceExpert:
         if not done:
             done = hold(grip, 10) or env.check_success()
         if not done:
-            return finish(False, "not placed")
+            return finish(False, "not placed", info)
         hold(grip, self.cfg.settle_after_success)
         if not env.check_success():
-            return finish(False, "undone after release")
-        return finish(True, "ok")
+            return finish(False, "undone after release", info)
+        return finish(True, "ok", info)
 
 
 # --- demonstration layouts ---------------------------------------------------------------
