@@ -171,7 +171,8 @@ class Rerendered:
 
 def apply_rerendered(src: Rerendered, episodes: dict, steps: dict, rows: dict, c_ws: np.ndarray) -> dict:
     """Give the re-rendered copies rerender's own rotated state (`states8`) and check that its
-    `actions` are the rows' (the reader rotates chunks by rows/theta). Returns the deviations."""
+    `actions` are the rows' (the reader rotates chunks by rows/theta). Returns the deviations:
+    of the actions, and of the typed states8 from the recorded state rotated by R_z(theta)."""
     copy, step = rows["copy"], rows["step"]
     state = rows["state_raw"]
     act_dev = state_dev = 0.0
@@ -188,9 +189,10 @@ def apply_rerendered(src: Rerendered, episodes: dict, steps: dict, rows: dict, c
             r = np.flatnonzero(in_ep & (copy == k))  # ordered by step
             ri, t = src.rot_index[k], step[r] - start
             act_dev = max(act_dev, float(np.abs(acts[ri, t] - rows["action_raw"][r]).max()))
-            rotated = state[r].copy()
+            # compared typed (rotation matrices): axis-angle flips sign near pi between recorders
+            want, got = typed_state(state[r], c_ws[ti]), typed_state(s8[ri, t], c_ws[ti])
+            state_dev = max(state_dev, *(float(np.abs(a - b).max()) for a, b in zip(want, got)))
             state[r] = s8[ri, t]
-            state_dev = max(state_dev, float(np.abs(state[r] - rotated).max()))
     if act_dev > _ACTION_TOL:
         raise UserError(f"--rerendered: its actions differ from the demos' actions rotated by R_z(theta) by up to "
                         f"{act_dev:.3g}; it was made from other demos or by another rotation convention")

@@ -233,7 +233,12 @@ def hand_rerender(store, demos, rotations, *, sign=1.0):
 
 
 def rerender_arrays(art, task_file, demo):
-    with h5py.File(art.path / "tasks" / f"{task_file.stem}_rerender.hdf5", "r") as f:
+    """(agentview_rgb, states8, actions) of one demo in a rerender artifact, found by its index."""
+    import json
+
+    index = json.loads((art.path / "index.json").read_text())
+    rel = next(e["file"] for e in index["tasks"] if e["source"] == task_file.name)
+    with h5py.File(art.path / rel, "r") as f:
         g = f[f"data/{demo}"]
         return g["agentview_rgb"][()], g["states8"][()], g["actions"][()]
 
@@ -256,7 +261,9 @@ def check_rows_match_rerender(r, rr, tasks, horizon=4):
         idx = np.minimum(np.arange(t, t + horizon), T - 1)
         if r.rows["copy"][i] == 0:
             assert r.rows["theta"][i] == 0 and np.array_equal(b["state_raw"][i], r.steps["state_raw"][s])
-            np.testing.assert_allclose(b["state_raw"][i], s8[ri, t], atol=1e-12)
+            c = r.c_ws[ti]  # the recording vs rerender's observed state: same pose, axis-angle may flip near pi
+            for x, y in zip(typed_state(b["state_raw"][i], c), typed_state(s8[ri, t], c)):
+                np.testing.assert_allclose(x, y, atol=1e-4)
         else:
             assert np.array_equal(b["state_raw"][i], s8[ri, t])
         np.testing.assert_allclose(b["action_raw"][i], acts[ri, idx], rtol=0, atol=1e-12)
@@ -406,6 +413,24 @@ def test_cli_cache_features(store, demos, capsys):
     assert e.value.code == 2 and "--c-ws" in capsys.readouterr().err
 
 
+def test_cli_rerendered_takes_its_demos_and_the_consistent_recipe(store, demos, capsys):
+    from savla_cli.cli import main
+
+    rr = hand_rerender(store, demos, [0.0, 15.0])
+    base = ["cache-features", "--rerendered", rr.id[:10], "--backbone", "tiny", "--c-ws", "0,0,0.9",
+            "--data-dir", str(store.root)]
+    try:
+        main(base + ["--name", "rr"])
+    except SystemExit as e:
+        assert (e.code or 0) == 0
+    assert "52 frames x 40 tokens" in capsys.readouterr().out
+    feats = store.resolve("rr")
+    assert feats.inputs["demos"] == demos.id and feats.inputs["rerendered"] == rr.id
+    with pytest.raises(SystemExit) as e:
+        main(base + ["--recipe", "consistent"])
+    assert e.value.code == 2 and "--canon" in capsys.readouterr().err
+
+
 def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
     from savla_cli.canon import Canonicalizer
     from savla_cli.canon.geometry import warp
@@ -432,3 +457,39 @@ def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
     view = warp(tp, cam.homography(expect))
     tok = get_backbone("tiny").encode(view, wr, tasks[0].language).frame_tokens[0].numpy()
     assert np.allclose(r.frame_tokens([0])[0][0].astype(np.float32), tok, atol=2e-3)
+
+
+@pytest.mark.slow
+def test_consistent_recipe_on_a_real_rerender_is_evals_front_end(tmp_path):
+    """Collect 1 demo in LIBERO, rerender it at 0 and 20 deg, cache consistent features: rows
+    carry rerender's states/actions and the tokens eval's Policy computes from the same views."""
+    pytest.importorskip("libero.libero")
+    from savla_cli import demos as D
+    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.store import Store
+    from stages import collect, rerender
+
+    store = Store(tmp_path / "data")
+    demos = collect.run(store, suite="libero_object", tasks=[3], demos_per_task=1, seed=0, image_size=32)
+    rr = rerender.run(store, demos, rotations=[0.0, 20.0])
+    (td,) = D.load_demos(store, demos)
+    cam = PlaneCamera.from_dict(cache_features.sim_geometry(td, 32)["camera"])
+    canon = random_canon(store, cam)
+    art = cache_features.run(store, demos, backbone="tiny", rows_per_part=64, batch_size=8, progress=False,
+                             bench_batches=0, canon=canon, rerendered=rr, recipe="consistent")
+    r = FeatureReader(art.path)
+    T = int(r.episodes["length"][0])
+    assert len(r) == 2 * T and np.allclose(r.c_ws[0], cam.c_ws)
+    assert art.metrics["rerender_action_max_dev"] <= 1e-12 and art.metrics["rerender_state_max_dev"] < 1e-4
+    check_rows_match_rerender(r, rr, [td])
+    imgs, _, _ = rerender_arrays(rr, td.file, "demo_0")
+    policy = eval_policy(store, canon, r.camera(0), "learned", td.language)
+
+    def image_of(i):
+        t = r.steps["t"][r.rows["step"][i]]
+        with td.open() as f:
+            wr = f["data/demo_0/obs/eye_in_hand_rgb"][t][::-1]
+        return np.ascontiguousarray(imgs[r.rows["copy"][i], t][::-1]), wr  # copy k = rotations_deg[k]
+
+    rows = np.flatnonzero(r.rows["step"] == T // 2)  # a mid-episode frame at 0 and 20 deg
+    check_consistent_rows_are_evals_front_end(r, policy, rows, image_of)
