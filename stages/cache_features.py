@@ -11,9 +11,10 @@ Rows are the recorded frames (copy 0), each optionally followed by rotated copie
   recording stays in as copy 0, as with warped copies: rerender's 0 degree render is that frame.
 With a canonicalizer (`canon`), every third-person image goes through eval's front end
 (`savla_cli.frontend.front_end`: theta_hat, then warp(x, H(theta_hat))) before the backbone, and
-theta_hat is kept. recipe="consistent" (issue 8) is that front end applied to the re-rendered
-rows: the head trains on the views it meets at test time; `consistent_angle="true"` warps with
-the true angle instead of theta_hat (the front end's oracle-angle mode).
+theta_hat is kept. recipe="consistent" (issue 8) is that front end applied to every row of the
+re-rendered set (the recording included: eval canonicalizes at 0 degrees too), so the head trains
+on the views it meets at test time; `consistent_angle="true"` warps with the true angle instead
+of theta_hat (the front end's oracle-angle mode).
 Work is written in parts of `rows_per_part` rows; an interrupted build resumes at the first
 missing part. The format is documented in `savla_cli/features.py`.
 """
@@ -157,7 +158,7 @@ class Rerendered:
 
     def file(self, ti: int):
         if ti not in self._files:
-            self._files[ti] = D._h5py().File(self.paths[ti], "r")
+            self._files[ti] = D.open_h5(self.paths[ti], "r")
         return self._files[ti]
 
     def c_ws(self, ti: int) -> np.ndarray:
