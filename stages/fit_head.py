@@ -225,20 +225,23 @@ def _ddp_loss(model, head, b, gen):
                               b["c_mask"], gen)
 
 
-def head_config(reader, overrides: dict):
-    """HeadConfig with the paper's defaults, cond_dim from the features, and the given overrides."""
+def head_config(reader, overrides: dict, match_budget: bool = False):
+    """HeadConfig with the paper's defaults, cond_dim from the features, and the given overrides;
+    with `match_budget` the baseline's head width is chosen so that both heads have the same
+    parameter count at this cond_dim, as the paper matches them (100.8 M vs 103.3 M)."""
     from savla_cli.heads_io import config_from_dict
-    from savla_cli.models import HeadConfig
+    from savla_cli.models import HeadConfig, budget_matched
 
     d = asdict(HeadConfig())
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["cond_dim"] = reader.dim
-    return config_from_dict(d)
+    cfg = config_from_dict(d)
+    return budget_matched(cfg) if match_budget else cfg
 
 
 def run(store: Store, features: Artifact, *, head: str = "savla", config: dict | None = None,
-        train_config: TrainConfig | None = None, device: str | None = None, name: str | None = None,
-        force: bool = False, progress: bool = True) -> Artifact:
+        train_config: TrainConfig | None = None, match_budget: bool = True, device: str | None = None,
+        name: str | None = None, force: bool = False, progress: bool = True) -> Artifact:
     import torch
 
     from savla_cli.features import FeatureReader
@@ -256,7 +259,7 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
         raise UserError(f"--checkpoints: {bad} outside 1-{tc.steps} (--steps)")
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     reader = FeatureReader(features.path, preload=_fits_in_memory(features))
-    cfg = head_config(reader, config or {})
+    cfg = head_config(reader, config or {}, match_budget=match_budget)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     tc_dict = asdict(tc)

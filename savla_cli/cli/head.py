@@ -11,7 +11,7 @@ from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, ou
 
 PRESETS = {
     "paper": {},  # HeadConfig defaults: L = 16, C0 = C1 = 256, 8 heads, T_p = 16 (Sec. V)
-    # trains on a laptop CPU; budget-matched at the default backbone's D0 = 384 (2.14 M vs 2.18 M)
+    # trains on a laptop CPU (~2 M parameters at the default backbone's D0 = 384)
     "cpu": {"depth": 4, "c0": 128, "c1": 128, "heads": 4, "ffn_mult": 2.0,
             "groot_heads": 4, "groot_head_dim": 16, "groot_mlp_hidden": 256},
 }
@@ -57,6 +57,9 @@ def fit_head(
     checkpoints: Annotated[Optional[str], typer.Option("--checkpoints", help="Also keep checkpoints at these steps, "
                                                        "e.g. 20000,40000 (the last step is always kept).",
                                                        show_default=False)] = None,
+    match_budget: Annotated[bool, typer.Option("--match-budget/--no-match-budget", help="Choose the baseline's "
+                                               "per-head width so both heads have the same parameter count at "
+                                               "the features' width, as the paper does.")] = True,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu or cuda. Default: cuda if available.",
                                                   show_default=False)] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only print both heads' parameter counts at this "
@@ -75,15 +78,15 @@ def fit_head(
     store = get_store(data_dir)
     feats = store.resolve(features, kind="features", flag="--features") if features else None
     if dry_run:
-        print_param_counts(overrides, feats, store)
+        print_param_counts(overrides, feats, store, match_budget)
         return
     if feats is None:
         raise UserError("--features: required (a features artifact from cache-features)")
     tc = stage.TrainConfig(steps=steps, batch=batch, lr=lr, weight_decay=weight_decay, warmup=warmup, seed=seed,
                            checkpoints=_int_list(checkpoints, "--checkpoints"),
                            save_every=max(1, min(500, steps // 10 or 1)))
-    art = stage.run(store, feats, head=head, config=overrides, train_config=tc, device=device, name=name,
-                    force=force)
+    art = stage.run(store, feats, head=head, config=overrides, train_config=tc, match_budget=match_budget,
+                    device=device, name=name, force=force)
     if art is None:  # a non-zero torchrun rank: rank 0 reports
         return
     m = art.metrics
@@ -94,9 +97,9 @@ def fit_head(
     report(art, store)
 
 
-def print_param_counts(overrides: dict, feats, store) -> None:
+def print_param_counts(overrides: dict, feats, store, match_budget: bool) -> None:
     from savla_cli.heads_io import config_from_dict
-    from savla_cli.models import HEADS, HeadConfig, param_count
+    from savla_cli.models import HEADS, HeadConfig, budget_matched, param_count
 
     cond_dim = 384  # the default backbone's D0 (DINOv2 ViT-S / MiniLM)
     if feats is not None:
@@ -110,9 +113,9 @@ def print_param_counts(overrides: dict, feats, store) -> None:
     for h in HEADS:
         t.add_column(f"{h} head", justify="right")
     t.add_column("ratio groot/savla", justify="right")
+    this = config_from_dict({**asdict(HeadConfig()), **overrides, "cond_dim": cond_dim})
     rows = [("paper (cond_dim 2048)", HeadConfig()),
-            (f"this run (cond_dim {cond_dim})", config_from_dict({**asdict(HeadConfig()), **overrides,
-                                                                  "cond_dim": cond_dim}))]
+            (f"this run (cond_dim {cond_dim})", budget_matched(this) if match_budget else this)]
     for label, cfg in rows:
         n = {h: param_count(cls, cfg) for h, cls in HEADS.items()}
         t.add_row(label, *[f"{n[h] / 1e6:.2f}" for h in HEADS], f"{n['groot'] / n['savla']:.3f}")
