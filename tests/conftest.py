@@ -47,6 +47,22 @@ def make_official_file(path: Path, *, demos: int = 3, steps: int = 5, size: int 
     return path
 
 
+def plane_camera(size: int = 32, c_ws=(0.0, 0.0, 0.9)):
+    """A synthetic oblique pinhole camera (fovy 45 deg) looking at c_ws on the plane z = c_ws[2]."""
+    from savla_cli.canon.geometry import PlaneCamera
+
+    c_ws = np.asarray(c_ws, float)
+    pos = c_ws + np.array([0.9, 0.0, 0.7])
+    fwd = (c_ws - pos) / np.linalg.norm(c_ws - pos)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    f = 0.5 * size / np.tan(np.radians(22.5))
+    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
+    return PlaneCamera(K=K, R_wc=np.stack([right, down, fwd], 1), position=pos, plane_z=float(c_ws[2]),
+                       c_ws=c_ws, width=size, height=size)
+
+
 @pytest.fixture
 def store(tmp_path):
     from savla_cli.store import Store

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_official_file
+from conftest import make_official_file, plane_camera
 from savla_cli.features import FeatureReader
 from savla_cli.heads_io import load_head
 from stages import cache_features, fit_head, import_demos
@@ -20,26 +20,12 @@ TINY = {"depth": 1, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.
         "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16, "groot_future_tokens": 2}
 
 
-def plane_camera(size=16):
-    from savla_cli.canon.geometry import PlaneCamera
-
-    pos, target = np.array([0.9, 0.0, 1.6]), np.array(C_WS)
-    fwd = (target - pos) / np.linalg.norm(target - pos)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    f = 0.5 * size / np.tan(np.radians(22.5))
-    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
-    return PlaneCamera(K=K, R_wc=np.stack([right, down, fwd], 1), position=pos, plane_z=0.9,
-                       c_ws=np.array(C_WS), width=size, height=size)
-
-
 @pytest.fixture
 def features(store, tmp_path):
     d = tmp_path / "official"
     d.mkdir()
     demos = import_demos.run(store, [make_official_file(d / "a_demo.hdf5", demos=2, steps=6, seed=1)])
-    geometry = [{"c_ws": C_WS, "camera": plane_camera().to_dict()}]
+    geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}]
     return cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
                               progress=False, bench_batches=1)
 
