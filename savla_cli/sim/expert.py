@@ -225,14 +225,20 @@ def _grasp_candidates(obj: "_Body", others: list["_Body"], eef: np.ndarray, hand
     pts = obj.corners()
     boxes = _obstacle_boxes(others)
     clouds = {o: hand.points(o, 0.08) for o in (None, RIM_OPENING)}
+    # the listed turns, plus the one that closes the fingers across the object's narrowest width
+    scan = np.radians(np.arange(-90, 90, 5))
+    narrow = scan[int(np.argmin([np.ptp(pts[:, :2] @ rz(a)[:2, 1]) for a in scan]))]
+    phis = np.radians([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75, 90])
+    if np.min(np.abs(np.angle(np.exp(2j * (phis - narrow))))) > np.radians(10):
+        phis = np.append(phis, narrow)
     out = []
-    for phi in np.radians([0, 20, -20, 45, -45, 70, -70, 90]):
+    for phi in phis:
         u = rz(phi)[:2, 1]
         w = np.array([-u[1], u[0]])
         width = np.ptp(pts[:, :2] @ u)
         rim = width > OPENING
-        if rim and np.ptp(pts[:, :2] @ w) <= OPENING:
-            continue  # turning the hand would fit it
+        if rim and (np.ptp(pts[:, :2] @ w) <= OPENING or size[2] < 0.035):
+            continue  # turning the hand would fit it, or too flat to have a rim to pinch
         R_site = rz(phi) @ hand.R_site  # the hand turns with R_hold = Rz(phi) R_start
         for side in ((1.0, -1.0) if rim else (0.0,)):
             for opening in ((None, RIM_OPENING) if rim else (None,)):
@@ -245,6 +251,10 @@ def _grasp_candidates(obj: "_Body", others: list["_Body"], eef: np.ndarray, hand
                 hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
                 score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]))
                 out.append((score, phi, g, rim, opening))
+    if not out:  # nothing fits and nothing has a rim: pinch it across the narrowest width
+        g = centre.copy()
+        g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+        out.append(((0, False, False, 0.0, 0.0), narrow, g, False, None))
     out.sort(key=lambda c: c[0])
     return out
 
@@ -403,6 +413,8 @@ class PickPlaceExpert:
         move(over_target(carry_z), grip, tol=0.006, max_steps=100)
         if pred == "in" and site_target:
             release_bottom = max(env.site_pos(target_name)[2], (t_lo[2] if holder is not None else -1)) + 0.03
+        elif site_target:  # a region on a fixture (a stove plate, a rack's cradle): its own height
+            release_bottom = env.site_pos(target_name)[2] + 0.015
         else:
             release_bottom = target_top + 0.01
         move(over_target(release_bottom + grip_to_bottom), grip, tol=0.006, max_steps=60)
