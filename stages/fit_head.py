@@ -66,11 +66,12 @@ def _seed(*parts) -> int:
 class TrainingData:
     """Batches from a features artifact, typed and normalised for one head kind (as tensors)."""
 
-    def __init__(self, reader, kind: str, normalizer):
+    def __init__(self, reader, kind: str, normalizer, canonical_frame: bool = False):
         from savla_cli.backbones.base import THIRD_PERSON
         from savla_cli.canon.geometry import reference_points
 
         self.r, self.kind, self.norm = reader, kind, normalizer
+        self.canonical_frame = canonical_frame  # baseline only: state and actions into Rz(-theta_hat)
         self.tp_index = reader.layout.indices(THIRD_PERSON)
         xi0 = []
         for t in range(len(reader.language)):
@@ -87,7 +88,7 @@ class TrainingData:
     def batch(self, rows: np.ndarray, horizon: int):
         import torch
 
-        from savla_cli.geometry import rz
+        from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
         from savla_cli.policy import condition_vectors
 
         b = self.r.batch(rows, horizon=horizon)
@@ -95,8 +96,12 @@ class TrainingData:
         s_vec, s_sca, a_vec, a_sca = b["state_vec"], b["state_sca"], b["action_vec"], b["action_sca"]
         if self.kind == "savla":
             xi = np.einsum("bij,bnj->bni", rz(th), self.xi0[b["task"]])  # Eq. anchors, (B, N_3p, 3)
-        else:  # the baseline ignores C1; demo frames are its canonical frame (the wrapper acts at test time)
+        else:  # the baseline ignores C1
             xi = self.xi0[b["task"]]
+            if self.canonical_frame and np.any(th != 0):  # the full canonicalization wrapper, at training
+                R = rz(-th)  # (B, 3, 3)
+                s_vec, s_sca = typed_state(rotate_raw_state(b["state_raw"], R, b["c_ws"]), b["c_ws"])
+                a_vec, a_sca = typed_action(rotate_raw_action(b["action_raw"], R[:, None]))
         c_vec = condition_vectors(b["C0"].shape[1], self.tp_index, xi)
         f = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))  # noqa: E731
         n = self.norm
@@ -115,7 +120,8 @@ def fit_normalizer(reader, kind: str):
 
 
 def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, resume: bool = True,
-          device: str = "cpu", rank: int = 0, world: int = 1, progress: bool = True, on_step=None) -> dict:
+          device: str = "cpu", rank: int = 0, world: int = 1, progress: bool = True, on_step=None,
+          canonical_frame: bool = False) -> dict:
     """The training loop; rank 0 writes checkpoints and the resume state into `out`.
     `on_step(step, loss)` is called after every step (and may raise to interrupt)."""
     import torch
@@ -124,7 +130,7 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
     from savla_cli.models import HEADS
 
     norm = fit_normalizer(reader, kind)
-    data = TrainingData(reader, kind, norm)
+    data = TrainingData(reader, kind, norm, canonical_frame)
     torch.manual_seed(tc.seed)  # identical initial weights on every rank
     head = HEADS[kind](head_cfg).to(device)
     opt = torch.optim.AdamW(head.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay)
@@ -240,8 +246,12 @@ def head_config(reader, overrides: dict, match_budget: bool = False):
 
 
 def run(store: Store, features: Artifact, *, head: str = "savla", config: dict | None = None,
-        train_config: TrainConfig | None = None, match_budget: bool = True, device: str | None = None,
-        name: str | None = None, force: bool = False, progress: bool = True) -> Artifact:
+        train_config: TrainConfig | None = None, match_budget: bool = True, state_frame: str = "observed",
+        device: str | None = None, name: str | None = None, force: bool = False, progress: bool = True) -> Artifact:
+    """Train (or find) a head. state_frame (baseline only): "observed" trains on each row's state and
+    actions as recorded or augmented; "canonical" first rotates them by Rz(-theta_hat_row), the frame
+    the full canonicalization wrapper gives the baseline at test time (rows whose front end was the
+    canonicalizer, e.g. consistent-training features)."""
     import torch
 
     from savla_cli.features import FeatureReader
@@ -251,6 +261,11 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
 
     if head not in HEADS:
         raise UserError(f"--head: '{head}' must be one of {', '.join(HEADS)}")
+    if state_frame not in ("observed", "canonical"):
+        raise UserError(f"--state-frame: '{state_frame}' must be observed or canonical")
+    if state_frame == "canonical" and head != "groot":
+        raise UserError("--state-frame canonical is for the groot head; the SAVLA head is equivariant and "
+                        "takes the state in the observed frame with the rotated reference points")
     tc = train_config or TrainConfig()
     if tc.steps < 1 or tc.batch < 1 or tc.lr <= 0:
         raise UserError("--steps and --batch must be at least 1 and --lr positive")
@@ -265,6 +280,8 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
     tc_dict = asdict(tc)
     tc_dict["checkpoints"] = sorted(set(tc.checkpoints))
     params = {"head": head, "config": asdict(cfg), "train": tc_dict, "world_size": world}
+    if state_frame != "observed":
+        params["state_frame"] = state_frame
     backbone = {"name": reader.backbone, "options": reader.backbone_options}
     canon_id = reader.attrs.get("canon") or None
     if world > 1:
@@ -279,13 +296,14 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
         if box[0]:
             return store.get(aid) if rank == 0 else None
         if rank != 0:  # the other ranks train alongside rank 0, which alone owns the artifact
-            train(reader, head, cfg, tc, None, device=device, rank=rank, world=world, progress=False)
+            train(reader, head, cfg, tc, None, device=device, rank=rank, world=world, progress=False,
+                  canonical_frame=state_frame == "canonical")
             return None
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         t0 = time.perf_counter()
         res = train(reader, head, cfg, tc, tmp, resume=ctx.resumed, device=device, rank=rank, world=world,
-                    progress=progress)
+                    progress=progress, canonical_frame=state_frame == "canonical")
         wall = time.perf_counter() - t0
         meta = {"features": features.id, "canon": canon_id, "backbone": backbone,
                 "image_size": int(reader.layout.image_size[0]), "train": tc_dict, "step": tc.steps}

@@ -114,3 +114,27 @@ def test_ddp_ranks_hold_identical_weights(features, tmp_path):
     init = _weights(GrootHead(fit_head.head_config(FeatureReader(features.path), TINY)))
     assert torch.equal(w0, w1)  # gradients were all-reduced: the ranks stayed in lockstep
     assert not torch.equal(w0, init)  # and they did train
+
+
+def test_canonical_state_frame_undoes_the_row_rotation(store, tmp_path):
+    """Baseline with the full wrapper: a row whose front end estimated theta_hat = theta exactly is
+    trained on the recorded (unrotated) state and actions."""
+    d = tmp_path / "aug"
+    d.mkdir()
+    demos = import_demos.run(store, [make_official_file(d / "a_demo.hdf5", demos=1, steps=6, seed=4)])
+    feats = cache_features.run(store, demos, backbone="tiny", rows_per_part=8, batch_size=4, progress=False,
+                               bench_batches=1, augment_warped=1, seed=1,
+                               geometry=[{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}])
+    r = FeatureReader(feats.path)
+    r.rows["theta_hat"] = r.rows["theta"].astype(np.float32)  # a perfect canonicalizer
+    norm = fit_head.fit_normalizer(r, "groot")
+    canon = fit_head.TrainingData(r, "groot", norm, canonical_frame=True)
+    plain = fit_head.TrainingData(r, "groot", norm, canonical_frame=False)
+    copies = np.flatnonzero(r.rows["copy"] == 1)
+    originals = np.array([np.flatnonzero((r.rows["copy"] == 0) & (r.rows["step"] == r.rows["step"][i]))[0]
+                          for i in copies])
+    assert np.abs(r.rows["theta"][copies]).min() > 0
+    a, b = canon.batch(copies, 4), plain.batch(originals, 4)
+    for k in ("s_vec", "s_sca", "a_vec", "a_sca"):
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+    assert not torch.allclose(plain.batch(copies, 4)["s_vec"], b["s_vec"], atol=1e-3)

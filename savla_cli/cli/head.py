@@ -60,6 +60,10 @@ def fit_head(
     match_budget: Annotated[bool, typer.Option("--match-budget/--no-match-budget", help="Choose the baseline's "
                                                "per-head width so both heads have the same parameter count at "
                                                "the features' width, as the paper does.")] = True,
+    state_frame: Annotated[str, typer.Option("--state-frame", help="groot only: observed (train on the rows' "
+                                             "state and actions as recorded or augmented) or canonical (rotate "
+                                             "them by Rz(-theta_hat) first: the full canonicalization wrapper, for "
+                                             "features whose front end was the canonicalizer).")] = "observed",
     device: Annotated[Optional[str], typer.Option("--device", help="cpu or cuda. Default: cuda if available.",
                                                   show_default=False)] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only print both heads' parameter counts at this "
@@ -86,7 +90,7 @@ def fit_head(
                            checkpoints=_int_list(checkpoints, "--checkpoints"),
                            save_every=max(1, min(500, steps // 10 or 1)))
     art = stage.run(store, feats, head=head, config=overrides, train_config=tc, match_budget=match_budget,
-                    device=device, name=name, force=force)
+                    state_frame=state_frame, device=device, name=name, force=force)
     if art is None:  # a non-zero torchrun rank: rank 0 reports
         return
     m = art.metrics
