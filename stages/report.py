@@ -47,9 +47,11 @@ def provenance(store: Store, ev: Artifact) -> dict:
         fp = feats.params
         if fp.get("augment_warped"):
             info["augmentation"] = "warped"
-        if feats.inputs.get("rerendered") or fp.get("rerendered"):
-            info["augmentation"] = "re-rendered"
         info["recipe"] = fp.get("recipe")
+        if (feats.inputs.get("rerendered") or fp.get("rerendered")) and info["recipe"] != "consistent":
+            info["augmentation"] = "re-rendered"  # consistent training also reads re-renders, but is no augmentation
+        if hp.get("state_frame") == "canonical":
+            info["recipe"] = (info["recipe"] or "") + ("+" if info["recipe"] else "") + "canonical-frame"
         demos_id = feats.inputs.get("demos")
         while demos_id:
             demos = store.get(demos_id)
