@@ -22,13 +22,15 @@ def quickstart(
     tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0 or 0-9.")] = "0",
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Scripted demos collected per task.")] = 10,
     canon_steps: Annotated[int, typer.Option("--canon-steps", help="Training steps of the canonicalizer's scorer "
-                                             "(paper: 3,000).")] = 1000,
-    steps: Annotated[int, typer.Option("--steps", help="Training steps of each head (CPU-sized heads, batch 16).")] = 2000,
+                                             "(paper: 3,000).")] = 300,
+    steps: Annotated[int, typer.Option("--steps", help="Training steps of each head (CPU-sized heads, batch 16).")] = 600,
+    image_size: Annotated[int, typer.Option("--image-size", help="Input size (px) of the default backbone: 84 gives "
+                                            "6x6 patches per camera (fast on a CPU), 126 gives 9x9.")] = 84,
     preset: Annotated[str, typer.Option("--preset", help="Head sizes for both heads: cpu (~2 M parameters each) or "
                                         "paper (~100 M).")] = "cpu",
     rotations: Annotated[str, typer.Option("--rotations", help="Evaluation angles in degrees (spec as for eval).")] =
     "-30,-15,0,15,30",
-    episodes_per_angle: Annotated[int, typer.Option("--episodes-per-angle", help="Episodes per task and angle.")] = 3,
+    episodes_per_angle: Annotated[int, typer.Option("--episodes-per-angle", help="Episodes per task and angle.")] = 2,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Step limit per episode (default: the "
                                                      "suite's).", show_default=False)] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of collection, training and evaluation.")] = 0,
@@ -72,8 +74,9 @@ def quickstart(
     cm = canon.metrics
     ui.log(f"canonicalizer: {canon.id[:12]}  {_canon_summary(cm)}")
 
-    t = step("3/6 cache-features (default backbone, canonical views)")
-    feats = cache_features.run(store, demos, backbone="default", canon=canon, name="quickstart-features")
+    t = step(f"3/6 cache-features (default backbone at {image_size} px, canonical views)")
+    feats = cache_features.run(store, demos, backbone="default", backbone_options={"image_size": image_size},
+                               canon=canon, name="quickstart-features")
     timings["cache-features"] = time.time() - t
 
     heads = {}
