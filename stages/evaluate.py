@@ -75,13 +75,26 @@ def shard(episodes: list[Episode], i: int, n: int) -> list[Episode]:
 
 # ---------------------------------------------------------------------------------- running
 
-def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: Artifact | None):
+def head_folder(head_art: Artifact, checkpoint: int | None) -> Path:
+    """The folder of the head to run: the artifact's final head, or one of its checkpoints."""
+    if checkpoint is None:
+        return head_art.path
+    folder = head_art.path / "checkpoints" / f"step_{checkpoint:07d}"
+    if not (folder / "head.json").is_file():
+        have = sorted(int(p.name[5:]) for p in (head_art.path / "checkpoints").glob("step_*"))
+        raise UserError(f"--checkpoint: the head {head_art.id[:12]} has no checkpoint at step {checkpoint}; "
+                        f"it has {have}")
+    return folder
+
+
+def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: Artifact | None,
+                 checkpoint: int | None = None):
     """The Policy of `savla_cli.policy` from a fit-head artifact (and a fit-canon artifact)."""
     from savla_cli.backbones import get_backbone
     from savla_cli.heads_io import load_head
     from savla_cli.policy import Policy
 
-    head, meta, norm = load_head(head_art.path)
+    head, meta, norm = load_head(head_folder(head_art, checkpoint))
     bb = meta["backbone"]
     backbone = get_backbone(bb["name"], store=store, **bb.get("options", {}))
     canonicalizer = None
@@ -104,7 +117,7 @@ def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict,
     torch.set_num_threads(int(params.get("threads") or max(1, (os.cpu_count() or 1))))
     head_art = store.get(head_id)
     canon_art = store.get(canon_id) if canon_id else None
-    policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art)
+    policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"))
     size = int(meta["image_size"])
     env = None
     current = None
@@ -197,7 +210,7 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
         episodes_per_angle: int = 10, seeds: list[int] = (0,), canon_mode: str = "learned",
         canon: Artifact | None = None, n_exec: int = 8, max_steps: int | None = None,
         wait_steps: int = WAIT_STEPS, videos: int = 0, workers: int = 1, shard_spec: str | None = None,
-        name: str | None = None, force: bool = False) -> Artifact:
+        checkpoint: int | None = None, name: str | None = None, force: bool = False) -> Artifact:
     from savla_cli.policy import CANON_MODES
     from savla_cli.sim.env import SUITES, num_tasks
 
@@ -211,7 +224,7 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
         raise UserError(f"--tasks: {bad} out of range for {suite} (0-{n - 1})")
     if not 1 <= episodes_per_angle <= 50:
         raise UserError("--episodes-per-angle: must be in 1-50 (LIBERO has 50 fixed init states per task)")
-    meta = json.loads((head.path / "head.json").read_text())
+    meta = json.loads((head_folder(head, checkpoint) / "head.json").read_text())
     horizon = int(meta["config"]["horizon"])
     if not 1 <= n_exec <= horizon:
         raise UserError(f"--n-exec: {n_exec} must be in 1-{horizon} (the head's chunk length)")
@@ -228,6 +241,8 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
               "episodes_per_angle": episodes_per_angle, "seeds": list(seeds), "canon_mode": canon_mode,
               "n_exec": n_exec, "max_steps": steps, "wait_steps": wait_steps, "videos": videos,
               "shard": [i, k]}
+    if checkpoint is not None:  # only when given, so ids of final-head evals stay as they were
+        params["checkpoint"] = int(checkpoint)
     episodes = shard(plan(list(tasks), params["rotations"], list(seeds), episodes_per_angle), i, k)
     video_keys = {_key(e) for e in episodes[:videos]}
     inputs = {"head": head, **({"canon": canon} if canon else {})}

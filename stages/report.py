@@ -40,7 +40,8 @@ def provenance(store: Store, ev: Artifact) -> dict:
     head = store.get(ev.inputs["head"])
     hp = head.params
     info = {"head": hp.get("head"), "canon_mode": ev.params["canon_mode"], "suite": ev.params["suite"],
-            "augmentation": None, "recipe": None, "fraction": 1.0, "head_id": head.id}
+            "augmentation": None, "recipe": None, "fraction": 1.0, "head_id": head.id,
+            "checkpoint": ev.params.get("checkpoint")}
     feats_id = head.inputs.get("features")
     if feats_id:
         feats = store.get(feats_id)
@@ -71,6 +72,8 @@ def label(info: dict) -> str:
         name += f" [{info['recipe']}]"
     if info["fraction"] < 1.0:
         name += f" @ {100 * info['fraction']:g}% data"
+    if info.get("checkpoint"):
+        name += f" (step {info['checkpoint']})"
     return name
 
 

@@ -46,6 +46,13 @@ def test_fit_head_trains_writes_checkpoints_and_is_cached(store, features, kind)
     assert meta["image_size"] == 16
     again = fit_head.run(store, features, head=kind, config=TINY, train_config=tc, progress=False)
     assert again.cached and again.id == art.id
+    from savla_cli.errors import UserError
+    from stages.evaluate import head_folder
+
+    early, _, _ = load_head(head_folder(art, 10))  # what eval --checkpoint 10 runs
+    assert not torch.equal(_weights(early), _weights(head))
+    with pytest.raises(UserError, match=r"no checkpoint at step 11; it has \[10, 60\]"):
+        head_folder(art, 11)
 
 
 def test_savla_training_batches_carry_reference_points(features):

@@ -56,6 +56,10 @@ def evaluate(
     shard: Annotated[Optional[str], typer.Option("--shard", help="Run only shard i of n (i/n): episode k goes to "
                                                  "shard k mod n; `savla report` merges the shards.",
                                                  show_default=False)] = None,
+    checkpoint: Annotated[Optional[int], typer.Option("--checkpoint", help="Evaluate the head's checkpoint at this "
+                                                      "step (fit-head --checkpoints) instead of its final weights; "
+                                                      "screen checkpoints with the same preliminary eval.",
+                                                      show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Run closed-loop LIBERO episodes of a trained head under virtual scene rotations."""
@@ -75,7 +79,8 @@ def evaluate(
     art = stage.run(store, head_art, suite=suite, tasks=parse_indices(tasks, "--tasks"),
                     rotations=parse_rotations(rotations), episodes_per_angle=episodes_per_angle,
                     seeds=parse_indices(seeds, "--seeds"), canon_mode=canon_mode, canon=canon_art, n_exec=n_exec,
-                    max_steps=max_steps, videos=videos, workers=workers, shard_spec=shard, name=name, force=force)
+                    max_steps=max_steps, videos=videos, workers=workers, shard_spec=shard, checkpoint=checkpoint,
+                    name=name, force=force)
     m = art.metrics
     print_eval_table(m, f"{m['head']} head, canon {m['canon_mode']}, {m['suite']}")
     if m.get("episodes_per_hour"):
