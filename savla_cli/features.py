@@ -51,10 +51,11 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from savla_cli.backbones.base import TokenLayout  # the stored layout is the backbone's, read back
 
 FORMAT = "savla-features"
 FORMAT_VERSION = 1
@@ -151,24 +152,6 @@ def write_main(folder: Path, *, attrs: dict, layout, tasks: dict, episodes: dict
 # ------------------------------------------------------------------ reading
 
 
-@dataclass(frozen=True)
-class Layout:
-    """The token layout as stored (same fields as backbones.base.TokenLayout)."""
-
-    kinds: np.ndarray
-    patch_centers: np.ndarray
-    patch_size: np.ndarray
-    image_size: tuple[int, int]
-    n_frame: int
-
-    @property
-    def n_tokens(self) -> int:
-        return int(len(self.kinds))
-
-    def indices(self, kind: int) -> np.ndarray:
-        return np.flatnonzero(self.kinds == kind)
-
-
 class FeatureReader:
     """Random-batch access to a features artifact, for `fit-head`.
 
@@ -191,7 +174,7 @@ class FeatureReader:
                 raise ValueError(f"{self.folder / MAIN} is not a savla features file")
             self.attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
             g = f["layout"]
-            self.layout = Layout(kinds=g["kinds"][()], patch_centers=g["patch_centers"][()],
+            self.layout = TokenLayout(kinds=g["kinds"][()], patch_centers=g["patch_centers"][()],
                                  patch_size=g["patch_size"][()], image_size=tuple(int(x) for x in g.attrs["image_size"]),
                                  n_frame=int(g.attrs["n_frame"]))
             self.tasks = {k: _read(v) for k, v in f["tasks"].items()}

@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import make_official_file
+from conftest import make_official_file, plane_camera
 from savla_cli import features as F
 from savla_cli.backbones import LANGUAGE, THIRD_PERSON, WRIST, get_backbone
 from savla_cli.features import FeatureReader
@@ -27,21 +27,6 @@ def demos(store, tmp_path):
              make_official_file(d / "b_demo.hdf5", demos=2, steps=6, size=32, seed=2,
                                 language="pick up the ketchup and place it in the basket")]
     return import_demos.run(store, files)
-
-
-def plane_camera(size=32):
-    """An oblique pinhole camera looking at c_ws on the plane z = 0.9 (fovy 45 deg)."""
-    from savla_cli.canon.geometry import PlaneCamera
-
-    pos, target = np.array([0.9, 0.0, 1.6]), np.array(C_WS)
-    fwd = (target - pos) / np.linalg.norm(target - pos)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    f = 0.5 * size / np.tan(np.radians(22.5))
-    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
-    return PlaneCamera(K=K, R_wc=np.stack([right, down, fwd], 1), position=pos, plane_z=0.9,
-                       c_ws=np.array(C_WS), width=size, height=size)
 
 
 def test_writes_documented_layout_and_reader_matches_backbone(store, demos):
