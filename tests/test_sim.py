@@ -166,7 +166,8 @@ def test_state_and_action_transforms_round_trip_and_commute_with_stepping(object
     RotatedScene(env, 0.0)
 
 
-@pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8)])
+@pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8),
+                                        ("libero_spatial", 4)])  # 4: the bowl in the open drawer
 def test_scripted_episode_succeeds_by_the_env_check(suite, task):
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import PickPlaceExpert
@@ -182,13 +183,20 @@ def test_scripted_episode_succeeds_by_the_env_check(suite, task):
 
 
 def test_demo_layouts_stay_away_from_the_fixed_init_states():
+    """Spatial 7 starts the bowl on the stove: with hard resets (as `collect` does) its demo
+    layouts lie 1-8 cm from the nearest fixed state; a soft reset misplaces the bowl by tens of
+    cm and `perturb_layout` refuses it."""
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import layout_distance, perturb_layout
+    from stages.collect import demo_layout
 
-    with make_env("libero_spatial", 2, render=False, hard_reset=False) as env:
+    with make_env("libero_spatial", 7, render=False, hard_reset=True) as env:
+        d = demo_layout(env, 3)
+        state = env.get_state()
+        assert 0.01 <= d <= 0.08
+        assert min(layout_distance(env, state, f) for f in env.init_states) == pytest.approx(d)
+    with make_env("libero_spatial", 7, render=False, hard_reset=False) as env:
         np.random.seed(3)
         env.reset()
-        d = perturb_layout(env, np.random.default_rng(3))
-        state = env.get_state()
-        assert d >= 0.01
-        assert min(layout_distance(env, state, f) for f in env.init_states) == pytest.approx(d)
+        with pytest.raises(RuntimeError, match="hard_reset=True"):
+            perturb_layout(env, np.random.default_rng(3))
