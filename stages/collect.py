@@ -3,9 +3,10 @@
 Per task, two passes: (1) roll the scripted expert out without any renderer and keep the
 successful episodes' sim states and actions; (2) rebuild each demo's model, set every saved
 state and render both 128 px cameras through the env's own renderer, storing images bottom-up
-as LIBERO does. Init layouts: LIBERO's placement sampler plus a widened perturbation, never
-within 1 cm of one of LIBERO's 50 fixed init states, which savla keeps for evaluation
-(`savla_cli.sim.expert.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
+as LIBERO does. Init layouts: LIBERO's placement sampler after a HARD reset (a soft reset
+misplaces objects that start on fixtures) plus a widened perturbation, never within 1 cm of one
+of LIBERO's 50 fixed init states, which savla keeps for evaluation (`demo_layout`,
+`savla_cli.sim.expert.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
 at the first unfinished task.
 """
 

@@ -292,7 +292,6 @@ class PickPlaceExpert:
         R_hold = quat_xyzw_to_matrix(env.robot_arrays()["eef_quat"])
         actions, states = [], []
         grip = GRIP_OPEN
-        state = {"success_steps": 0}
 
         def target_xy() -> np.ndarray:
             return env.site_pos(target_name)[:2] if site_target else holder.pos[:2]
