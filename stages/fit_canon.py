@@ -18,13 +18,13 @@ import numpy as np
 
 from savla_cli import demos as D
 from savla_cli.canon.geometry import PlaneCamera
-from savla_cli.canon.scorer import CanonConfig, Canonicalizer, count_params, fit_gain, resize_upright, save, train, wrap
+from savla_cli.canon.scorer import CanonConfig, Canonicalizer, count_params, fit_gain, prepare, save, train, wrap
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
 
 STAGE = "fit-canon"
 KIND = "canon"
-VERSION = 1
+VERSION = 2  # 2: candidates sampled from the anti-aliased source resolution
 SWEEP_DEG = [float(a) for a in range(-45, 50, 5)]  # the held-out sweep of the report
 CIRCLE_DEG = [float(a) for a in range(-180, 180, 30)]
 PASSES = (1, 2)  # 1 = the paper's single circular mean; 2 = re-centred second pass (refinement)
@@ -121,8 +121,8 @@ def _with_task_index(t: D.TaskDemos) -> D.TaskDemos:
 
 
 def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Up to max_frames upright third-person frames (N, size, size, 3), evenly spaced over all demos,
-    and the task index of each."""
+    """Up to max_frames upright third-person frames (N, H, W, 3), evenly spaced over all demos and
+    `prepare`d for a size x size scorer, and the task index of each."""
     total = sum(t.frames for t in tasks)
     if total == 0:
         raise UserError("--demos: the artifact has no frames")
@@ -137,7 +137,7 @@ def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.nd
                 k += n
                 if pick:
                     x = ds[pick][:, ::-1]  # stored bottom-up: flip rows for upright
-                    imgs.append(resize_upright(x, size))
+                    imgs.append(prepare(x, size))
                     owner += [ti] * len(pick)
     return np.concatenate(imgs)[:max_frames], np.asarray(owner[:max_frames])
 
@@ -149,7 +149,7 @@ def _estimate(model: Canonicalizer, images: np.ndarray, camera: PlaneCamera, pas
     from savla_cli.canon.scorer import to_tensor
 
     with torch.no_grad():
-        x = to_tensor(resize_upright(images, model.config.image_size))
+        x = to_tensor(prepare(images, model.config.image_size))
         return model.raw_theta(x, [camera] * len(x), passes=passes).double().numpy()
 
 

@@ -220,7 +220,7 @@ def _synthetic_frames(cam, n_layouts, size, thetas=None):
         t = 0.0 if thetas is None else thetas[i]
         imgs.append(scene.render(t, supersample=1))
         ts.append(t)
-    return S.resize_upright(np.stack(imgs), size), np.array(ts)
+    return S.prepare(np.stack(imgs), size), np.array(ts)
 
 
 def test_short_training_on_synthetic_warps_beats_chance(cam):

@@ -99,14 +99,18 @@ def wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def resize_upright(images: np.ndarray, size: int) -> np.ndarray:
-    """(B, H, W, 3) uint8 upright -> (B, size, size, 3) with area averaging (geometry: PlaneCamera.resized)."""
+def prepare(images: np.ndarray, size: int) -> np.ndarray:
+    """(B, H, W, 3) uint8 upright, low-passed for sampling on a size x size grid (Gaussian, sigma =
+    half the downsampling ratio, in source pixels). Candidate views are sampled from the source
+    resolution so that EVERY candidate, the identity included, is a resample of the same image: a
+    scorer trained with an unresampled identity candidate learns 'sharp = canonical' and snaps to it."""
     import cv2
 
     images = np.asarray(images)
-    if images.shape[1] == size and images.shape[2] == size:
+    sigma = 0.5 * images.shape[2] / size
+    if sigma <= 0.5:
         return images
-    return np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images])
+    return np.stack([cv2.GaussianBlur(im, (0, 0), sigma) for im in images])
 
 
 def to_tensor(images: np.ndarray) -> torch.Tensor:
@@ -143,25 +147,33 @@ class Canonicalizer(nn.Module):
             out.append(self._cache[key])
         return torch.stack(out)
 
-    def homographies(self, cameras: list[PlaneCamera], theta: np.ndarray) -> torch.Tensor:
-        """H(theta) at the scorer's resolution for per-sample cameras: theta (B, ...) -> (B, ..., 3, 3)."""
+    def homographies(self, cameras: list[PlaneCamera], theta: np.ndarray, to_grid: bool = True) -> torch.Tensor:
+        """H(theta) for per-sample cameras, theta (B, ...) -> (B, ..., 3, 3). to_grid: the map from
+        the scorer's s x s output grid to source pixels, H(theta) S^-1 (S: source -> grid pixels);
+        else H(theta) in source pixels."""
         theta = np.asarray(theta, float)
-        out = np.stack([self._small(c).homography(t) for c, t in zip(cameras, theta)])
-        return torch.from_numpy(out).float()
+        out = []
+        for c, t in zip(cameras, theta):
+            H = c.homography(t)
+            if to_grid:
+                H = H @ np.linalg.inv(self._small(c).K @ np.linalg.inv(c.K))
+            out.append(H)
+        return torch.from_numpy(np.stack(out)).float()
 
     # --- scoring ------------------------------------------------------------------------------
     def scores(self, x: torch.Tensor, H: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Scores (B, K) of the candidate views warp(x, H[:, k]); x (B, 3, s, s), H (B, K, 3, 3),
-        mask (B, 1, s, s) or None."""
+        """Scores (B, K) of the candidate views warp(x, H[:, k]) on the s x s grid; x (B, 3, H, W) at
+        source resolution, H (B, K, 3, 3) grid -> source pixels, mask (B, 1, s, s) or None."""
         B, K = H.shape[:2]
-        views = warp_torch(x.repeat_interleave(K, 0), H.reshape(B * K, 3, 3))  # (B*K, 3, s, s)
+        s = self.config.image_size
+        views = warp_torch(x.repeat_interleave(K, 0), H.reshape(B * K, 3, 3), size=(s, s))  # (B*K, 3, s, s)
         if mask is not None:
             views = views * mask.repeat_interleave(K, 0)
         return self.scorer(views).reshape(B, K)
 
     def raw_theta(self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None,
                   passes: int | None = None) -> torch.Tensor:
-        """Ungained theta_hat (B,) of images x (B, 3, s, s) in [0, 1] (Eq. canon-mean). `centre`
+        """Ungained theta_hat (B,) of prepared images x (B, 3, H, W) in [0, 1] (Eq. canon-mean). `centre`
         (B,) shifts the candidates to centre + theta_k; each extra pass re-centres on the estimate."""
         M = self.config.M
         thetas = candidate_thetas(M)
@@ -188,7 +200,7 @@ class Canonicalizer(nn.Module):
                              f"{camera.width}x{camera.height}; pass camera.resized(...)")
         was = self.training
         self.eval()
-        x = to_tensor(resize_upright(images, self.config.image_size))
+        x = to_tensor(prepare(images, self.config.image_size))
         theta = wrap(self.gain * self.raw_theta(x, [camera] * len(x)).double().numpy())
         self.train(was)
         return theta[0] if single else theta
@@ -200,11 +212,11 @@ class Canonicalizer(nn.Module):
 
     # --- training -----------------------------------------------------------------------------
     def loss(self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray) -> tuple[torch.Tensor, dict]:
-        """L_canon on canonical frames x (B, 3, s, s) with offsets delta (B,) radians.
+        """L_canon on prepared canonical frames x (B, 3, H, W) with offsets delta (B,) radians.
 
         Returns the loss and the per-batch mean abs errors of theta_hat_0 and of the offset (deg)."""
-        HDinv = self.homographies(cameras, -np.asarray(delta))  # H(D)^-1 = H(-D)
-        x_delta = warp_torch(x, HDinv)  # (B, 3, s, s): the frame at scene rotation D
+        HDinv = self.homographies(cameras, -np.asarray(delta), to_grid=False)  # H(D)^-1 = H(-D)
+        x_delta = warp_torch(x, HDinv)  # (B, 3, H, W): the frame at scene rotation D
         th0 = self.raw_theta(x, cameras, passes=1)
         thD = self.raw_theta(x_delta, cameras, passes=1)
         d = torch.as_tensor(delta, dtype=thD.dtype)
@@ -226,7 +238,7 @@ def fit_gain(raw: np.ndarray, true: np.ndarray) -> float:
 
 def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], camera_index: np.ndarray, *,
           seed: int = 0, on_step=None) -> list[float]:
-    """Self-supervised training on canonical frames (N, s, s, 3) uint8 (already at image_size).
+    """Self-supervised training on canonical frames (N, H, W, 3) uint8, already `prepare`d.
 
     camera_index (N,) picks each frame's camera. on_step(step, loss, stats) is called every step.
     Returns the loss per step."""
@@ -289,4 +301,4 @@ def load(folder, passes: int | None = None) -> tuple[Canonicalizer, dict[str, Pl
 
 
 __all__ = ["CanonConfig", "Scorer", "Canonicalizer", "candidate_thetas", "circular_mean", "count_params",
-           "fit_gain", "train", "save", "load", "wrap", "resize_upright", "to_tensor"]
+           "fit_gain", "train", "save", "load", "wrap", "prepare", "to_tensor"]
