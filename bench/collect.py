@@ -14,9 +14,9 @@ import numpy as np
 
 def main() -> None:
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert, perturb_layout
+    from savla_cli.sim.expert import PickPlaceExpert
     from savla_cli.specs import parse_indices
-    from stages.collect import episode_seed
+    from stages.collect import demo_layout, episode_seed
 
     ap = argparse.ArgumentParser()
     ap.add_argument("specs", nargs="+", help="suite:tasks")
@@ -28,15 +28,13 @@ def main() -> None:
     for spec in args.specs:
         suite, tasks = spec.split(":")
         for t in parse_indices(tasks):
-            env = make_env(suite, t, render=False, hard_reset=False)
+            env = make_env(suite, t, render=False, hard_reset=True)  # the layouts collect uses
             ok, secs, outcomes = 0, [], {}
             for a in range(args.attempts):
                 s = episode_seed(args.seed, t, a)
-                np.random.seed(s)
-                env.reset()
                 t0 = time.time()
                 try:
-                    perturb_layout(env, np.random.default_rng(s))
+                    demo_layout(env, s)
                     ep = expert.rollout(env, seed=s)
                     reason, success = ep.reason, ep.success
                 except RuntimeError:
