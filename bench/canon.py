@@ -1,6 +1,9 @@
 """Benchmarks of the canonicalizer: inference latency, and a stand-in demos artifact for fit-canon.
 
     python bench/canon.py speed [--canon REF]         theta_hat + canonical view latency on CPU
+    python bench/canon.py reeval --canon REF [REF ...] --M 8,16
+        re-runs fit-canon's calibration + held-out report on trained artifacts with M candidates at
+        inference (finer spacing than the M = 8 the scorer was trained with), 1 and 2 passes
     python bench/canon.py frames --suite libero_object --tasks 0-4 --name canon-frames
         renders canonical (theta = 0) agentview frames of seeded random layouts with a randomly
         wandering arm, one subprocess per task (one GL context per process), and imports them as
@@ -111,6 +114,44 @@ def speed(args) -> None:
     print(f"canonical_view: {(time.perf_counter() - t) / args.n * 1e3:.2f} ms/image ({cam.width} px)")
 
 
+def reeval(args) -> None:
+    import torch
+
+    from savla_cli.canon.scorer import load
+    from savla_cli.store import Store
+    from stages.fit_canon import SimViews, accuracy_report
+
+    torch.set_num_threads(args.threads)
+    store = Store(args.data_dir)
+
+    class Cached:  # one render per (layout, angle) for all artifacts and M
+        def __init__(self, v):
+            self.v, self.c = v, {}
+
+        def eval_camera(self):
+            return self.v.eval_camera()
+
+        def render(self, layout, t):
+            if (layout, t) not in self.c:
+                self.c[layout, t] = self.v.render(layout, t)
+            return self.c[layout, t]
+
+    arts = [store.resolve(r, kind="canon", flag="--canon") for r in args.canon]
+    p = arts[0].params
+    views = Cached(SimViews(*p["eval_task"], 128))
+    for art in arts:
+        for M in (int(m) for m in args.M.split(",")):
+            model, _ = load(art.path)
+            model.config.M = M
+            rep = accuracy_report(model, views, n_cal=p["n_cal"], n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2))
+            for n, r in rep["passes"].items():
+                s = r["summary"]
+                print(f"{art.id[:12]} M={M} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
+                      f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, -45..45 "
+                      f"{s['pm45']['cal']['mean_abs_deg']:.2f}, circle {s['circle']['cal']['mean_abs_deg']:.2f}; "
+                      f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}", flush=True)
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "_task":
         s, t, e, n, k, out = sys.argv[2:]
@@ -129,8 +170,12 @@ def main() -> None:
     s.add_argument("--canon", default=None)
     s.add_argument("--n", type=int, default=32)
     s.add_argument("--threads", type=int, default=1)
+    r = sub.add_parser("reeval")
+    r.add_argument("--canon", nargs="+", required=True)
+    r.add_argument("--M", default="8,16")
+    r.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
-    (frames if args.cmd == "frames" else speed)(args)
+    {"frames": frames, "speed": speed, "reeval": reeval}[args.cmd](args)
 
 
 if __name__ == "__main__":
