@@ -23,7 +23,8 @@ def quickstart(
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Scripted demos collected per task.")] = 10,
     canon_steps: Annotated[int, typer.Option("--canon-steps", help="Training steps of the canonicalizer's scorer "
                                              "(paper: 3,000).")] = 300,
-    steps: Annotated[int, typer.Option("--steps", help="Training steps of each head (CPU-sized heads, batch 16).")] = 600,
+    steps: Annotated[int, typer.Option("--steps", help="Training steps of each head (CPU-sized heads, batch 16); "
+                                       "a checkpoint is also kept at half of them.")] = 3000,
     image_size: Annotated[int, typer.Option("--image-size", help="Input size (px) of the default backbone: 84 gives "
                                             "6x6 patches per camera (fast on a CPU), 126 gives 9x9.")] = 84,
     preset: Annotated[str, typer.Option("--preset", help="Head sizes for both heads: cpu (~2 M parameters each) or "
@@ -82,7 +83,8 @@ def quickstart(
     heads = {}
     for kind in ("savla", "groot"):
         t = step(f"4/6 fit-head {kind} ({preset} preset, {steps} steps)")
-        tc = fit_head.TrainConfig(steps=steps, seed=seed, save_every=max(1, min(500, steps // 10 or 1)))
+        tc = fit_head.TrainConfig(steps=steps, seed=seed, checkpoints=[steps // 2] if steps >= 2 else [],
+                                  save_every=max(1, min(500, steps // 10 or 1)))
         heads[kind] = fit_head.run(store, feats, head=kind, config=dict(PRESETS[preset]), train_config=tc,
                                    name=f"quickstart-{kind}")
         timings[f"fit-head {kind}"] = time.time() - t
