@@ -30,10 +30,12 @@ def plot_success(path: Path, curves: dict[str, dict]) -> None:
     """Success (%) vs scene rotation (deg), one curve per metrics dict, Wilson 95 % bars."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    for label, m in curves.items():
+    n = len(curves)
+    for i, (label, m) in enumerate(curves.items()):
         pa = m["per_angle"]
         angles = sorted(pa, key=float)
-        x = [float(a) for a in angles]
+        dodge = (i - (n - 1) / 2) * 0.6  # degrees: keep the curves' error bars apart
+        x = [float(a) + dodge for a in angles]
         y = [100 * pa[a]["rate"] for a in angles]
         lo = [100 * (pa[a]["rate"] - pa[a]["ci95"][0]) for a in angles]
         hi = [100 * (pa[a]["ci95"][1] - pa[a]["rate"]) for a in angles]
@@ -42,7 +44,7 @@ def plot_success(path: Path, curves: dict[str, dict]) -> None:
     ax.set_ylabel("success (%)")
     ax.set_ylim(-3, 103)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
     fig.tight_layout()
     _save(fig, path)
 
