@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from savla_cli import demos as D
+from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
 
@@ -142,9 +143,7 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
 
 def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed: int = 0,
         image_size: int = 128, radius: float = 0.03, max_attempts_per_demo: float = 3.0,
-        name: str | None = None, force: bool = False, console=None) -> Artifact:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+        name: str | None = None, force: bool = False) -> Artifact:
     from savla_cli.sim.env import task_info
     from savla_cli.sim.expert import covered
 
@@ -164,8 +163,7 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
         done_dir = tmp / "progress"
         done_dir.mkdir(exist_ok=True)
         entries, per_task = [], {}
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=console, transient=False) as bar:
+        with ui.progress() as bar:
             for info in infos:
                 rel = f"tasks/{info.name}_demo.hdf5"
                 marker = done_dir / f"{info.task_index}.json"
@@ -173,13 +171,13 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
                     per_task[info.task_index] = json.loads(marker.read_text())
                 else:
                     label = f"{suite} {info.task_index}"
-                    b1 = bar.add_task(f"{label} rollouts", total=demos_per_task)
+                    b1 = bar.add_task(f"{label} rollouts", total=demos_per_task, info="")
                     kept, m = collect_states(suite, info.task_index, demos_per_task, seed, max_attempts=max_attempts,
                                              radius=radius, progress=lambda k: bar.update(b1, completed=k))
                     if not kept:
                         raise RuntimeError(f"{suite} task {info.task_index}: the expert kept no demo in "
                                            f"{m['attempts']} attempts ({m['outcomes']})")
-                    b2 = bar.add_task(f"{label} rendering", total=len(kept))
+                    b2 = bar.add_task(f"{label} rendering", total=len(kept), info="")
                     secs = write_task_file(tmp / rel, suite, info.task_index, kept, image_size,
                                            progress=lambda k: bar.update(b2, completed=k))
                     frames = int(sum(len(d["actions"]) for d in kept))

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from savla_cli import demos as D
+from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
 
@@ -93,9 +94,7 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
 
 
 def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | None = None,
-        force: bool = False, console=None) -> Artifact:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
+        force: bool = False) -> Artifact:
     tasks = D.load_demos(store, parent)
     resolved = [_task_index(td) for td in tasks]
     params = {"rotations_deg": [float(r) for r in rotations], "camera": "agentview"}
@@ -103,12 +102,11 @@ def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | N
     def work(tmp: Path, ctx: BuildContext) -> dict:
         (tmp / "tasks").mkdir(exist_ok=True)
         entries, frames, t0 = [], 0, time.time()
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=console) as bar:
+        with ui.progress() as bar:
             for td, (suite, ti) in zip(tasks, resolved):
                 rel = f"tasks/{Path(td.file).stem.removesuffix('_demo')}_rerender.hdf5"
                 if not (tmp / rel).is_file():  # resume: finished task files are kept
-                    b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos))
+                    b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos), info="")
                     rerender_task(td, suite, ti, rotations, tmp / rel, progress=lambda k: bar.update(b, completed=k))
                 frames += sum(td.lengths.get(d, 0) for d in td.demos)
                 entries.append({"file": rel, "source": td.file.name, "suite": suite, "task_index": ti,

@@ -80,5 +80,16 @@ def official_files(tmp_path):
                                language="pick up the ketchup and place it in the basket")]
 
 
+def ok_cli(args, capsys) -> str:
+    """Run `savla ARGS` in-process, assert it succeeded, return its stdout."""
+    from savla_cli.cli import main
+
+    try:
+        main(list(args))
+    except SystemExit as e:
+        assert (e.code or 0) == 0, capsys.readouterr()
+    return capsys.readouterr().out
+
+
 def read_json(path: Path) -> dict:
     return json.loads(Path(path).read_text())

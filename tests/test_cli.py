@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from conftest import ok_cli
 from savla_cli.cli import main
 from savla_cli.errors import UserError
 from savla_cli.specs import parse_indices, parse_rotations
@@ -19,14 +20,6 @@ def run_cli(args, capsys):
         main(list(args))
     cap = capsys.readouterr()
     return (e.value.code or 0), cap.out, cap.err
-
-
-def ok_cli(args, capsys) -> str:
-    try:
-        main(list(args))
-    except SystemExit as e:
-        assert (e.code or 0) == 0, capsys.readouterr()
-    return capsys.readouterr().out
 
 
 def test_help_lists_stages_in_pipeline_order_then_store(capsys):

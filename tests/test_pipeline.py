@@ -9,19 +9,11 @@ import json
 
 import pytest
 
-from savla_cli.cli import main
+from conftest import ok_cli as cli
 from savla_cli.store import Store
 
 TINY_HEAD = ["--preset", "cpu", "--depth", "1", "--c0", "16", "--c1", "16", "--heads", "2", "--horizon", "4",
              "--steps", "6", "--batch", "4"]
-
-
-def cli(args, capsys) -> str:
-    try:
-        main(list(args))
-    except SystemExit as e:
-        assert (e.code or 0) == 0, capsys.readouterr()
-    return capsys.readouterr().out
 
 
 @pytest.mark.slow

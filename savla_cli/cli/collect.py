@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, err, get_store, out, report
+from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
 
 
 @app.command("collect", rich_help_panel=PIPELINE)
@@ -25,7 +25,7 @@ def collect(
 
     store = get_store(data_dir)
     art = stage.run(store, suite=suite, tasks=parse_indices(tasks, "--tasks"), demos_per_task=demos_per_task,
-                    seed=seed, image_size=image_size, name=name, force=force, console=err)
+                    seed=seed, image_size=image_size, name=name, force=force)
     m = art.metrics
     out.print(f"kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
               f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
@@ -47,7 +47,7 @@ def rerender(
 
     store = get_store(data_dir)
     parent = store.resolve(demos, kind="demos", flag="--demos")
-    art = stage.run(store, parent, rotations=parse_rotations(rotations), name=name, force=force, console=err)
+    art = stage.run(store, parent, rotations=parse_rotations(rotations), name=name, force=force)
     m = art.metrics
     out.print(f"re-rendered {m['frames']} frames at {len(m['rotations'])} rotation(s) over {m['tasks']} task(s)")
     report(art, store)
