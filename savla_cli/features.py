@@ -12,7 +12,9 @@ features.h5 (N rows; S recorded steps; E episodes; T tasks; N_c = n_frame + n_ta
             n_rows, rows_per_part, n_parts, augment (JSON), demos (artifact id), canon (id or ""),
             recipe ("paper": the frames as given; "consistent": re-rendered views through eval's
             front end), consistent_angle ("estimated" | "true" | ""), rerendered (rerender artifact
-            id or ""), rerendered_deg (JSON: the rerender's non-zero angles, copy k = k-th of them)
+            id or ""), rerendered_deg (JSON: the rerender's non-zero angles, copy k = k-th of them),
+            rerendered_random_deg (D > 0: a random-angle rerender, ONE copy per step at that
+            frame's own angle from U(-D, D), rows/theta; 0 otherwise)
     layout/kinds (N_c,) int8           0 third-person patch, 1 wrist, 2 language (backbones.base)
     layout/patch_centers (N_3p, 2)     (u, v) of third-person patch centres in input-image pixels
     layout/patch_size (2,)             attrs image_size (H, W), n_frame

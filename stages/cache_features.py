@@ -82,9 +82,12 @@ def _theta(seed: int, step: int, copy: int, max_deg: float) -> float:
 
 
 def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warped: int = 0, augment_deg: float = 30.0,
-                 seed: int = 0, copies_deg: list[float] | None = None) -> tuple[dict, dict, dict]:
+                 seed: int = 0, copies_deg: list[float] | None = None,
+                 frame_deg=None) -> tuple[dict, dict, dict]:
     """(episodes, steps, rows) arrays of the features file, computed from the demos alone.
-    copies_deg: fixed angles (degrees) of the copies of every step instead of random warped ones."""
+    copies_deg: fixed angles (degrees) of the copies of every step instead of random warped ones;
+    frame_deg(task index, demo) -> (T,) degrees: ONE copy per step at that frame's own angle
+    (a rerender made with random_deg)."""
     ep = {"task": [], "start": [], "length": [], "demo": []}
     st_state, st_action, st_ep, st_t = [], [], [], []
     n = 0
@@ -107,9 +110,15 @@ def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warp
     steps = {"state_raw": np.concatenate(st_state), "action_raw": np.concatenate(st_action),
              "episode": np.concatenate(st_ep).astype(np.int32), "t": np.concatenate(st_t).astype(np.int32)}
     S, k = n, 1 + (augment_warped if copies_deg is None else len(copies_deg))
+    if frame_deg is not None:
+        k = 2
     step = np.repeat(np.arange(S), k)
     copy = np.tile(np.arange(k), S).astype(np.int16)
-    if copies_deg is None:
+    if frame_deg is not None:  # math.radians, as RotatedScene converts rerender's angles
+        per_step = np.concatenate([[math.radians(a) for a in frame_deg(ti, d)]
+                                   for ti, d in zip(ep["task"], ep["demo"])])
+        theta = np.where(copy == 1, per_step[step], 0.0)
+    elif copies_deg is None:
         theta = np.array([_theta(seed, s, c, augment_deg) if c else 0.0 for s, c in zip(step, copy)])
     else:  # math.radians, as RotatedScene converts rerender's angles
         theta = np.tile([0.0] + [math.radians(a) for a in copies_deg], S)
@@ -139,9 +148,12 @@ class Rerendered:
             raise UserError(f"--rerendered: {art.stage}/{art.id[:12]} is not a rerender artifact; "
                             f"give the output of 'savla rerender'")
         self.art = art
+        self.random_deg = float(index["random_deg"]) if index.get("mode") == "random" else None
         self.rotations_deg = [float(a) for a in index["rotations_deg"]]
         self.copies_deg = list(dict.fromkeys(a for a in self.rotations_deg if a != 0.0))
         self.rot_index = [None] + [self.rotations_deg.index(a) for a in self.copies_deg]  # copy -> leading axis
+        if self.random_deg is not None:  # one copy, at each frame's own angle (rerender's theta_deg)
+            self.copies_deg, self.rot_index = [], [None, 0]
         by_source = {e["source"]: e for e in index["tasks"]}
         self.paths = []
         for t in tasks:
@@ -151,7 +163,7 @@ class Rerendered:
                 raise UserError(f"--rerendered: {art.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
                                 f"rerender these demos (savla rerender --demos ...) or pass the demos it was made from")
             self.paths.append(art.path / e["file"])
-        if not self.copies_deg:
+        if not self.copies_deg and self.random_deg is None:
             raise UserError(f"--rerendered: {art.id[:12]} has only 0 degree renders (rotations {self.rotations_deg}); "
                             f"rerender at non-zero angles")
         self._files: dict[int, object] = {}
@@ -163,6 +175,16 @@ class Rerendered:
 
     def c_ws(self, ti: int) -> np.ndarray:
         return np.asarray(self.file(ti).attrs["c_ws"], np.float64)
+
+    def frame_deg(self, ti: int, demo: str) -> np.ndarray:
+        """(T,) angle of each frame's single render, degrees (random_deg rerenders only)."""
+        return np.asarray(self.file(int(ti))[f"data/{demo}/theta_deg"][0], np.float64)
+
+    def tables_kwargs(self) -> dict:
+        """How build_tables lays out this rerender's copies."""
+        if self.random_deg is not None:
+            return {"frame_deg": self.frame_deg}
+        return {"copies_deg": self.copies_deg}
 
     def close(self):
         for f in self._files.values():
@@ -352,7 +374,7 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
     def work(tmp: Path, ctx: BuildContext) -> dict:
         nonlocal layout
         episodes, steps, rows = build_tables(tasks, geometry, augment_warped=augment_warped, augment_deg=augment_deg,
-                                             seed=seed, copies_deg=source.copies_deg if source else None)
+                                             seed=seed, **(source.tables_kwargs() if source else {}))
         dev = apply_rerendered(source, episodes, steps, rows, np.array([g["c_ws"] for g in geometry])) if source else {}
         N = len(rows["step"])
         n_parts = math.ceil(N / rows_per_part)
@@ -397,7 +419,8 @@ def run(store: Store, demos: Artifact, *, backbone: str = "default", backbone_op
                  "augment": {"warped": augment_warped, "deg": augment_deg, "seed": seed},
                  "recipe": recipe, "consistent_angle": consistent_angle if recipe == "consistent" else "",
                  "rerendered": rerendered.id if rerendered else "",
-                 "rerendered_deg": source.copies_deg if source else []}
+                 "rerendered_deg": source.copies_deg if source else [],
+                 "rerendered_random_deg": source.random_deg if source and source.random_deg else 0.0}
         F.write_main(tmp, attrs=attrs, layout=layout, tasks=tasks_arr, episodes=episodes, steps=steps, rows=rows)
         fps = n_done / seconds if n_done and seconds > 0 else None
         m = {"frames": N, "steps": len(steps["t"]), "episodes": len(episodes["demo"]), "tasks": len(tasks),

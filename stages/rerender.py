@@ -10,10 +10,17 @@ Output: a "rerender" artifact (its `parent` is the demos artifact) holding
       data/<demo>/states8       (R, T, 8) raw state [eef pos, eef axis-angle, gripper] in each rotated frame
       data/<demo>/actions       (R, T, 7) [R dp, R omega, gripper] in each rotated frame
 Index r of the leading axis is rotations_deg[r]; theta = 0 reproduces the original render.
+
+With `random_deg` (issue 8's "random angles"), every frame is rendered once at its own angle
+theta ~ U(-random_deg, random_deg), a pure function of (seed, source file, demo, frame):
+index.json has mode "random", random_deg and seed, rotations_deg is [], the leading axis has
+length 1, and each demo also holds
+      data/<demo>/theta_deg     (1, T) float64 the angle of each frame, degrees
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -46,8 +53,14 @@ def _task_index(td: D.TaskDemos) -> tuple[str, int]:
     raise UserError(f"{td.file.name}: BDDL file '{base}' is not a task of {suite}")
 
 
+def frame_angle(seed: int, source: str, demo: str, t: int, max_deg: float) -> float:
+    """theta ~ U(-max_deg, max_deg) degrees of one frame, a pure function of its arguments."""
+    h = hashlib.sha256(f"{seed}|{source}|{demo}|{t}".encode()).digest()
+    return (2.0 * int.from_bytes(h[:8], "little") / 2.0 ** 64 - 1.0) * float(max_deg)
+
+
 def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[float], out: Path,
-                  progress=None) -> int:
+                  progress=None, random_deg: float | None = None, seed: int = 0) -> int:
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
@@ -68,6 +81,27 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
                     if "model_file" in g.attrs:
                         env.reset_from_model_xml(D.attr_str(g.attrs["model_file"]))
                     T = len(states)
+                    if random_deg is not None:
+                        angles = np.array([frame_angle(seed, td.file.name, key, t, random_deg) for t in range(T)])
+                        imgs = np.zeros((1, T, size, size, 3), dtype=np.uint8)
+                        s8, acts = np.zeros((1, T, 8)), np.zeros((1, T, 7))
+                        for t in range(T):
+                            scene = RotatedScene(env, float(angles[t]))
+                            env.set_state(states[t])
+                            imgs[0, t] = env.render("agentview")[::-1]  # stored bottom-up like LIBERO
+                            s8[0, t] = scene.state_to_policy(env.observe().state)
+                            acts[0, t] = scene.action_to_policy(actions[t])
+                        RotatedScene(env, 0.0)
+                        d = f.create_group(f"data/{key}")
+                        d.create_dataset("agentview_rgb", data=imgs, compression="gzip",
+                                         chunks=(1, 1, size, size, 3))
+                        d.create_dataset("states8", data=s8)
+                        d.create_dataset("actions", data=acts)
+                        d.create_dataset("theta_deg", data=angles[None])
+                        frames += T
+                        if progress:
+                            progress(k + 1)
+                        continue
                     imgs = np.zeros((len(rotations), T, size, size, 3), dtype=np.uint8)
                     s8 = np.zeros((len(rotations), T, 8))
                     acts = np.zeros((len(rotations), T, 7))
@@ -94,10 +128,18 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
 
 
 def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | None = None,
-        force: bool = False) -> Artifact:
+        force: bool = False, random_deg: float | None = None, seed: int = 0) -> Artifact:
+    """Swept angles (every frame at every angle of `rotations`) or, with `random_deg`, one
+    angle per frame drawn from U(-random_deg, random_deg) with `seed`."""
     tasks = D.load_demos(store, parent)
     resolved = [_task_index(td) for td in tasks]
-    params = {"rotations_deg": [float(r) for r in rotations], "camera": "agentview"}
+    if random_deg is not None:
+        if not 0 < random_deg <= 180:
+            raise UserError(f"--random-deg: {random_deg:g} must be in (0, 180] degrees")
+        rotations = []
+        params = {"rotations_deg": [], "random_deg": float(random_deg), "seed": int(seed), "camera": "agentview"}
+    else:
+        params = {"rotations_deg": [float(r) for r in rotations], "camera": "agentview"}
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         (tmp / "tasks").mkdir(exist_ok=True)
@@ -107,14 +149,20 @@ def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | N
                 rel = f"tasks/{Path(td.file).stem.removesuffix('_demo')}_rerender.hdf5"
                 if not (tmp / rel).is_file():  # resume: finished task files are kept
                     b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos), info="")
-                    rerender_task(td, suite, ti, rotations, tmp / rel, progress=lambda k: bar.update(b, completed=k))
+                    rerender_task(td, suite, ti, rotations, tmp / rel, progress=lambda k: bar.update(b, completed=k),
+                                  random_deg=random_deg, seed=seed)
                 frames += sum(td.lengths.get(d, 0) for d in td.demos)
                 entries.append({"file": rel, "source": td.file.name, "suite": suite, "task_index": ti,
                                 "language": td.language, "demos": list(td.demos)})
-        write_json_atomic(tmp / "index.json", {"kind": KIND, "parent": parent.id,
-                                               "rotations_deg": params["rotations_deg"], "tasks": entries})
+        index = {"kind": KIND, "parent": parent.id, "rotations_deg": params["rotations_deg"], "tasks": entries}
+        if random_deg is not None:
+            index.update(mode="random", random_deg=params["random_deg"], seed=params["seed"])
+        write_json_atomic(tmp / "index.json", index)
+        renders = frames if random_deg is not None else frames * len(rotations)
+        secs = time.time() - t0
         return {"tasks": len(entries), "frames": frames, "rotations": params["rotations_deg"],
-                "renders": frames * len(rotations), "seconds": round(time.time() - t0, 1)}
+                "random_deg": params.get("random_deg"), "renders": renders, "seconds": round(secs, 1),
+                "renders_per_s": round(renders / max(secs, 1e-9), 2)}
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": parent}, work=work,
                        name=name, force=force, resumable=True)

@@ -61,3 +61,22 @@ def test_collected_file_has_the_official_layout_and_rerenders(tmp_path):
         c = f.attrs["c_ws"]
         R = np.array([[np.cos(0.349066), -np.sin(0.349066), 0], [np.sin(0.349066), np.cos(0.349066), 0], [0, 0, 1]])
         np.testing.assert_allclose(d["states8"][1, 0, :3], c + R @ (ee0 - c), atol=1e-5)
+
+    # random angles: one render per frame at its own angle; frame 0 equals a swept render there
+    rnd = rerender.run(store, art, rotations=[], random_deg=30.0, seed=3)
+    assert rnd.metrics["renders"] == T and rnd.params["random_deg"] == 30.0
+    name = td.file.stem.removesuffix("_demo") + "_rerender.hdf5"
+    with h5py.File(rnd.path / "tasks" / name) as f:
+        d = f["data/demo_0"]
+        angles = d["theta_deg"][0]
+        assert d["agentview_rgb"].shape == (1, T, 32, 32, 3) and angles.shape == (T,)
+        assert np.abs(angles).max() <= 30.0 and len(np.unique(angles)) == T
+        img0, s80, a0 = d["agentview_rgb"][0, 0], d["states8"][0, 0], d["actions"][0]
+    one = rerender.run(store, art, rotations=[float(angles[0])])
+    with h5py.File(one.path / "tasks" / name) as f:
+        d = f["data/demo_0"]
+        np.testing.assert_array_equal(d["agentview_rgb"][0, 0], img0)
+        np.testing.assert_allclose(d["states8"][0, 0], s80, atol=1e-9)
+        np.testing.assert_allclose(d["actions"][0, 0], a0[0], atol=1e-12)
+    with pytest.raises(UserError, match="--random-deg"):
+        rerender.run(store, art, rotations=[], random_deg=0.0)

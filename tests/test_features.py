@@ -174,10 +174,12 @@ class _PlaneEnv:
         pass
 
 
-def hand_rerender(store, demos, rotations, *, sign=1.0):
+def hand_rerender(store, demos, rotations, *, sign=1.0, random_deg=None):
     """A rerender artifact in the layout `stages/rerender.py` documents, built by hand: states
     and actions mapped by RotatedScene itself (sign=-1: the opposite convention, to be rejected),
-    "renders" = the recording warped to theta by the plane homography (exact on the plane)."""
+    "renders" = the recording warped to theta by the plane homography (exact on the plane).
+    random_deg: the random-angle layout instead (one render per frame at rerender.frame_angle)."""
+    from stages.rerender import frame_angle
     import json
 
     from savla_cli import demos as D
@@ -200,6 +202,16 @@ def hand_rerender(store, demos, rotations, *, sign=1.0):
                     state = np.concatenate([o["ee_pos"][()], o["ee_ori"][()], o["gripper_states"][()]], -1)
                     actions = src[f"data/{key}/actions"][()]
                     imgs, s8, acts = [], [], []
+                    if random_deg is not None:
+                        angles = np.array([frame_angle(0, td.file.name, key, t, random_deg) for t in range(len(up))])
+                        one = [(RotatedScene(_PlaneEnv(), sign * a), np.radians(a)) for a in angles]
+                        imgs = [[warp(np.ascontiguousarray(x), cam.homography(-th))[::-1] for x, (_, th) in zip(up, one)]]
+                        s8 = [np.stack([sc.state_to_policy(s_) for s_, (sc, _) in zip(state, one)])]
+                        acts = [np.stack([sc.action_to_policy(a_) for a_, (sc, _) in zip(actions, one)])]
+                        g = f.create_group(f"data/{key}")
+                        g["agentview_rgb"], g["states8"], g["actions"] = np.asarray(imgs, np.uint8), s8[0][None], acts[0][None]
+                        g["theta_deg"] = angles[None]
+                        continue
                     for deg in rotations:
                         scene = RotatedScene(_PlaneEnv(), sign * deg)
                         th = np.radians(deg)
@@ -210,22 +222,26 @@ def hand_rerender(store, demos, rotations, *, sign=1.0):
                     g["agentview_rgb"], g["states8"], g["actions"] = np.asarray(imgs, np.uint8), np.stack(s8), np.stack(acts)
                 entries.append({"file": rel, "source": td.file.name, "suite": td.suite, "task_index": 0,
                                 "language": td.language, "demos": list(td.demos)})
-        (tmp / "index.json").write_text(json.dumps({"kind": "rerender", "parent": demos.id,
-                                                    "rotations_deg": list(rotations), "tasks": entries}))
+        index = {"kind": "rerender", "parent": demos.id, "rotations_deg": list(rotations), "tasks": entries}
+        if random_deg is not None:
+            index.update(rotations_deg=[], mode="random", random_deg=random_deg, seed=0)
+        (tmp / "index.json").write_text(json.dumps(index))
 
-    return store.build("rerender", version=1, kind="rerender", params={"rotations_deg": list(rotations), "sign": sign},
+    return store.build("rerender", version=1, kind="rerender",
+                       params={"rotations_deg": list(rotations), "sign": sign, "random_deg": random_deg},
                        inputs={"demos": demos}, work=work)
 
 
-def rerender_arrays(art, task_file, demo):
-    """(agentview_rgb, states8, actions) of one demo in a rerender artifact, found by its index."""
+def rerender_arrays(art, task_file, demo, *, with_angles=False):
+    """(agentview_rgb, states8, actions[, theta_deg or None]) of one demo in a rerender artifact."""
     import json
 
     index = json.loads((art.path / "index.json").read_text())
     rel = next(e["file"] for e in index["tasks"] if e["source"] == task_file.name)
     with h5py.File(art.path / rel, "r") as f:
         g = f[f"data/{demo}"]
-        return g["agentview_rgb"][()], g["states8"][()], g["actions"][()]
+        out = g["agentview_rgb"][()], g["states8"][()], g["actions"][()]
+        return (*out, g["theta_deg"][()][0] if "theta_deg" in g else None) if with_angles else out
 
 
 def check_rows_match_rerender(r, rr, tasks, horizon=4):
@@ -238,20 +254,36 @@ def check_rows_match_rerender(r, rr, tasks, horizon=4):
         s = r.rows["step"][i]
         e = r.steps["episode"][s]
         ti, t, demo = r.episodes["task"][e], r.steps["t"][s], r.episodes["demo"][e]
-        _, s8, acts = rerender_arrays(rr, tasks[ti].file, demo)
+        _, s8, acts, angles = rerender_arrays(rr, tasks[ti].file, demo, with_angles=True)
         deg = np.degrees(r.rows["theta"][i])
-        ri = int(np.argmin(np.abs(np.asarray(rot) - deg)))
-        assert abs(rot[ri] - deg) < 1e-9
+        if angles is not None:  # random-angle rerender: one render per frame, at its own angle
+            ri = 0
+            assert r.rows["copy"][i] == 0 or abs(angles[t] - deg) < 1e-9
+        else:
+            ri = int(np.argmin(np.abs(np.asarray(rot) - deg)))
+            assert abs(rot[ri] - deg) < 1e-9
         T = len(s8[0])
         idx = np.minimum(np.arange(t, t + horizon), T - 1)
         if r.rows["copy"][i] == 0:
             assert r.rows["theta"][i] == 0 and np.array_equal(b["state_raw"][i], r.steps["state_raw"][s])
             c = r.c_ws[ti]  # the recording vs rerender's observed state: same pose, axis-angle may flip near pi
             for x, y in zip(typed_state(b["state_raw"][i], c), typed_state(s8[ri, t], c)):
-                np.testing.assert_allclose(x, y, atol=1e-4)
+                if angles is None:  # (a random-angle rerender has no 0 degree render)
+                    np.testing.assert_allclose(x, y, atol=1e-4)
         else:
             assert np.array_equal(b["state_raw"][i], s8[ri, t])
-        np.testing.assert_allclose(b["action_raw"][i], acts[ri, idx], rtol=0, atol=1e-12)
+        if angles is None or r.rows["copy"][i]:
+            np.testing.assert_allclose(b["action_raw"][i], acts[ri, idx] if angles is None else
+                                       _rotated_chunk(acts[0], angles, t, idx), rtol=0, atol=1e-12)
+
+
+def _rotated_chunk(acts, angles, t, idx):
+    """A random-angle rerender's chunk: every action of it in frame t's rotated frame (the
+    reader rotates the whole chunk by the row's theta; rerender stored each frame at its own)."""
+    from savla_cli.geometry import rotate_raw_action, rz
+
+    raw = rotate_raw_action(acts[idx], rz(-np.radians(angles[idx])))  # back to the recording's frame
+    return rotate_raw_action(raw, rz(np.radians(angles[t])))
 
 
 def test_rerendered_rows_carry_rerenders_image_state_and_actions(store, demos):
@@ -280,6 +312,27 @@ def test_rerendered_rows_carry_rerenders_image_state_and_actions(store, demos):
     plain = FeatureReader(cache_features.run(store, demos, **KW).path)
     rec = np.flatnonzero(copy == 0)
     assert np.array_equal(r.frame_tokens(rec)[0], plain.frame_tokens(np.arange(26))[0])
+
+
+def test_random_angle_rerender_gives_one_copy_per_step_at_its_frames_angle(store, demos):
+    from savla_cli import demos as D
+
+    rr = hand_rerender(store, demos, [], random_deg=30.0)
+    art = cache_features.run(store, demos, **KW, rerendered=rr)
+    r = FeatureReader(art.path)
+    copy, theta = r.rows["copy"], r.rows["theta"]
+    assert len(r) == 2 * 26 and art.metrics["copies_per_step"] == 1
+    assert (theta[copy == 0] == 0).all() and np.abs(np.degrees(theta[copy == 1])).max() <= 30.0
+    assert len(np.unique(theta[copy == 1])) == 26  # every frame its own angle
+    assert r.attrs["rerendered_random_deg"] == 30.0 and art.metrics["rerender_action_max_dev"] <= 1e-12
+    tasks = D.load_demos(store, demos)
+    check_rows_match_rerender(r, rr, tasks)
+    i = int(np.flatnonzero((r.rows["step"] == 14) & (copy == 1))[0])  # task 1, demo_0, t = 1
+    imgs, _, _ = rerender_arrays(rr, tasks[1].file, "demo_0")
+    with tasks[1].open() as f:
+        wr = f["data/demo_0/obs/eye_in_hand_rgb"][1][::-1]
+    tok = get_backbone("tiny").encode(np.ascontiguousarray(imgs[0, 1][::-1]), wr, tasks[1].language).frame_tokens[0]
+    assert np.allclose(r.frame_tokens([i])[0][0].astype(np.float32), tok.numpy(), atol=2e-3)
 
 
 def test_rerendered_with_the_opposite_rotation_sign_is_rejected(store, demos):

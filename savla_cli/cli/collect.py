@@ -39,6 +39,12 @@ def rerender(
                                        show_default=False)],
     rotations: Annotated[str, typer.Option("--rotations", help="Scene rotations in degrees: start:stop:step or a list.")]
     = "-30:30:5",
+    random_deg: Annotated[float | None, typer.Option(
+        "--random-deg", help="Instead of --rotations: render every frame once, at its own angle drawn from "
+                             "U(-D, D) degrees (consistent training's views; one render per frame).",
+        show_default=False)] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the --random-deg angles (a pure function of seed, "
+                                                     "file, demo and frame).")] = 0,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Re-render every frame's third-person image from orbited cameras, state and actions rotated to match."""
@@ -47,7 +53,10 @@ def rerender(
 
     store = get_store(data_dir)
     parent = store.resolve(demos, kind="demos", flag="--demos")
-    art = stage.run(store, parent, rotations=parse_rotations(rotations), name=name, force=force)
+    art = stage.run(store, parent, rotations=parse_rotations(rotations), name=name, force=force,
+                    random_deg=random_deg, seed=seed)
     m = art.metrics
-    out.print(f"re-rendered {m['frames']} frames at {len(m['rotations'])} rotation(s) over {m['tasks']} task(s)")
+    what = (f"one angle each from U(-{m['random_deg']:g}, {m['random_deg']:g}) deg" if m.get("random_deg")
+            else f"{len(m['rotations'])} rotation(s)")
+    out.print(f"re-rendered {m['frames']} frames at {what} over {m['tasks']} task(s)")
     report(art, store)
