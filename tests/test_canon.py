@@ -354,6 +354,9 @@ def test_fit_canon_cli_rejects_a_bad_reference(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --demos") and "\n" not in err
+    with pytest.raises(SystemExit) as e:
+        main(["fit-canon", "--demos", "nope", "--threads", "0", "--data-dir", str(tmp_path / "data")])
+    assert e.value.code == 2 and capsys.readouterr().err.startswith("error: --threads")
 
 
 def test_fit_canon_rejects_out_of_range_eval_task(store, tmp_path, cam):

@@ -29,9 +29,22 @@ def fit_canon(
     eval_task: Annotated[int, typer.Option("--eval-task", help="Which task of the demos artifact (0-based) is "
                                            "rendered for calibration and the report.")] = 0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, batches and angles.")] = 0,
+    threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: their own, "
+                                                "one per core); 1 when other jobs share the cores.",
+                                                show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Fit the canonicalizer (paper Sec. IV-C) and report its angle error on held-out rendered frames."""
+    if threads is not None:
+        if threads < 1:
+            from savla_cli.errors import UserError
+
+            raise UserError(f"--threads: {threads} must be at least 1")
+        import cv2
+        import torch
+
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
     from savla_cli import ui
     from savla_cli.canon.scorer import CanonConfig
     from stages import fit_canon as stage
