@@ -229,11 +229,63 @@ def plot(path: Path, report: dict) -> None:
     plt.close(fig)
 
 
+def rendered_pairs(tasks: list[D.TaskDemos], rendered: Artifact, max_pairs: int, size: int) -> dict:
+    """Up to max_pairs (canonical frame, its simulator render at a known scene rotation) pairs from
+    a rerender artifact of these demos, evenly spaced over all frames and `prepare`d: {"x0", "xd"
+    (P, H, W, 3), "delta" (P,) radians, "camera" (P,) task index}. A random-angle rerender gives
+    each frame's own angle; a sweep cycles through its non-zero angles."""
+    import json
+
+    index_path = rendered.path / "index.json"
+    index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+    if rendered.kind != "rerender" or index.get("kind") != "rerender":
+        raise UserError(f"--rendered: {rendered.stage}/{rendered.id[:12]} is not a rerender artifact; "
+                        f"give the output of 'savla rerender'")
+    by_source = {e["source"]: e for e in index["tasks"]}
+    random_mode = index.get("mode") == "random"
+    angles = [float(a) for a in index["rotations_deg"]]
+    nonzero = [r for r, a in enumerate(angles) if a != 0.0]
+    if not random_mode and not nonzero:
+        raise UserError(f"--rendered: {rendered.id[:12]} has only 0 degree renders; rerender at non-zero angles")
+    total = sum(t.frames for t in tasks)
+    stride = max(1, math.ceil(total / max_pairs))
+    x0, xd, delta, owner, k = [], [], [], [], 0
+    for ti, t in enumerate(tasks):
+        e = by_source.get(t.file.name)
+        missing = [d for d in t.demos if e is None or d not in e["demos"]]
+        if missing:
+            raise UserError(f"--rendered: {rendered.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
+                            f"rerender these demos (savla rerender --demos ...)")
+        with t.open() as f, D.open_h5(rendered.path / e["file"], "r") as g:
+            for d in t.demos:
+                src, rr = f[f"data/{d}/obs/agentview_rgb"], g[f"data/{d}"]
+                n = src.shape[0]
+                pick = [i for i in range(n) if (k + i) % stride == 0]
+                k += n
+                if not pick:
+                    continue
+                if random_mode:
+                    rows, deg = [0] * len(pick), rr["theta_deg"][0][pick]
+                else:
+                    rows = [nonzero[(k + i) % len(nonzero)] for i in range(len(pick))]
+                    deg = np.array([angles[r] for r in rows])
+                imgs = rr["agentview_rgb"]
+                x0.append(prepare(src[pick][:, ::-1], size))  # stored bottom-up: flip rows for upright
+                xd.append(prepare(np.stack([imgs[r, i][::-1] for r, i in zip(rows, pick)]), size))
+                delta.append(np.radians(deg))
+                owner += [ti] * len(pick)
+    return {"x0": np.concatenate(x0)[:max_pairs], "xd": np.concatenate(xd)[:max_pairs],
+            "delta": np.concatenate(delta)[:max_pairs], "camera": np.asarray(owner[:max_pairs])}
+
+
 def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max_frames: int = 4000,
         n_cal: int = 12, n_eval: int = 3, eval_task: int = 0, seed: int = 0, views: Views | None = None,
+        rendered: Artifact | None = None, rendered_frac: float = 0.5,
         name: str | None = None, force: bool = False, on_step=None, log: Callable[[str], None] = lambda m: None,
         ) -> Artifact:
-    """Train, calibrate and report; `eval_task` indexes the demos artifact's tasks (the rendering task)."""
+    """Train, calibrate and report; `eval_task` indexes the demos artifact's tasks (the rendering task).
+    rendered (not the paper): a rerender artifact of these demos; rendered_frac of every batch are
+    its (frame, real render at delta) pairs instead of synthetic warps (closing the warp-vs-render gap)."""
     config = config or CanonConfig()
     tasks = D.load_demos(store, demos)
     if not 0 <= eval_task < len(tasks):
@@ -245,6 +297,12 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
     et = tasks[eval_task]
     params = {"config": config.to_dict(), "max_frames": max_frames, "n_cal": n_cal, "n_eval": n_eval,
               "eval_task": [et.suite, et.task_index], "seed": seed}
+    inputs = {"demos": demos}
+    if rendered is not None:  # only then, so the paper recipe's ids stay as they were
+        if not 0 < rendered_frac <= 1:
+            raise UserError(f"--rendered-frac: {rendered_frac:g} must be in (0, 1]")
+        params["rendered_frac"] = float(rendered_frac)
+        inputs["rendered"] = rendered
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         v = views if views is not None else SimViews(et.suite, et.task_index, image_size)
@@ -254,7 +312,13 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
             log(f"{len(frames)} canonical frames from {len(tasks)} task(s); scorer "
                 f"{count_params(Canonicalizer(config).scorer)} parameters")
             model = Canonicalizer(config)
-            losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step)
+            pairs = None
+            if rendered is not None:
+                pairs = rendered_pairs(tasks, rendered, max_frames, config.image_size)
+                log(f"{len(pairs['x0'])} rendered pairs (|delta| up to "
+                    f"{np.degrees(np.abs(pairs['delta'])).max():.0f} deg), {rendered_frac:.0%} of every batch")
+            losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step, pairs=pairs,
+                           pair_frac=rendered_frac)
             report = accuracy_report(model, v, n_cal=n_cal, n_eval=n_eval, seed=seed + 1, log=log,
                                      passes=sorted({*PASSES, config.passes}))
         finally:
@@ -268,10 +332,11 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
         k = max(1, len(losses) // 20)
         head = report["passes"]
         return {"params": count_params(model.scorer), "frames": len(frames), "steps": config.steps,
+                "rendered_pairs": 0 if pairs is None else len(pairs["x0"]),
                 "loss_first": round(float(np.mean(losses[:k])), 5), "loss_last": round(float(np.mean(losses[-k:])), 5),
                 "gain": model.gain, "passes_default": config.passes,
                 "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
                 "report": report}
 
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": demos}, work=work,
+    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work,
                        name=name, force=force)

@@ -248,6 +248,31 @@ def test_short_training_on_synthetic_warps_beats_chance(cam):
     assert err_deg() < 25.0
 
 
+def test_training_on_rendered_pairs_needs_no_disk(cam):
+    """Not the paper: pairs (canonical frame, its render at a known rotation) in place of warps.
+    Renders have no black wedges, so the unmasked scorer learns the scene, not the border, and
+    estimates rotations of unseen layouts (the paper's unmasked recipe on warps: ~85 deg here)."""
+    torch.manual_seed(0)
+    cfg = S.CanonConfig(image_size=32, steps=100, batch=16, lr=1e-3)
+    model = S.Canonicalizer(cfg)
+    rng = np.random.default_rng(7)
+    delta = rng.uniform(-math.pi, math.pi, 24)
+    x0, _ = _synthetic_frames(cam, 24, 32)
+    xd, _ = _synthetic_frames(cam, 24, 32, thetas=delta)
+    pairs = {"x0": x0, "xd": xd, "delta": delta, "camera": np.zeros(24, int)}
+    test_theta = rng.uniform(-math.pi, math.pi, 16)
+    test = np.stack([PlaneScene(cam, layout=100 + i).render(t, supersample=1) for i, t in enumerate(test_theta)])
+
+    def err_deg():
+        return float(np.degrees(np.abs(S.wrap(model.theta_hat(test, cam) - test_theta))).mean())
+
+    before = err_deg()
+    S.train(model, x0, [cam], np.zeros(len(x0), int), seed=0, pairs=pairs, pair_frac=1.0)
+    after = err_deg()
+    print(f"rendered pairs: mean abs error {before:.1f} -> {after:.1f} deg (chance 90)")
+    assert after < 25.0 and after < before / 2
+
+
 def test_theta_hat_api_shapes_and_canonical_view(cam):
     model = S.Canonicalizer(S.CanonConfig(image_size=32))
     img = PlaneScene(cam).render(0.2, supersample=1)
@@ -344,6 +369,63 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
     assert model.gain == rep["passes"]["1"]["gain"] and "libero_object/0" in cams
     again = fit_canon.run(store, demos, config=cfg, n_cal=6, n_eval=1, views=views)
     assert again.cached and again.id == art.id
+
+
+def _tiny_rerender(store, demos, cam, max_deg=40.0):
+    """A random-angle rerender artifact (stages/rerender.py's layout) of _tiny_demos: each frame
+    "re-rendered" by PlaneScene at its own rerender.frame_angle."""
+    import json
+
+    import h5py
+
+    from savla_cli import demos as D
+    from stages.rerender import frame_angle
+
+    def work(tmp, ctx):
+        (tmp / "tasks").mkdir()
+        (td,) = D.load_demos(store, demos)
+        with h5py.File(tmp / "tasks/t_rerender.hdf5", "w") as f:
+            for d in range(2):
+                deg = np.array([frame_angle(0, td.file.name, f"demo_{d}", t, max_deg) for t in range(4)])
+                imgs = np.stack([PlaneScene(cam, layout=10 * d + t).render(math.radians(a), supersample=1)
+                                 for t, a in enumerate(deg)])
+                g = f.create_group(f"data/demo_{d}")
+                g["agentview_rgb"], g["theta_deg"] = imgs[None, :, ::-1], deg[None]
+        (tmp / "index.json").write_text(json.dumps({
+            "kind": "rerender", "parent": demos.id, "rotations_deg": [], "mode": "random", "random_deg": max_deg,
+            "seed": 0, "tasks": [{"file": "tasks/t_rerender.hdf5", "source": td.file.name,
+                                  "demos": ["demo_0", "demo_1"]}]}))
+        return {}
+
+    return store.build("rerender", version=1, kind="rerender", params={"t": 1}, inputs={"demos": demos}, work=work)
+
+
+def test_fit_canon_trains_on_rendered_pairs_when_given(store, tmp_path, cam):
+    from savla_cli import demos as D
+    from savla_cli.errors import UserError
+    from stages import fit_canon
+    from stages.rerender import frame_angle
+
+    demos = _tiny_demos(store, tmp_path, cam)
+    rr = _tiny_rerender(store, demos, cam)
+    tasks = D.load_demos(store, demos)
+    pairs = fit_canon.rendered_pairs(tasks, rr, 100, 32)
+    assert len(pairs["x0"]) == 8 and (pairs["camera"] == 0).all()
+    want = [math.radians(frame_angle(0, tasks[0].file.name, f"demo_{d}", t, 40.0)) for d in range(2) for t in range(4)]
+    np.testing.assert_allclose(pairs["delta"], want, rtol=0, atol=1e-12)
+    render = PlaneScene(cam, layout=11).render(pairs["delta"][5], supersample=1)  # demo_1, t = 1
+    np.testing.assert_array_equal(pairs["xd"][5], S.prepare(render[None], 32)[0])
+    np.testing.assert_array_equal(pairs["x0"][5], S.prepare(PlaneScene(cam, layout=11).render(0.0, supersample=1)[None], 32)[0])
+    cfg = S.CanonConfig(image_size=32, steps=3, batch=4)
+    art = fit_canon.run(store, demos, config=cfg, n_cal=2, n_eval=1, views=SyntheticViews(cam), rendered=rr)
+    assert art.metrics["rendered_pairs"] == 8 and art.params["rendered_frac"] == 0.5
+    assert art.inputs["rendered"] == rr.id
+    paper = fit_canon.run(store, demos, config=cfg, n_cal=2, n_eval=1, views=SyntheticViews(cam))
+    assert "rendered_frac" not in paper.params and paper.id != art.id and paper.metrics["rendered_pairs"] == 0
+    with pytest.raises(UserError, match="--rendered: .* not a rerender"):
+        fit_canon.run(store, demos, config=cfg, views=SyntheticViews(cam), rendered=demos)
+    with pytest.raises(UserError, match="--rendered-frac"):
+        fit_canon.run(store, demos, config=cfg, views=SyntheticViews(cam), rendered=rr, rendered_frac=0.0)
 
 
 def test_fit_canon_cli_rejects_a_bad_reference(tmp_path, capsys):

@@ -211,12 +211,16 @@ class Canonicalizer(nn.Module):
         return warp(image, camera.homography(float(theta_hat)))
 
     # --- training -----------------------------------------------------------------------------
-    def loss(self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray) -> tuple[torch.Tensor, dict]:
+    def loss(self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray,
+             x_delta: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """L_canon on prepared canonical frames x (B, 3, H, W) with offsets delta (B,) radians.
+        x_delta: the frames at scene rotation delta (e.g. re-rendered by the simulator); default the
+        paper's synthetic view warp(x, H(delta)^-1).
 
         Returns the loss and the per-batch mean abs errors of theta_hat_0 and of the offset (deg)."""
-        HDinv = self.homographies(cameras, -np.asarray(delta), to_grid=False)  # H(D)^-1 = H(-D)
-        x_delta = warp_torch(x, HDinv)  # (B, 3, H, W): the frame at scene rotation D
+        if x_delta is None:
+            HDinv = self.homographies(cameras, -np.asarray(delta), to_grid=False)  # H(D)^-1 = H(-D)
+            x_delta = warp_torch(x, HDinv)  # (B, 3, H, W): the frame at scene rotation D
         th0 = self.raw_theta(x, cameras, passes=1)
         thD = self.raw_theta(x_delta, cameras, passes=1)
         d = torch.as_tensor(delta, dtype=thD.dtype)
@@ -237,22 +241,38 @@ def fit_gain(raw: np.ndarray, true: np.ndarray) -> float:
 
 
 def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], camera_index: np.ndarray, *,
-          seed: int = 0, on_step=None) -> list[float]:
+          seed: int = 0, on_step=None, pairs: dict | None = None, pair_frac: float = 0.5) -> list[float]:
     """Self-supervised training on canonical frames (N, H, W, 3) uint8, already `prepare`d.
 
     camera_index (N,) picks each frame's camera. on_step(step, loss, stats) is called every step.
-    Returns the loss per step."""
+    pairs (not the paper): {"x0", "xd" (P, H, W, 3) prepared, "delta" (P,) radians, "camera" (P,)},
+    a canonical frame and the simulator's render of it at scene rotation delta; round(pair_frac *
+    batch) samples of every batch are such pairs, the rest the paper's synthetic warps (whose
+    Delta covers the full circle). Returns the loss per step."""
     cfg = model.config
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     model.train()
     losses = []
+    n_pair = int(round(pair_frac * cfg.batch)) if pairs is not None else 0
     for step in range(cfg.steps):
-        idx = rng.integers(0, len(frames), cfg.batch)
+        idx = rng.integers(0, len(frames), cfg.batch - n_pair)
         x = to_tensor(frames[idx])
-        delta = rng.uniform(-math.pi, math.pi, cfg.batch)
-        loss, stats = model.loss(x, [cameras[i] for i in camera_index[idx]], delta)
+        delta = rng.uniform(-math.pi, math.pi, cfg.batch - n_pair)
+        cams = [cameras[i] for i in camera_index[idx]]
+        if n_pair:
+            j = rng.integers(0, len(pairs["x0"]), n_pair)
+            pc = [cameras[i] for i in pairs["camera"][j]]
+            parts = [to_tensor(pairs["xd"][j])]
+            if len(idx):
+                parts.insert(0, warp_torch(x, model.homographies(cams, -delta, to_grid=False)))
+            x_delta = torch.cat(parts)
+            x = torch.cat([x, to_tensor(pairs["x0"][j])])
+            delta, cams = np.concatenate([delta, pairs["delta"][j]]), cams + pc
+            loss, stats = model.loss(x, cams, delta, x_delta=x_delta)
+        else:
+            loss, stats = model.loss(x, cams, delta)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

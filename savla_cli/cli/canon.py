@@ -29,6 +29,12 @@ def fit_canon(
     eval_task: Annotated[int, typer.Option("--eval-task", help="Which task of the demos artifact (0-based) is "
                                            "rendered for calibration and the report.")] = 0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, batches and angles.")] = 0,
+    rendered: Annotated[str | None, typer.Option(
+        "--rendered", help="Not the paper: a rerender artifact of these demos (e.g. savla rerender --random-deg 30); "
+                           "part of every batch trains on its real renders at known angles instead of synthetic "
+                           "warps.", show_default=False)] = None,
+    rendered_frac: Annotated[float, typer.Option("--rendered-frac", help="With --rendered: fraction of every "
+                                                 "batch that are rendered pairs, in (0, 1].")] = 0.5,
     threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: their own, "
                                                 "one per core); 1 when other jobs share the cores.",
                                                 show_default=False)] = None,
@@ -51,6 +57,7 @@ def fit_canon(
 
     store = get_store(data_dir)
     art_in = store.resolve(demos, kind="demos", flag="--demos")
+    rendered_art = store.resolve(rendered, kind="rerender", flag="--rendered") if rendered else None
     config = CanonConfig(image_size=image_size, steps=steps, batch=batch, lr=lr, lam=lam, passes=passes, disk=disk)
     with ui.progress("fit-canon") as bar:
         task = bar.add_task("train", total=steps, info="")
@@ -64,7 +71,8 @@ def fit_canon(
                 ui.log(f"step {step + 1}/{steps}: {info}")
 
         art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, n_eval=n_eval,
-                        eval_task=eval_task, seed=seed, name=name, force=force, on_step=on_step, log=ui.log)
+                        eval_task=eval_task, seed=seed, rendered=rendered_art, rendered_frac=rendered_frac,
+                        name=name, force=force, on_step=on_step, log=ui.log)
     m = art.metrics
     out.print(f"scorer: {m['params']:,} parameters, {m['frames']} frames, {m['steps']} steps, "
               f"loss {m['loss_first']:.4f} -> {m['loss_last']:.4f}")
