@@ -22,6 +22,13 @@ def test_import_accepts_official_layout_and_is_content_addressed(store, official
                                            "pick up the ketchup and place it in the basket"]
     assert tasks[1].demos == [f"demo_{i}" for i in range(10)]  # numeric, not lexicographic, order
     assert tasks[0].suite == "libero_object" and tasks[0].lengths["demo_2"] == 7
+    # LIBERO's task index, looked up from the BDDL file name (alphabet soup is Object task 0)
+    from savla_cli.sim.env import task_index_of, task_info
+
+    assert tasks[0].task_index == 0 and isinstance(tasks[1].task_index, int)
+    assert task_info("libero_object", tasks[1].task_index).bddl_file.endswith(
+        "pick_up_the_ketchup_and_place_it_in_the_basket.bddl")
+    assert task_index_of("libero_object", "x/not_a_task.bddl") is None and task_index_of(None, "a.bddl") is None
     with tasks[0].open() as f:
         assert f["data/demo_0/obs/agentview_rgb"].dtype == np.uint8
     # the same contents under another path is the same artifact

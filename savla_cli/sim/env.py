@@ -71,6 +71,22 @@ def num_tasks(suite: str) -> int:
     return _benchmark(suite).get_num_tasks()
 
 
+def task_index_of(suite: str | None, bddl_file_name: str) -> int | None:
+    """The index in LIBERO's standard order of the task whose BDDL file has this base name, or
+    None (unknown suite, a file of no LIBERO task, or LIBERO's task list unavailable)."""
+    if suite not in SUITES:
+        return None
+    try:
+        b = _benchmark(suite)
+        base = os.path.basename(bddl_file_name)
+        for i in range(b.get_num_tasks()):
+            if os.path.basename(b.get_task_bddl_file_path(i)) == base:
+                return i
+    except ImportError:
+        return None
+    return None
+
+
 def task_info(suite: str, task_index: int) -> TaskInfo:
     """The task at `task_index` in LIBERO's standard order (task_order_index 0)."""
     b = _benchmark(suite)
