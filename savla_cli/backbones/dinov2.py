@@ -207,16 +207,36 @@ class DefaultBackbone(Backbone):
             raise UserError(f"--image-size: {image_size} must be a positive multiple of {PATCH}")
         if not 1 <= layer <= 12:
             raise UserError(f"--layer: {layer} must be in 1-12 (ViT-S/14 has 12 layers)")
-        from savla_cli.backbones.minilm import MiniLM
+        from savla_cli.backbones.minilm import PACKAGE, model_dir
 
-        self.vit, self.weights = load_dinov2(store, layer)
-        self.lang = MiniLM(max_tokens=max_lang)
-        self.frozen(self.vit, self.lang.model)
+        model_dir()  # fail now, with the install hint, if the language model's package is missing
+        self._store = store
+        self.weights = ensure_weights(store)  # a cache hit after the first conversion: no model is built
+        self._vit = self._lang = None  # built on first use, so a cache hit of cache-features never loads them
         self.dim = 384
         self.layer, self.image_size, self.max_lang = layer, image_size, max_lang
         self.grid = image_size // PATCH
         self.params = {"weights": self.weights.id, "layer": layer, "image_size": image_size,
-                       **self.lang.params}
+                       "language_model": PACKAGE, "max_lang": max_lang}
+
+    @property
+    def vit(self):
+        """The ViT truncated to `layer` blocks, frozen (loaded on first use)."""
+        if self._vit is None:
+            self._vit, _ = load_dinov2(self._store, self.layer)
+            self.frozen(self._vit)
+        return self._vit
+
+    @property
+    def lang(self):
+        """The MiniLM instruction encoder, frozen (loaded on first use)."""
+        if self._lang is None:
+            from savla_cli.backbones.minilm import MiniLM
+
+            self._lang = MiniLM(max_tokens=self.max_lang)
+            assert {k: self.params[k] for k in self._lang.params} == self._lang.params
+            self.frozen(self._lang.model)
+        return self._lang
 
     @property
     def inputs(self) -> dict:
