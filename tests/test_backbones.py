@@ -88,7 +88,9 @@ def test_default_conversion_matches_onnx_and_is_cached(default_bb, weights_store
     assert "NOT known" in (again.path / "PROVENANCE.txt").read_text()
 
 
-def test_default_layout_shapes_and_frozen(default_bb):
+def test_default_layout_shapes_and_frozen(default_bb, weights_store):
+    lazy = get_backbone("default", store=weights_store)  # what a cache-features cache hit builds
+    assert lazy._vit is None and lazy._lang is None and lazy.params == default_bb.params
     tp, wr = images(2, (128, 128))
     cond = default_bb.encode(tp, wr, INSTR)
     C0, mask = check_condition(default_bb, cond, 2, (128, 128))
