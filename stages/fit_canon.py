@@ -110,14 +110,13 @@ def _with_task_index(t: D.TaskDemos) -> D.TaskDemos:
     if t.suite is None:
         raise UserError(f"--demos: task '{t.language}' has no LIBERO suite (its BDDL path "
                         f"'{t.bddl_file_name}' names none); fit-canon needs the task's simulator scene")
-    from savla_cli.sim.env import num_tasks, task_info
+    from savla_cli.sim.env import task_index_of
 
-    want = Path(t.bddl_file_name).name
-    for i in range(num_tasks(t.suite)):
-        if Path(task_info(t.suite, i).bddl_file).name == want:
-            t.task_index = i
-            return t
-    raise UserError(f"--demos: task '{t.language}' ({want}) is not a task of {t.suite}")
+    i = task_index_of(t.suite, t.bddl_file_name)
+    if i is None:
+        raise UserError(f"--demos: task '{t.language}' ({Path(t.bddl_file_name).name}) is not a task of {t.suite}")
+    t.task_index = i
+    return t
 
 
 def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.ndarray, np.ndarray]:

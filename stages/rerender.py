@@ -39,18 +39,17 @@ KIND = "rerender"
 
 def _task_index(td: D.TaskDemos) -> tuple[str, int]:
     """Suite and task index of a demos task (imported files may only name their BDDL file)."""
-    from savla_cli.sim.env import SUITES, num_tasks, task_info
+    from savla_cli.sim.env import SUITES, task_index_of
 
     suite = td.suite or D.suite_from_bddl(td.bddl_file_name)
     if suite not in SUITES:
         raise UserError(f"{td.file.name}: cannot tell its LIBERO suite from '{td.bddl_file_name}'")
     if td.task_index is not None:
         return suite, int(td.task_index)
-    base = os.path.basename(td.bddl_file_name)
-    for i in range(num_tasks(suite)):
-        if os.path.basename(task_info(suite, i).bddl_file) == base:
-            return suite, i
-    raise UserError(f"{td.file.name}: BDDL file '{base}' is not a task of {suite}")
+    i = task_index_of(suite, td.bddl_file_name)
+    if i is None:
+        raise UserError(f"{td.file.name}: BDDL file '{os.path.basename(td.bddl_file_name)}' is not a task of {suite}")
+    return suite, i
 
 
 def frame_angle(seed: int, source: str, demo: str, t: int, max_deg: float) -> float:
