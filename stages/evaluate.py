@@ -105,6 +105,14 @@ def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: A
     return Policy(head, meta["head"], backbone, norm, canonicalizer=canonicalizer, canon_mode=canon_mode), meta
 
 
+def default_threads() -> int:
+    """torch threads of one eval process: $OMP_NUM_THREADS if set, else one per core. Set it to 1
+    when other jobs share the cores: a 2-thread torch process beside another busy process ran
+    episodes ~10x slower here (its threads wait on each other at every small op)."""
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(env) if env.isdigit() and int(env) > 0 else max(1, os.cpu_count() or 1)
+
+
 def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict, episodes: list[Episode],
                  out_jsonl: Path, video_dir: Path | None, video_keys: set, progress=None) -> None:
     """Run `episodes` in order, appending one JSON line per finished episode to out_jsonl."""
@@ -114,7 +122,7 @@ def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict,
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
-    torch.set_num_threads(int(params.get("threads") or max(1, (os.cpu_count() or 1))))
+    torch.set_num_threads(int(params.get("threads") or default_threads()))
     head_art = store.get(head_id)
     canon_art = store.get(canon_id) if canon_id else None
     policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"))

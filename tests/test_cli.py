@@ -109,3 +109,15 @@ def test_rotation_and_index_specs():
         parse_indices("0-10", upper=10)
     with pytest.raises(UserError, match="runs backwards"):
         parse_indices("5-2")
+
+
+def test_eval_threads_follow_omp_num_threads(monkeypatch):
+    import os
+
+    from stages.evaluate import default_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert default_threads() == 1
+    for unset in ("", "zero", "0"):
+        monkeypatch.setenv("OMP_NUM_THREADS", unset)
+        assert default_threads() == max(1, os.cpu_count() or 1)
