@@ -20,7 +20,7 @@ from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
 
 STAGE = "report"
-VERSION = 1
+VERSION = 2  # 2: Table 5 keeps recipes and augmentations apart
 KIND = "report"
 
 METHOD_NAMES = {
@@ -130,7 +130,7 @@ def tables(rows: list[dict]) -> dict[str, dict]:
           "columns": ["method", *[f"{100 * f:g}% data" for f in fracs]], "rows": []}
     by_method = defaultdict(dict)
     for r in rows:
-        base = METHOD_NAMES.get((r["info"]["head"], r["info"]["canon_mode"]), r["label"])
+        base = label(dict(r["info"], fraction=1.0))  # the whole label but the fraction: recipes stay apart
         by_method[base][r["info"]["fraction"]] = stats.pct(r["summary"]["per_angle"].get("0"))
     for m, cells in by_method.items():
         t5["rows"].append([m, *[cells.get(f, "-") for f in fracs]])

@@ -121,3 +121,21 @@ def test_eval_threads_follow_omp_num_threads(monkeypatch):
     for unset in ("", "zero", "0"):
         monkeypatch.setenv("OMP_NUM_THREADS", unset)
         assert default_threads() == max(1, os.cpu_count() or 1)
+
+
+def test_report_table5_keeps_recipes_apart_and_columns_fractions():
+    from stages.report import tables
+
+    def row(recipe, fraction, ok):
+        info = {"head": "savla", "canon_mode": "learned", "recipe": recipe, "fraction": fraction,
+                "suite": "libero_object", "augmentation": None}
+        per = {"0": {"successes": ok, "n": 5, "rate": ok / 5, "ci95": [0.0, 1.0]}}
+        return {"label": "x", "info": info, "summary": {"per_angle": per, "mean_in_range_30": None,
+                                                         "mean_extrapolation_35_45": None, "mean_abs_ge_25": None}}
+
+    t5 = tables([row(None, 1.0, 1), row("consistent", 1.0, 2), row(None, 0.1, 3)])["table5"]
+    assert t5["columns"] == ["method", "10% data", "100% data"]
+    got = {r[0]: r[1:] for r in t5["rows"]}
+    assert set(got) == {"SAVLA", "SAVLA [consistent]"}
+    assert got["SAVLA"][0].startswith("60.0") and got["SAVLA"][1].startswith("20.0")
+    assert got["SAVLA [consistent]"] == ["-", got["SAVLA [consistent]"][1]] and got["SAVLA [consistent]"][1].startswith("40.0")
