@@ -143,10 +143,11 @@ def reeval(args) -> None:
         for M in (int(m) for m in args.M.split(",")):
             model, _ = load(art.path)
             model.config.M = M
-            rep = accuracy_report(model, views, n_cal=p["n_cal"], n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2))
+            n_cal = args.n_cal or p["n_cal"]
+            rep = accuracy_report(model, views, n_cal=n_cal, n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2))
             for n, r in rep["passes"].items():
                 s = r["summary"]
-                print(f"{art.id[:12]} M={M} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
+                print(f"{art.id[:12]} M={M} n_cal={n_cal} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
                       f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, -45..45 "
                       f"{s['pm45']['cal']['mean_abs_deg']:.2f}, circle {s['circle']['cal']['mean_abs_deg']:.2f}; "
                       f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}", flush=True)
@@ -174,6 +175,7 @@ def main() -> None:
     r.add_argument("--canon", nargs="+", required=True)
     r.add_argument("--M", default="8,16")
     r.add_argument("--threads", type=int, default=2)
+    r.add_argument("--n-cal", type=int, default=0, help="calibration frames (default: the artifact's)")
     args = p.parse_args()
     {"frames": frames, "speed": speed, "reeval": reeval}[args.cmd](args)
 
