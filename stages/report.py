@@ -20,7 +20,7 @@ from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
 
 STAGE = "report"
-VERSION = 2  # 2: Table 5 keeps recipes and augmentations apart
+VERSION = 3  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features'
 KIND = "report"
 
 METHOD_NAMES = {
@@ -51,6 +51,10 @@ def provenance(store: Store, ev: Artifact) -> dict:
         info["recipe"] = fp.get("recipe")
         if (feats.inputs.get("rerendered") or fp.get("rerendered")) and info["recipe"] != "consistent":
             info["augmentation"] = "re-rendered"  # consistent training also reads re-renders, but is no augmentation
+        canon_id = ev.inputs.get("canon")
+        if canon_id and feats.inputs.get("canon") and canon_id != feats.inputs["canon"]:
+            names = [n for n, i in store.refs().items() if i == canon_id]  # another canonicalizer at eval
+            info["canon"] = sorted(names)[0] if names else canon_id[:12]
         if hp.get("state_frame") == "canonical":
             info["recipe"] = (info["recipe"] or "") + ("+" if info["recipe"] else "") + "canonical-frame"
         demos_id = feats.inputs.get("demos")
@@ -74,6 +78,8 @@ def label(info: dict) -> str:
         name += f" @ {100 * info['fraction']:g}% data"
     if info.get("checkpoint"):
         name += f" (step {info['checkpoint']})"
+    if info.get("canon"):
+        name += f" (canonicalizer {info['canon']})"
     return name
 
 

@@ -139,3 +139,11 @@ def test_report_table5_keeps_recipes_apart_and_columns_fractions():
     assert set(got) == {"SAVLA", "SAVLA [consistent]"}
     assert got["SAVLA"][0].startswith("60.0") and got["SAVLA"][1].startswith("20.0")
     assert got["SAVLA [consistent]"] == ["-", got["SAVLA [consistent]"][1]] and got["SAVLA [consistent]"][1].startswith("40.0")
+
+
+def test_report_label_names_a_different_canonicalizer_and_checkpoint():
+    from stages.report import label
+
+    info = {"head": "savla", "canon_mode": "learned", "fraction": 1.0, "canon": "canon-b", "checkpoint": 1500}
+    assert label(info) == "SAVLA (step 1500) (canonicalizer canon-b)"
+    assert label(dict(info, canon=None, checkpoint=None)) == "SAVLA"
