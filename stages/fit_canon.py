@@ -119,25 +119,31 @@ def _with_task_index(t: D.TaskDemos) -> D.TaskDemos:
     return t
 
 
-def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Up to max_frames upright third-person frames (N, H, W, 3), evenly spaced over all demos and
-    `prepare`d for a size x size scorer, and the task index of each."""
+def _evenly_spaced(tasks: list[D.TaskDemos], max_n: int):
+    """(task index, task file, demo, picked frame indices) for up to ~max_n frames evenly spaced
+    over all demos; one stride for every demo, counted across them."""
     total = sum(t.frames for t in tasks)
     if total == 0:
         raise UserError("--demos: the artifact has no frames")
-    stride = max(1, math.ceil(total / max_frames))
-    imgs, owner, k = [], [], 0
+    stride = max(1, math.ceil(total / max_n))
+    k = 0
     for ti, t in enumerate(tasks):
         with t.open() as f:
             for d in t.demos:
-                ds = f[f"data/{d}/obs/agentview_rgb"]
-                n = ds.shape[0]
+                n = f[f"data/{d}/obs/agentview_rgb"].shape[0]
                 pick = [i for i in range(n) if (k + i) % stride == 0]
                 k += n
                 if pick:
-                    x = ds[pick][:, ::-1]  # stored bottom-up: flip rows for upright
-                    imgs.append(prepare(x, size))
-                    owner += [ti] * len(pick)
+                    yield ti, f, d, pick, k
+
+
+def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to max_frames upright third-person frames (N, H, W, 3), evenly spaced over all demos and
+    `prepare`d for a size x size scorer, and the task index of each."""
+    imgs, owner = [], []
+    for ti, f, d, pick, _ in _evenly_spaced(tasks, max_frames):
+        imgs.append(prepare(f[f"data/{d}/obs/agentview_rgb"][pick][:, ::-1], size))  # stored bottom-up
+        owner += [ti] * len(pick)
     return np.concatenate(imgs)[:max_frames], np.asarray(owner[:max_frames])
 
 
@@ -233,46 +239,25 @@ def rendered_pairs(tasks: list[D.TaskDemos], rendered: Artifact, max_pairs: int,
     a rerender artifact of these demos, evenly spaced over all frames and `prepare`d: {"x0", "xd"
     (P, H, W, 3), "delta" (P,) radians, "camera" (P,) task index}. A random-angle rerender gives
     each frame's own angle; a sweep cycles through its non-zero angles."""
-    import json
+    from stages.rerender import Rerendered
 
-    index_path = rendered.path / "index.json"
-    index = json.loads(index_path.read_text()) if index_path.is_file() else {}
-    if rendered.kind != "rerender" or index.get("kind") != "rerender":
-        raise UserError(f"--rendered: {rendered.stage}/{rendered.id[:12]} is not a rerender artifact; "
-                        f"give the output of 'savla rerender'")
-    by_source = {e["source"]: e for e in index["tasks"]}
-    random_mode = index.get("mode") == "random"
-    angles = [float(a) for a in index["rotations_deg"]]
-    nonzero = [r for r, a in enumerate(angles) if a != 0.0]
-    if not random_mode and not nonzero:
-        raise UserError(f"--rendered: {rendered.id[:12]} has only 0 degree renders; rerender at non-zero angles")
-    total = sum(t.frames for t in tasks)
-    stride = max(1, math.ceil(total / max_pairs))
-    x0, xd, delta, owner, k = [], [], [], [], 0
-    for ti, t in enumerate(tasks):
-        e = by_source.get(t.file.name)
-        missing = [d for d in t.demos if e is None or d not in e["demos"]]
-        if missing:
-            raise UserError(f"--rendered: {rendered.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
-                            f"rerender these demos (savla rerender --demos ...)")
-        with t.open() as f, D.open_h5(rendered.path / e["file"], "r") as g:
-            for d in t.demos:
-                src, rr = f[f"data/{d}/obs/agentview_rgb"], g[f"data/{d}"]
-                n = src.shape[0]
-                pick = [i for i in range(n) if (k + i) % stride == 0]
-                k += n
-                if not pick:
-                    continue
-                if random_mode:
-                    rows, deg = [0] * len(pick), rr["theta_deg"][0][pick]
-                else:
-                    rows = [nonzero[(k + i) % len(nonzero)] for i in range(len(pick))]
-                    deg = np.array([angles[r] for r in rows])
-                imgs = rr["agentview_rgb"]
-                x0.append(prepare(src[pick][:, ::-1], size))  # stored bottom-up: flip rows for upright
-                xd.append(prepare(np.stack([imgs[r, i][::-1] for r, i in zip(rows, pick)]), size))
-                delta.append(np.radians(deg))
-                owner += [ti] * len(pick)
+    rr = Rerendered(rendered, tasks, flag="--rendered")
+    n_copies = len(rr.rot_index) - 1
+    x0, xd, delta, owner = [], [], [], []
+    try:
+        for ti, f, d, pick, k in _evenly_spaced(tasks, max_pairs):  # the frames _frames picks
+            if rr.random_deg is not None:
+                copies, deg = [1] * len(pick), rr.frame_deg(ti, d)[pick]
+            else:
+                copies = [1 + (k + i) % n_copies for i in range(len(pick))]
+                deg = np.array([rr.copies_deg[c - 1] for c in copies])
+            imgs = rr.file(ti)[f"data/{d}/agentview_rgb"]
+            x0.append(prepare(f[f"data/{d}/obs/agentview_rgb"][pick][:, ::-1], size))  # stored bottom-up
+            xd.append(prepare(np.stack([imgs[rr.rot_index[c], i][::-1] for c, i in zip(copies, pick)]), size))
+            delta.append(np.radians(deg))
+            owner += [ti] * len(pick)
+    finally:
+        rr.close()
     return {"x0": np.concatenate(x0)[:max_pairs], "xd": np.concatenate(xd)[:max_pairs],
             "delta": np.concatenate(delta)[:max_pairs], "camera": np.asarray(owner[:max_pairs])}
 

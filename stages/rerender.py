@@ -21,6 +21,7 @@ length 1, and each demo also holds
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 from pathlib import Path
@@ -51,6 +52,60 @@ def _task_index(td: D.TaskDemos) -> tuple[str, int]:
         raise UserError(f"{td.file.name}: BDDL file '{os.path.basename(td.bddl_file_name)}' is not a task of {suite}")
     return suite, i
 
+class Rerendered:
+    """A rerender artifact's view of these demos (the layout above), for cache-features and fit-canon:
+    one file per task, the non-zero angles that become copies, each copy's index in the file."""
+
+    def __init__(self, art: Artifact, tasks: list[D.TaskDemos], flag: str = "--rerendered"):
+        index_path = art.path / "index.json"
+        index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+        if art.kind != "rerender" or index.get("kind") != "rerender":
+            raise UserError(f"{flag}: {art.stage}/{art.id[:12]} is not a rerender artifact; "
+                            f"give the output of 'savla rerender'")
+        self.art = art
+        self.random_deg = float(index["random_deg"]) if index.get("mode") == "random" else None
+        self.rotations_deg = [float(a) for a in index["rotations_deg"]]
+        self.copies_deg = list(dict.fromkeys(a for a in self.rotations_deg if a != 0.0))
+        self.rot_index = [None] + [self.rotations_deg.index(a) for a in self.copies_deg]  # copy -> leading axis
+        if self.random_deg is not None:  # one copy, at each frame's own angle (rerender's theta_deg)
+            self.copies_deg, self.rot_index = [], [None, 0]
+        by_source = {e["source"]: e for e in index["tasks"]}
+        self.paths = []
+        for t in tasks:
+            e = by_source.get(t.file.name)
+            missing = [d for d in t.demos if e is None or d not in e["demos"]]
+            if missing:
+                raise UserError(f"{flag}: {art.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
+                                f"rerender these demos (savla rerender --demos ...) or pass the demos it was made from")
+            self.paths.append(art.path / e["file"])
+        if not self.copies_deg and self.random_deg is None:
+            raise UserError(f"{flag}: {art.id[:12]} has only 0 degree renders (rotations {self.rotations_deg}); "
+                            f"rerender at non-zero angles")
+        self._files: dict[int, object] = {}
+
+    def file(self, ti: int):
+        if ti not in self._files:
+            self._files[ti] = D.open_h5(self.paths[ti], "r")
+        return self._files[ti]
+
+    def c_ws(self, ti: int) -> np.ndarray:
+        return np.asarray(self.file(ti).attrs["c_ws"], np.float64)
+
+    def frame_deg(self, ti: int, demo: str) -> np.ndarray:
+        """(T,) angle of each frame's single render, degrees (random_deg rerenders only)."""
+        return np.asarray(self.file(int(ti))[f"data/{demo}/theta_deg"][0], np.float64)
+
+    def tables_kwargs(self) -> dict:
+        """How build_tables lays out this rerender's copies."""
+        if self.random_deg is not None:
+            return {"frame_deg": self.frame_deg}
+        return {"copies_deg": self.copies_deg}
+
+    def close(self):
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
 
 def frame_angle(seed: int, source: str, demo: str, t: int, max_deg: float) -> float:
     """theta ~ U(-max_deg, max_deg) degrees of one frame, a pure function of its arguments."""
@@ -80,42 +135,27 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
                     if "model_file" in g.attrs:
                         env.reset_from_model_xml(D.attr_str(g.attrs["model_file"]))
                     T = len(states)
-                    if random_deg is not None:
-                        angles = np.array([frame_angle(seed, td.file.name, key, t, random_deg) for t in range(T)])
-                        imgs = np.zeros((1, T, size, size, 3), dtype=np.uint8)
-                        s8, acts = np.zeros((1, T, 8)), np.zeros((1, T, 7))
-                        for t in range(T):
-                            scene = RotatedScene(env, float(angles[t]))
-                            env.set_state(states[t])
-                            imgs[0, t] = env.render("agentview")[::-1]  # stored bottom-up like LIBERO
-                            s8[0, t] = scene.state_to_policy(env.observe().state)
-                            acts[0, t] = scene.action_to_policy(actions[t])
-                        RotatedScene(env, 0.0)
-                        d = f.create_group(f"data/{key}")
-                        d.create_dataset("agentview_rgb", data=imgs, compression="gzip",
-                                         chunks=(1, 1, size, size, 3))
-                        d.create_dataset("states8", data=s8)
-                        d.create_dataset("actions", data=acts)
-                        d.create_dataset("theta_deg", data=angles[None])
-                        frames += T
-                        if progress:
-                            progress(k + 1)
-                        continue
-                    imgs = np.zeros((len(rotations), T, size, size, 3), dtype=np.uint8)
-                    s8 = np.zeros((len(rotations), T, 8))
-                    acts = np.zeros((len(rotations), T, 7))
-                    for r, theta in enumerate(rotations):
-                        scene = RotatedScene(env, theta)
-                        acts[r] = scene.action_to_policy(actions)
-                        for t in range(T):
-                            env.set_state(states[t])
-                            imgs[r, t] = env.render("agentview")[::-1]  # stored bottom-up like LIBERO
-                            s8[r, t] = scene.state_to_policy(env.observe().state)
+                    if random_deg is not None:  # (1, T): each frame at its own angle
+                        angles = np.array([[frame_angle(seed, td.file.name, key, t, random_deg) for t in range(T)]])
+                    else:  # (R, T): every frame at every angle
+                        angles = np.repeat(np.asarray(rotations, np.float64)[:, None], T, axis=1)
+                    imgs = np.zeros((*angles.shape, size, size, 3), dtype=np.uint8)
+                    s8, acts = np.zeros((*angles.shape, 8)), np.zeros((*angles.shape, 7))
+                    scene = None
+                    for r, t in np.ndindex(angles.shape):
+                        if scene is None or scene.theta_deg != angles[r, t]:
+                            scene = RotatedScene(env, float(angles[r, t]))
+                        env.set_state(states[t])
+                        imgs[r, t] = env.render("agentview")[::-1]  # stored bottom-up like LIBERO
+                        s8[r, t] = scene.state_to_policy(env.observe().state)
+                        acts[r, t] = scene.action_to_policy(actions[t])
                     RotatedScene(env, 0.0)
                     d = f.create_group(f"data/{key}")
                     d.create_dataset("agentview_rgb", data=imgs, compression="gzip", chunks=(1, 1, size, size, 3))
                     d.create_dataset("states8", data=s8)
                     d.create_dataset("actions", data=acts)
+                    if random_deg is not None:
+                        d.create_dataset("theta_deg", data=angles)
                     frames += T
                     if progress:
                         progress(k + 1)
