@@ -454,7 +454,7 @@ def test_fit_canon_rejects_out_of_range_eval_task(store, tmp_path, cam):
 
 @pytest.fixture(scope="module")
 def object_env():
-    pytest.importorskip("libero.libero")
+    import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
     from savla_cli.sim import make_env
 
     env = make_env("libero_object", 0, init_state=0)

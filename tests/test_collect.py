@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("libero.libero")
+import libero.libero  # noqa: E402,F401  (a declared dependency: a missing install fails, never skips)
 
 from savla_cli import demos as D  # noqa: E402
 from savla_cli.errors import UserError  # noqa: E402

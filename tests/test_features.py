@@ -349,7 +349,7 @@ def random_canon(store, cam):
     from savla_cli.canon import Canonicalizer
     from savla_cli.canon.scorer import save
 
-    torch = pytest.importorskip("torch")
+    import torch
     torch.manual_seed(0)
     model = Canonicalizer()
     return store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
@@ -475,7 +475,7 @@ def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
     from savla_cli.canon.scorer import save
 
     cam = plane_camera()
-    torch = pytest.importorskip("torch")
+    import torch
     torch.manual_seed(0)
     model = Canonicalizer()
     canon = store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
@@ -501,7 +501,7 @@ def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
 def test_consistent_recipe_on_a_real_rerender_is_evals_front_end(tmp_path):
     """Collect 1 demo in LIBERO, rerender it at 0 and 20 deg, cache consistent features: rows
     carry rerender's states/actions and the tokens eval's Policy computes from the same views."""
-    pytest.importorskip("libero.libero")
+    import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
     from savla_cli import demos as D
     from savla_cli.canon.geometry import PlaneCamera
     from savla_cli.store import Store
