@@ -144,10 +144,11 @@ def reeval(args) -> None:
             model, _ = load(art.path)
             model.config.M = M
             n_cal = args.n_cal or p["n_cal"]
-            rep = accuracy_report(model, views, n_cal=n_cal, n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2))
+            rep = accuracy_report(model, views, n_cal=n_cal, n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2),
+                                  cal_deg=args.cal_deg)
             for n, r in rep["passes"].items():
                 s = r["summary"]
-                print(f"{art.id[:12]} M={M} n_cal={n_cal} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
+                print(f"{art.id[:12]} M={M} n_cal={n_cal} cal_deg={args.cal_deg:g} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
                       f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, -45..45 "
                       f"{s['pm45']['cal']['mean_abs_deg']:.2f}, circle {s['circle']['cal']['mean_abs_deg']:.2f}; "
                       f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}", flush=True)
@@ -176,6 +177,7 @@ def main() -> None:
     r.add_argument("--M", default="8,16")
     r.add_argument("--threads", type=int, default=2)
     r.add_argument("--n-cal", type=int, default=0, help="calibration frames (default: the artifact's)")
+    r.add_argument("--cal-deg", type=float, default=30.0, help="calibration angles ~ U(-D, D) degrees")
     args = p.parse_args()
     {"frames": frames, "speed": speed, "reeval": reeval}[args.cmd](args)
 

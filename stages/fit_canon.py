@@ -24,7 +24,8 @@ from savla_cli.store import Artifact, BuildContext, Store
 
 STAGE = "fit-canon"
 KIND = "canon"
-VERSION = 2  # 2: candidates sampled from the anti-aliased source resolution
+VERSION = 3  # 2: candidates sampled from the anti-aliased source resolution; 3: calibration range a parameter
+CAL_DEG = 30.0  # calibration angles ~ U(-CAL_DEG, CAL_DEG): the paper's evaluation range -30..30
 SWEEP_DEG = [float(a) for a in range(-45, 50, 5)]  # the held-out sweep of the report
 CIRCLE_DEG = [float(a) for a in range(-180, 180, 30)]
 PASSES = (1, 2)  # 1 = the paper's single circular mean; 2 = re-centred second pass (refinement)
@@ -165,12 +166,13 @@ def _summary(true_deg: np.ndarray, est_deg: np.ndarray, lo: float | None = None,
 
 
 def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: int, seed: int,
-                    log: Callable[[str], None] = lambda m: None, passes=PASSES) -> dict:
-    """Calibrate a gain per pass count on n_cal frames, then measure the held-out sweep and circle."""
+                    log: Callable[[str], None] = lambda m: None, passes=PASSES, cal_deg: float = CAL_DEG) -> dict:
+    """Calibrate a gain per pass count on n_cal frames at angles ~ U(-cal_deg, cal_deg), then measure
+    the held-out sweep and circle."""
     camera = views.eval_camera()
     rng = np.random.default_rng(seed)
     cal_layouts = max(1, n_cal // 3)
-    cal_theta = rng.uniform(-45.0, 45.0, n_cal)  # degrees, one known angle per frame
+    cal_theta = rng.uniform(-cal_deg, cal_deg, n_cal)  # degrees, one known angle per frame
     cal_imgs = np.stack([views.render(("cal", i % cal_layouts), t) for i, t in enumerate(cal_theta)])
     log(f"rendered {n_cal} calibration frames")
     angles = sorted(set(SWEEP_DEG) | set(CIRCLE_DEG))
@@ -182,7 +184,7 @@ def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: i
     ev_true, ev_imgs = np.asarray(ev_true), np.stack(ev_imgs)
     log(f"rendered {len(ev_imgs)} held-out frames ({n_eval} init states x {len(angles)} angles)")
 
-    report = {"calibration": {"frames": n_cal, "layouts": cal_layouts, "angles_deg": np.round(cal_theta, 3).tolist()},
+    report = {"calibration": {"frames": n_cal, "layouts": cal_layouts, "range_deg": [-cal_deg, cal_deg], "angles_deg": np.round(cal_theta, 3).tolist()},
               "heldout": {"init_states": list(range(n_eval)), "angles_deg": angles}, "passes": {}}
     for n_pass in passes:
         gain = fit_gain(_estimate(model, cal_imgs, camera, n_pass), np.radians(cal_theta))
@@ -224,6 +226,8 @@ def plot(path: Path, report: dict) -> None:
     axes[0].plot([-45, 45], [-45, 45], "k:", lw=1)
     axes[2].plot([-180, 150], [-180, 150], "k:", lw=1)
     axes[0].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="estimate vs. true, -45..45")
+    lo, hi = report["calibration"].get("range_deg", [-45.0, 45.0])
+    axes[1].axvspan(lo, hi, color="0.9", zorder=0, label=f"gain fitted over {lo:g}..{hi:g}")
     axes[1].set(xlabel="true scene rotation (deg)", ylabel="mean abs error after gain (deg)", title="error")
     axes[2].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="full circle")
     for a in axes:
@@ -264,7 +268,7 @@ def rendered_pairs(tasks: list[D.TaskDemos], rendered: Artifact, max_pairs: int,
 
 def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max_frames: int = 4000,
         n_cal: int = 12, n_eval: int = 3, eval_task: int = 0, seed: int = 0, views: Views | None = None,
-        rendered: Artifact | None = None, rendered_frac: float = 0.5,
+        cal_deg: float = CAL_DEG, rendered: Artifact | None = None, rendered_frac: float = 0.5,
         name: str | None = None, force: bool = False, on_step=None, log: Callable[[str], None] = lambda m: None,
         ) -> Artifact:
     """Train, calibrate and report; `eval_task` indexes the demos artifact's tasks (the rendering task).
@@ -277,10 +281,12 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
     tasks = [_with_task_index(t) for t in tasks]
     if n_cal < 1 or n_eval < 1 or max_frames < 1:
         raise UserError("--n-cal, --n-eval and --max-frames must be at least 1")
+    if not 0 < cal_deg <= 180:
+        raise UserError(f"--cal-deg: {cal_deg:g} must be in (0, 180] degrees")
     image_size = int(tasks[0].entry.get("image_size", [128])[0])
     et = tasks[eval_task]
     params = {"config": config.to_dict(), "max_frames": max_frames, "n_cal": n_cal, "n_eval": n_eval,
-              "eval_task": [et.suite, et.task_index], "seed": seed}
+              "cal_deg": float(cal_deg), "eval_task": [et.suite, et.task_index], "seed": seed}
     inputs = {"demos": demos}
     if rendered is not None:  # only then, so the paper recipe's ids stay as they were
         if not 0 < rendered_frac <= 1:
@@ -304,7 +310,7 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
             losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step, pairs=pairs,
                            pair_frac=rendered_frac)
             report = accuracy_report(model, v, n_cal=n_cal, n_eval=n_eval, seed=seed + 1, log=log,
-                                     passes=sorted({*PASSES, config.passes}))
+                                     passes=sorted({*PASSES, config.passes}), cal_deg=cal_deg)
         finally:
             if hasattr(v, "close"):
                 v.close()

@@ -365,6 +365,9 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
         for stage in ("raw", "cal"):
             assert set(rep["passes"]["1"]["summary"][key][stage]) == {"mean_abs_deg", "max_abs_deg"}
     assert views.renders == 6 + 28
+    cal = rep["calibration"]  # the gain is fitted over the evaluation range -30..30 by default
+    assert cal["range_deg"] == [-30.0, 30.0] and len(cal["angles_deg"]) == 6
+    assert max(map(abs, cal["angles_deg"])) <= 30.0
     model, cams = S.load(art.path)
     assert model.gain == rep["passes"]["1"]["gain"] and "libero_object/0" in cams
     again = fit_canon.run(store, demos, config=cfg, n_cal=6, n_eval=1, views=views)
@@ -448,6 +451,23 @@ def test_fit_canon_rejects_out_of_range_eval_task(store, tmp_path, cam):
     demos = _tiny_demos(store, tmp_path, cam)
     with pytest.raises(UserError, match="--eval-task"):
         fit_canon.run(store, demos, eval_task=3, views=SyntheticViews(cam))
+    with pytest.raises(UserError, match="--cal-deg"):
+        fit_canon.run(store, demos, cal_deg=0.0, views=SyntheticViews(cam))
+
+
+def test_calibration_range_sets_the_angles_and_the_identity(store, tmp_path, cam):
+    """A wider --cal-deg draws wider calibration angles (same seed: the same draws, scaled) and is
+    part of the artifact's identity."""
+    from stages import fit_canon
+
+    demos = _tiny_demos(store, tmp_path, cam)
+    cfg = S.CanonConfig(image_size=32, steps=2, batch=4)
+    a = fit_canon.run(store, demos, config=cfg, n_cal=4, n_eval=1, views=SyntheticViews(cam))
+    b = fit_canon.run(store, demos, config=cfg, n_cal=4, n_eval=1, views=SyntheticViews(cam), cal_deg=60.0)
+    assert a.id != b.id and b.params["cal_deg"] == 60.0
+    ca, cb = a.metrics["report"]["calibration"], b.metrics["report"]["calibration"]
+    assert cb["range_deg"] == [-60.0, 60.0]
+    np.testing.assert_allclose(np.array(cb["angles_deg"]), 2 * np.array(ca["angles_deg"]), atol=2e-3)
 
 
 # --- LIBERO renders (slow) -----------------------------------------------------------------------

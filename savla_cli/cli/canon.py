@@ -25,6 +25,9 @@ def fit_canon(
                                         "(this fraction of the largest in-view radius; 0 = off, the paper).")] = 0.0,
     max_frames: Annotated[int, typer.Option("--max-frames", help="Training frames, evenly spaced over the demos.")] = 4000,
     n_cal: Annotated[int, typer.Option("--n-cal", help="Calibration frames at known angles (paper: 12).")] = 12,
+    cal_deg: Annotated[float, typer.Option("--cal-deg", help="Calibration angles are drawn from U(-D, D) degrees; "
+                                           "the one scalar gain is fitted over this range (default: the paper's "
+                                           "evaluation range -30..30).")] = 30.0,
     n_eval: Annotated[int, typer.Option("--n-eval", help="Held-out fixed init states rendered for the report.")] = 3,
     eval_task: Annotated[int, typer.Option("--eval-task", help="Which task of the demos artifact (0-based) is "
                                            "rendered for calibration and the report.")] = 0,
@@ -70,7 +73,7 @@ def fit_canon(
             if not ui.console.is_terminal and (step + 1) % 100 == 0:  # a bar is invisible in a log file
                 ui.log(f"step {step + 1}/{steps}: {info}")
 
-        art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, n_eval=n_eval,
+        art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, cal_deg=cal_deg, n_eval=n_eval,
                         eval_task=eval_task, seed=seed, rendered=rendered_art, rendered_frac=rendered_frac,
                         name=name, force=force, on_step=on_step, log=ui.log)
     m = art.metrics
@@ -79,7 +82,7 @@ def fit_canon(
     for p, r in m["report"]["passes"].items():
         s = r["summary"]
         what = "paper recipe, 1 pass" if p == "1" else f"refined, {p} passes"
-        out.print(f"{what}: gain {r['gain']:.4f}; mean|max abs error (deg) after gain: "
+        out.print(f"{what}: gain {r['gain']:.4f} (fitted over ±{cal_deg:g}°); mean|max abs error (deg) after gain: "
                   f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, "
                   f"-45..45 {s['pm45']['cal']['mean_abs_deg']:.2f}|{s['pm45']['cal']['max_abs_deg']:.2f}, "
                   f"circle {s['circle']['cal']['mean_abs_deg']:.2f}|{s['circle']['cal']['max_abs_deg']:.2f}; "
