@@ -70,8 +70,6 @@ def fit_canon(
             run["avg"] = loss if run["avg"] is None else 0.98 * run["avg"] + 0.02 * loss
             info = f"loss {run['avg']:.4f}  err0 {stats['err0_deg']:.1f} deg  errD {stats['errD_deg']:.1f} deg"
             bar.update(task, advance=1, info=info)
-            if not ui.console.is_terminal and (step + 1) % 100 == 0:  # a bar is invisible in a log file
-                ui.log(f"step {step + 1}/{steps}: {info}")
 
         art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, cal_deg=cal_deg, n_eval=n_eval,
                         eval_task=eval_task, seed=seed, rendered=rendered_art, rendered_frac=rendered_frac,
