@@ -226,7 +226,7 @@ def plot(path: Path, report: dict) -> None:
     axes[0].plot([-45, 45], [-45, 45], "k:", lw=1)
     axes[2].plot([-180, 150], [-180, 150], "k:", lw=1)
     axes[0].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="estimate vs. true, -45..45")
-    lo, hi = report["calibration"].get("range_deg", [-45.0, 45.0])
+    lo, hi = report["calibration"]["range_deg"]
     axes[1].axvspan(lo, hi, color="0.9", zorder=0, label=f"gain fitted over {lo:g}..{hi:g}")
     axes[1].set(xlabel="true scene rotation (deg)", ylabel="mean abs error after gain (deg)", title="error")
     axes[2].set(xlabel="true scene rotation (deg)", ylabel="estimated (deg)", title="full circle")
