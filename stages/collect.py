@@ -13,6 +13,7 @@ at the first unfinished task (a task file half-written when it stopped is droppe
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -141,9 +142,43 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
     return time.time() - t0
 
 
+def collect_task(suite: str, task_index: int, name: str, tmp: Path, *, demos_per_task: int, seed: int,
+                 max_attempts: int, radius: float, image_size: int, bar=None) -> dict:
+    """One task, both passes, into `tmp/tasks/<name>_demo.hdf5`; its metrics go to
+    `tmp/progress/<task>.json` last, so a marker means the task file is whole."""
+    rel = f"tasks/{name}_demo.hdf5"
+    label = f"{suite} {task_index}"
+    b1 = bar.add_task(f"{label} rollouts", total=demos_per_task, info="") if bar else None
+    kept, m = collect_states(suite, task_index, demos_per_task, seed, max_attempts=max_attempts, radius=radius,
+                             progress=(lambda k: bar.update(b1, completed=k)) if bar else None)
+    if not kept:
+        raise RuntimeError(f"{suite} task {task_index}: the expert kept no demo in "
+                           f"{m['attempts']} attempts ({m['outcomes']})")
+    b2 = bar.add_task(f"{label} rendering", total=len(kept), info="") if bar else None
+    secs = write_task_file(tmp / rel, suite, task_index, kept, image_size,
+                           progress=(lambda k: bar.update(b2, completed=k)) if bar else None)
+    frames = int(sum(len(d["actions"]) for d in kept))
+    m.update({"seconds_render": round(secs, 2), "frames": frames,
+              "seconds_per_demo_render": round(secs / len(kept), 3),
+              "seconds_per_demo": round((m["seconds_states"] + secs) / len(kept), 3),
+              "attempts_per_demo": round(m["attempts"] / len(kept), 3),
+              "min_layout_distance_m": round(min(d["layout_distance"] for d in kept), 4)})
+    write_json_atomic(tmp / "progress" / f"{task_index}.json", m)
+    return m
+
+
+def _task_worker(args: tuple) -> dict:
+    """A `--workers` process: one task, one thread for torch and llvmpipe (set before any import)."""
+    suite, task_index, name, tmp, kw = args
+    os.environ["OMP_NUM_THREADS"] = os.environ["LP_NUM_THREADS"] = "1"
+    return collect_task(suite, task_index, name, Path(tmp), **kw)
+
+
 def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed: int = 0,
-        image_size: int = 128, radius: float = 0.03, max_attempts_per_demo: float = 3.0,
+        image_size: int = 128, radius: float = 0.03, max_attempts_per_demo: float = 3.0, workers: int = 1,
         name: str | None = None, force: bool = False) -> Artifact:
+    """`workers` processes collect whole tasks side by side (an execution knob: each task's demos
+    are a function of (seed, task) alone, so the artifact is the same at any count)."""
     from savla_cli.sim.env import task_info
     from savla_cli.sim.expert import covered
 
@@ -154,10 +189,14 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
                         f"{','.join(map(str, missing))} (not a single pick-and-place)")
     if demos_per_task < 1:
         raise UserError("--demos-per-task: must be at least 1")
+    if workers < 1:
+        raise UserError("--workers: must be at least 1")
     params = {"suite": suite, "tasks": list(tasks), "demos_per_task": demos_per_task, "seed": seed,
               "image_size": image_size, "layout_radius": radius, "max_attempts_per_demo": max_attempts_per_demo,
               "expert": "pick-place-v2"}
     max_attempts = int(np.ceil(max_attempts_per_demo * demos_per_task)) + 2
+    kw = {"demos_per_task": demos_per_task, "seed": seed, "max_attempts": max_attempts, "radius": radius,
+          "image_size": image_size}
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         if ctx.resumed:  # a task file half-written when the last attempt was killed: redone below
@@ -166,39 +205,38 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
                 ui.log(f"resuming: dropped {len(stray)} half-written file(s) of the interrupted attempt")
         done_dir = tmp / "progress"
         done_dir.mkdir(exist_ok=True)
-        entries, per_task = [], {}
-        with ui.progress() as bar:
-            for info in infos:
-                rel = f"tasks/{info.name}_demo.hdf5"
-                marker = done_dir / f"{info.task_index}.json"
-                if marker.is_file() and (tmp / rel).is_file():  # finished before an interruption
-                    per_task[info.task_index] = json.loads(marker.read_text())
-                else:
-                    label = f"{suite} {info.task_index}"
-                    b1 = bar.add_task(f"{label} rollouts", total=demos_per_task, info="")
-                    kept, m = collect_states(suite, info.task_index, demos_per_task, seed, max_attempts=max_attempts,
-                                             radius=radius, progress=lambda k: bar.update(b1, completed=k))
-                    if not kept:
-                        raise RuntimeError(f"{suite} task {info.task_index}: the expert kept no demo in "
-                                           f"{m['attempts']} attempts ({m['outcomes']})")
-                    b2 = bar.add_task(f"{label} rendering", total=len(kept), info="")
-                    secs = write_task_file(tmp / rel, suite, info.task_index, kept, image_size,
-                                           progress=lambda k: bar.update(b2, completed=k))
-                    frames = int(sum(len(d["actions"]) for d in kept))
-                    m.update({"seconds_render": round(secs, 2), "frames": frames,
-                              "seconds_per_demo_render": round(secs / len(kept), 3),
-                              "seconds_per_demo": round((m["seconds_states"] + secs) / len(kept), 3),
-                              "attempts_per_demo": round(m["attempts"] / len(kept), 3),
-                              "min_layout_distance_m": round(min(d["layout_distance"] for d in kept), 4)})
-                    write_json_atomic(marker, m)
-                    per_task[info.task_index] = m
-                entries.append(D.task_entry(D.validate_demo_file(tmp / rel), rel, suite=suite,
-                                            task_index=info.task_index))
+        per_task = {}
+        todo = []
+        for info in infos:
+            marker = done_dir / f"{info.task_index}.json"
+            if marker.is_file() and (tmp / f"tasks/{info.name}_demo.hdf5").is_file():  # finished before
+                per_task[info.task_index] = json.loads(marker.read_text())
+            else:
+                todo.append(info)
+        if workers <= 1 or len(todo) <= 1:
+            with ui.progress() as bar:
+                for info in todo:
+                    per_task[info.task_index] = collect_task(suite, info.task_index, info.name, tmp, bar=bar, **kw)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ui.progress() as bar, ProcessPoolExecutor(min(workers, len(todo)),
+                                                           mp_context=mp.get_context("spawn")) as ex:
+                tid = bar.add_task(f"{suite}: tasks ({workers} workers)", total=len(infos),
+                                   completed=len(per_task), info="")
+                futs = {ex.submit(_task_worker, (suite, i.task_index, i.name, str(tmp), kw)): i for i in todo}
+                for f in as_completed(futs):
+                    per_task[futs[f].task_index] = m = f.result()
+                    bar.update(tid, advance=1, info=f"task {futs[f].task_index}: {m['successes']} demos")
+        entries = [D.task_entry(D.validate_demo_file(tmp / f"tasks/{i.name}_demo.hdf5"), f"tasks/{i.name}_demo.hdf5",
+                                suite=suite, task_index=i.task_index) for i in infos]
         D.write_demos_index(tmp, entries)
         demos = sum(m["successes"] for m in per_task.values())
         s_states = sum(m["seconds_states"] for m in per_task.values())
         s_render = sum(m["seconds_render"] for m in per_task.values())
-        return {"tasks": len(entries), "demos": demos, "frames": sum(m["frames"] for m in per_task.values()),
+        return {"tasks": len(entries), "demos": demos, "workers": workers,
+                "frames": sum(m["frames"] for m in per_task.values()),
                 "attempts": sum(m["attempts"] for m in per_task.values()),
                 "demos_per_hour_states_only": round(3600 * demos / max(s_states, 1e-9), 1),
                 "demos_per_hour_with_rendering": round(3600 * demos / max(s_states + s_render, 1e-9), 1),

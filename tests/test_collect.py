@@ -139,3 +139,21 @@ def test_collect_flags_are_checked_before_any_work(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err and err.count("\n") == 1, err
     assert not data.exists()
+
+
+@pytest.mark.slow
+def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
+    """`--workers` is an execution knob: two processes collecting one task each write the same
+    states, actions and renders as one process doing both (and the same artifact id)."""
+    import h5py
+
+    from stages import collect
+
+    args = dict(suite="libero_object", tasks=[3, 4], demos_per_task=1, seed=0, image_size=32)
+    one = collect.run(Store(tmp_path / "one"), **args)
+    two = collect.run(Store(tmp_path / "two"), workers=2, **args)
+    assert one.id == two.id and two.metrics["demos"] == 2
+    for a, b in zip(D.load_demos(Store(tmp_path / "one"), one), D.load_demos(Store(tmp_path / "two"), two)):
+        with h5py.File(a.file) as fa, h5py.File(b.file) as fb:
+            for k in ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb"):
+                np.testing.assert_array_equal(fa[f"data/demo_0/{k}"][()], fb[f"data/demo_0/{k}"][()])

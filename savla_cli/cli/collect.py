@@ -35,6 +35,8 @@ def collect(
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Successful demos to keep per task.")] = 50,
     seed: Annotated[int, typer.Option("--seed", help="Seed of layouts and expert noise; same seed, same demos.")] = 0,
     image_size: Annotated[int, typer.Option("--image-size", help="Side of the square renders (LIBERO: 128).")] = 128,
+    workers: Annotated[int, typer.Option("--workers", help="Processes collecting whole tasks side by side (one thread "
+                                                           "each); the demos are the same at any count.")] = 1,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Record scripted pick-and-place demos in the official LIBERO HDF5 layout (states first, then images)."""
@@ -44,9 +46,10 @@ def collect(
     check_int(demos_per_task, "--demos-per-task", 1, MAX_DEMOS_PER_TASK)
     check_seed(seed)
     check_int(image_size, "--image-size", 8, MAX_IMAGE_SIZE, "pixels per side; LIBERO: 128")
+    check_int(workers, "--workers", 1, 64, "processes")
     store = get_store(data_dir)
     art = stage.run(store, suite=suite, tasks=task_list, demos_per_task=demos_per_task,
-                    seed=seed, image_size=image_size, name=name, force=force)
+                    seed=seed, image_size=image_size, workers=workers, name=name, force=force)
     m = art.metrics
     out.print(f"kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
               f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
