@@ -14,6 +14,10 @@ One HDF5 file per task, exactly as LIBERO ships them:
 
 A demos artifact (from `import-demos`, `collect` or `subset`) holds an `index.json` listing its
 tasks; each entry names the artifact that holds the file, so a subset copies no data.
+
+Files converted from a LeRobot dataset (`import-demos` of a LeRobot folder) have this layout less
+what such datasets do not record: `states` (so no `rerender`), and `obs/joint_states` unless the
+dataset has joint positions; their index entries say `"sim_states": false` (`SIM_ONLY`).
 """
 
 from __future__ import annotations
@@ -52,6 +56,11 @@ OPTIONAL_DEMO_KEYS: dict[str, tuple[tuple | None, str]] = {
     "dones": ((), "number"),
 }
 DATA_ATTRS = ("problem_info", "bddl_file_name")
+# What a file converted from a LeRobot dataset may lack (module docstring): keys under data/demo_<i>/.
+SIM_ONLY = ("states", "obs/joint_states")
+# How a LeRobot dataset's frames are oriented (docs/facts.md, "LeRobot LIBERO datasets"); the first is
+# the convention of the public LIBERO datasets, the others are for datasets converted otherwise.
+LEROBOT_ORIENTATIONS = ("rotated-180", "bottom-up", "upright")
 
 
 def _h5py():
@@ -75,6 +84,20 @@ def bottom_up(frames: np.ndarray) -> np.ndarray:
     """Upright image(s) (..., H, W, 3) in the bottom-up row order LIBERO stores (a view): the one
     writer-side flip, for files in the LIBERO layout (`collect`, `rerender`)."""
     return frames[..., ::-1, :, :]
+
+
+def lerobot_to_bottom_up(frames: np.ndarray, orientation: str = "rotated-180") -> np.ndarray:
+    """LeRobot dataset frames (..., H, W, 3) in the bottom-up row order LIBERO's files store (a
+    view): the one place a LeRobot frame's orientation is handled. The public LeRobot LIBERO
+    datasets store each frame rotated 180 degrees from the raw render (rows and columns reversed),
+    so their frames are upright but mirrored left-right (docs/facts.md, "LeRobot LIBERO datasets")."""
+    if orientation == "rotated-180":
+        return frames[..., ::-1, ::-1, :]
+    if orientation == "bottom-up":
+        return frames
+    if orientation == "upright":
+        return bottom_up(frames)
+    raise UserError(f"--orientation: unknown '{orientation}'; choose one of {', '.join(LEROBOT_ORIENTATIONS)}")
 
 
 def frames_upright(f, demo: str, index, camera: str = "agentview_rgb") -> np.ndarray:
@@ -143,13 +166,15 @@ def demo_sort_key(key: str) -> tuple:
     return (0, int(m.group(1)), key) if m else (1, 0, key)
 
 
-def validate_demo_file(path: Path | str) -> TaskFileInfo:
+def validate_demo_file(path: Path | str, *, sim_states: bool = True) -> TaskFileInfo:
     """Check one file against the official layout; raise a one-line UserError naming file, demo, key.
-    Every float dataset is read whole and must be finite (no NaN or inf); images need H, W >= 1."""
+    Every float dataset is read whole and must be finite (no NaN or inf); images need H, W >= 1.
+    `sim_states=False` (files converted from LeRobot) lets the SIM_ONLY keys be absent."""
     path = Path(path)
     h5py = _h5py()
     if path.is_dir():
-        raise _bad(path, "is a folder; give the LIBERO demonstration files in it (e.g. folder/*_demo.hdf5)")
+        raise _bad(path, "is a folder; give the LIBERO demonstration files in it (e.g. folder/*_demo.hdf5), or a "
+                         "LeRobot dataset folder (it has meta/info.json)")
     if not path.is_file():
         raise _bad(path, "no such file")
     if not h5py.is_hdf5(path):
@@ -179,17 +204,20 @@ def validate_demo_file(path: Path | str) -> TaskFileInfo:
             if not isinstance(g, h5py.Group):
                 raise _bad(path, f"data/{d} is not a group")
             for k in DEMO_KEYS:
-                if k not in g:
+                if k not in g and (sim_states or k not in SIM_ONLY):
                     raise _bad(path, f"data/{d} is missing '{k}'")
             _check_array(path, f"data/{d}/actions", g["actions"], *DEMO_KEYS["actions"], None)
             n = g["actions"].shape[0]
-            _check_array(path, f"data/{d}/states", g["states"], *DEMO_KEYS["states"], n)
+            if "states" in g:
+                _check_array(path, f"data/{d}/states", g["states"], *DEMO_KEYS["states"], n)
             for k, spec in OPTIONAL_DEMO_KEYS.items():
                 if k in g:
                     _check_array(path, f"data/{d}/{k}", g[k], *spec, n)
             if "obs" not in g or not isinstance(g["obs"], h5py.Group):
                 raise _bad(path, f"data/{d} is missing group 'obs'")
             for k, spec in OBS_KEYS.items():
+                if k not in g["obs"] and not sim_states and f"obs/{k}" in SIM_ONLY:
+                    continue
                 if k not in g["obs"]:
                     raise _bad(path, f"data/{d}/obs is missing '{k}'")
                 _check_array(path, f"data/{d}/obs/{k}", g["obs"][k], *spec, n)
@@ -259,10 +287,11 @@ class LiberoFileWriter:
             self.data.attrs[k] = v
         return self
 
-    def add_demo(self, key: str, *, obs: dict[str, np.ndarray], actions: np.ndarray, states: np.ndarray,
+    def add_demo(self, key: str, *, obs: dict[str, np.ndarray], actions: np.ndarray, states: np.ndarray | None,
                  robot_states: np.ndarray | None = None, rewards: np.ndarray | None = None,
                  dones: np.ndarray | None = None, init_state: np.ndarray | None = None,
-                 model_file: str | None = None) -> None:
+                 model_file: str | None = None, attrs: dict | None = None) -> None:
+        """`states` None only for data that never had them (SIM_ONLY); `attrs` go on the demo's group."""
         g = self.data.create_group(key)
         og = g.create_group("obs")
         for k, v in obs.items():
@@ -270,7 +299,8 @@ class LiberoFileWriter:
             kw = dict(compression=self.compression, chunks=(1,) + v.shape[1:]) if v.ndim == 4 else {}
             og.create_dataset(k, data=v, **kw)
         g.create_dataset("actions", data=np.asarray(actions, dtype=np.float64))
-        g.create_dataset("states", data=np.asarray(states, dtype=np.float64))
+        if states is not None:
+            g.create_dataset("states", data=np.asarray(states, dtype=np.float64))
         for k, v in (("robot_states", robot_states), ("rewards", rewards), ("dones", dones)):
             if v is not None:
                 g.create_dataset(k, data=np.asarray(v))
@@ -280,6 +310,8 @@ class LiberoFileWriter:
             g.attrs["init_state"] = np.asarray(init_state, dtype=np.float64)
         if model_file is not None:
             g.attrs["model_file"] = model_file
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = v
         self.total += n
         self.n += 1
 
@@ -295,12 +327,16 @@ class LiberoFileWriter:
 
 
 def task_entry(info: TaskFileInfo, file: str, artifact: str | None = None, *,
-               suite: str | None = None, task_index: int | None = None) -> dict:
-    """One task of a demos artifact's index (`artifact` None = the artifact that holds the index)."""
-    return {"file": file, "artifact": artifact, "suite": suite or info.suite, "task_index": task_index,
-            "language": info.language, "problem_name": info.problem_name,
-            "bddl_file_name": info.bddl_file_name, "demos": list(info.demos),
-            "lengths": dict(info.lengths), "image_size": list(info.image_size)}
+               suite: str | None = None, task_index: int | None = None, sim_states: bool = True) -> dict:
+    """One task of a demos artifact's index (`artifact` None = the artifact that holds the index);
+    `sim_states` False marks a file without MuJoCo states (SIM_ONLY)."""
+    entry = {"file": file, "artifact": artifact, "suite": suite or info.suite, "task_index": task_index,
+             "language": info.language, "problem_name": info.problem_name,
+             "bddl_file_name": info.bddl_file_name, "demos": list(info.demos),
+             "lengths": dict(info.lengths), "image_size": list(info.image_size)}
+    if not sim_states:
+        entry["sim_states"] = False
+    return entry
 
 
 def write_demos_index(folder: Path, tasks: list[dict], parent: str | None = None) -> None:
@@ -355,6 +391,14 @@ class TaskDemos:
             raise UserError(f"{self.file.name}: BDDL file '{os.path.basename(self.bddl_file_name)}' is not a task "
                             f"of {suite}{more}")
         return suite, i
+
+
+def require_sim_states(tasks: list[TaskDemos], stage: str) -> None:
+    """A one-line UserError when a task's file has no MuJoCo states to replay (imported from LeRobot)."""
+    for t in tasks:
+        if t.entry.get("sim_states") is False:
+            raise UserError(f"{stage}: {t.file.name} was imported from a LeRobot dataset, which records no MuJoCo "
+                            f"states to replay; {stage} needs demos from collect or LIBERO's HDF5 files")
 
 
 def load_demos(store, art) -> list[TaskDemos]:

@@ -21,9 +21,11 @@ Running is resumable at two levels: every stage is a cache hit when its artifact
 the runner records each finished step (its expanded command and the artifact id it produced)
 in `<store>/plans/<plan>-<scale>/state.json`, so a rerun skips those steps without starting a
 process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`. With `--jobs N`
-up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, cores // N)` (two
-one-thread processes share two cores; a two-thread torch process beside another busy one runs
-many times slower).
+up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, free // N)`, free being
+the cores the load average leaves free when the plan starts (`savla_cli.threads.default_threads`,
+or $OMP_NUM_THREADS): two one-thread processes share two cores, and a two-thread torch process
+beside another busy one runs many times slower. Read once at the start, as the plan's own steps
+would count in the load average later.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from pathlib import Path
 
 from savla_cli.errors import UserError
 from savla_cli.store import Store, write_json_atomic
+from savla_cli.threads import default_threads
 
 STEP_ID = re.compile(r"^[a-z0-9][a-z0-9-]*$")
 REF = re.compile(r"@([a-z0-9][a-z0-9-]*)")
@@ -263,7 +266,7 @@ class Runner:
         stopped = False
         self.folder.mkdir(parents=True, exist_ok=True)
         (self.folder / "logs").mkdir(exist_ok=True)
-        threads = max(1, (os.cpu_count() or 1) // self.jobs)
+        threads = max(1, default_threads() // self.jobs)
         # SIGTERM (kill, a session's end) must not orphan the steps: they would keep computing
         # beside a rerun (which then waits on their locks); exit through `finally` instead.
         previous = signal.signal(signal.SIGTERM, _exit_on_signal) if _main_thread() else None

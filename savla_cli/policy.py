@@ -32,6 +32,7 @@ from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_refer
 from savla_cli.frontend import CANON_MODES
 from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state, untyped_action
 from savla_cli.normalize import Normalizer
+from savla_cli.timing import untimed
 
 
 def condition_vectors(n_tokens: int, tp_index: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -85,29 +86,36 @@ class Policy:
 
     @torch.no_grad()
     def act(self, third_person: np.ndarray, wrist: np.ndarray, state8: np.ndarray, theta_true: float = 0.0,
-            generator: torch.Generator | None = None) -> tuple[np.ndarray, dict]:
+            generator: torch.Generator | None = None, timer=None) -> tuple[np.ndarray, dict]:
         """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
-        chunk (T_p, 7) in the rotated frame and {theta_hat}."""
+        chunk (T_p, 7) in the rotated frame and {theta_hat}. timer: a `savla_cli.timing.PhaseTimer`
+        to be told the phases "canonicalizer" (theta_hat and the warp), "backbone" and "head"
+        (frames, normalization and the head's sampling)."""
+        phase = timer or untimed
         t = self.task
-        view, theta_hat = frontend.front_end(third_person, t.camera, mode=self.canon_mode, canonicalizer=self.canon,
-                                             theta_true=theta_true)
-        cond = self.backbone.encode(view, wrist, t.instruction)
-        c_sca = cond.tokens().float()  # (1, N_c, D0)
-        c_mask = cond.mask()
-        if self.kind == "savla":
-            xi = rotate_reference_points(t.xi0, theta_hat)  # (N_3p, 3): Eq. anchors
-            state = state8
-        else:
-            xi = t.xi0  # the baseline ignores C1; it gets its frame from the state transform
-            state = state8 if self.canon_mode == "none" else rotate_raw_state(state8, rz(-theta_hat), t.c_ws)
-        c_vec = torch.from_numpy(condition_vectors(c_sca.shape[1], t.tp_index, xi)).float()[None]
-        s_vec, s_sca = typed_state(state, t.c_ws)
-        s_vec = self.norm.apply("s_vec", torch.from_numpy(s_vec).float()[None])
-        s_sca = self.norm.apply("s_sca", torch.from_numpy(s_sca).float()[None])
-        a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, steps=self.steps, generator=generator)
-        a_vec = self.norm.invert("a_vec", a_vec)[0].double().numpy()  # (T_p, 2, 3)
-        a_sca = self.norm.invert("a_sca", a_sca)[0].double().numpy()  # (T_p, 1)
-        chunk = untyped_action(a_vec, a_sca)  # (T_p, 7)
-        if self.kind != "savla" and self.canon_mode != "none":
-            chunk = rotate_raw_action(chunk, rz(theta_hat))
+        with phase("canonicalizer"):
+            view, theta_hat = frontend.front_end(third_person, t.camera, mode=self.canon_mode,
+                                                 canonicalizer=self.canon, theta_true=theta_true)
+        with phase("backbone"):
+            cond = self.backbone.encode(view, wrist, t.instruction)
+            c_sca = cond.tokens().float()  # (1, N_c, D0)
+            c_mask = cond.mask()
+        with phase("head"):
+            if self.kind == "savla":
+                xi = rotate_reference_points(t.xi0, theta_hat)  # (N_3p, 3): Eq. anchors
+                state = state8
+            else:
+                xi = t.xi0  # the baseline ignores C1; it gets its frame from the state transform
+                state = state8 if self.canon_mode == "none" else rotate_raw_state(state8, rz(-theta_hat), t.c_ws)
+            c_vec = torch.from_numpy(condition_vectors(c_sca.shape[1], t.tp_index, xi)).float()[None]
+            s_vec, s_sca = typed_state(state, t.c_ws)
+            s_vec = self.norm.apply("s_vec", torch.from_numpy(s_vec).float()[None])
+            s_sca = self.norm.apply("s_sca", torch.from_numpy(s_sca).float()[None])
+            a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, steps=self.steps,
+                                            generator=generator)
+            a_vec = self.norm.invert("a_vec", a_vec)[0].double().numpy()  # (T_p, 2, 3)
+            a_sca = self.norm.invert("a_sca", a_sca)[0].double().numpy()  # (T_p, 1)
+            chunk = untyped_action(a_vec, a_sca)  # (T_p, 7)
+            if self.kind != "savla" and self.canon_mode != "none":
+                chunk = rotate_raw_action(chunk, rz(theta_hat))
         return chunk, {"theta_hat": theta_hat}

@@ -26,7 +26,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,12 +39,14 @@ from savla_cli.errors import UserError
 from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
 from savla_cli.rerendered import Rerendered
 from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.threads import default_threads
 
 STAGE = "cache-features"
 VERSION = 1
 TOKEN_DTYPES = ("float16", "float32")
 RECIPES = ("paper", "consistent")  # paper: the frames as given; consistent: re-rendered views through eval's front end
 CONSISTENT_ANGLES = ("estimated", "true")  # theta_hat of the canonicalizer, or the rerender's true angle
+THREADS_CAP = 2  # default torch threads: at most this many (`default_threads`), unless --threads / $OMP_NUM_THREADS
 _ACTION_TOL = 1e-9  # rerender's actions are rotate_raw_action(actions, R_z(theta)), the reader's function
 
 
@@ -263,7 +264,7 @@ class Options:
     recipe: str = "paper"
     consistent_angle: str = "estimated"
     rows_per_part: int = 512
-    threads: int | None = None
+    threads: int | None = None  # torch threads; None: default_threads(cap=THREADS_CAP). Not hashed
     bench_batches: int = 3
     progress: bool = True
 
@@ -355,7 +356,7 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, canon:
         raise TypeError("give cache_features.run either an Options or keyword knobs, not both")
     opts = options if options is not None else Options(**knobs)
     mode = opts.front_end_mode(canon=canon, rerendered=rerendered)
-    torch.set_num_threads(opts.threads or min(2, os.cpu_count() or 1))
+    torch.set_num_threads(opts.threads or default_threads(cap=THREADS_CAP))
     tasks = D.load_demos(store, demos)
     with contextlib.ExitStack() as stack:
         source = stack.enter_context(Rerendered(rerendered, tasks)) if rerendered is not None else None

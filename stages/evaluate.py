@@ -35,8 +35,17 @@ unless `allow_frontend_mismatch` (`--allow-frontend-mismatch`) asks for it. metr
 both front ends, the relation and whether a mismatch was allowed (`frontend`).
 
 Output artifact: episodes.jsonl (one line per episode), metrics.json (success per angle and per
-task with Wilson 95 % intervals, the paper's angle means, the front ends), success_vs_angle.png,
-videos/*.mp4. Only query steps render (plus every step of the few video episodes). Metrics count
+task with Wilson 95 % intervals, the paper's angle means, the front ends, `profile`),
+success_vs_angle.png, videos/*.mp4. Only query steps render (plus every step of the few video
+episodes): robosuite's camera observations are off, so env.step never renders.
+
+Profile (always on; two clock reads per phase): each episode's record holds `phases_s`, its wall
+time split into PHASES: physics (env.step, no rendering), reset (the scene reset: LIBERO rebuilds
+the model and its render context), rendering (the two cameras at query steps), canonicalizer
+(theta_hat and the warp), backbone, head (normalization and sampling) and other (the rest: python,
+bookkeeping, video files). metrics.json's `profile` sums them over the episodes, with each
+phase's fraction and `non_physics_fraction` (1 - physics). Env creation per task and loading the
+policy lie outside episodes and are not counted. The timers change no result or action. Metrics count
 each episode key (task, angle, seed, init) once; parts written by `--workers` processes belong to
 the run that made them (an interrupted run's parts are folded in, deduplicated, on resume).
 """
@@ -59,6 +68,8 @@ from savla_cli.plots import plot_success
 from savla_cli.errors import UserError
 from savla_cli.specs import check_angles
 from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.threads import default_threads
+from savla_cli.timing import PhaseTimer, breakdown
 
 STAGE = "eval"
 VERSION = 1
@@ -70,6 +81,7 @@ WRIST = "robot0_eye_in_hand"
 N_INIT_STATES = 50  # LIBERO's fixed init states per task
 MAX_STEPS_LIMIT = 10_000  # --max-steps bound
 MAX_SEEDS = 100  # --seeds bound
+PHASES = ("physics", "reset", "rendering", "canonicalizer", "backbone", "head")  # + "other" (module docstring)
 
 
 @dataclass(frozen=True)
@@ -147,14 +159,6 @@ def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: A
     return Policy(head, meta["head"], backbone, norm, canonicalizer=canonicalizer, canon_mode=canon_mode), meta
 
 
-def default_threads() -> int:
-    """torch threads of one eval process: $OMP_NUM_THREADS if set, else one per core. Set it to 1
-    when other jobs share the cores: a 2-thread torch process beside another busy process ran
-    episodes ~10x slower here (its threads wait on each other at every small op)."""
-    env = os.environ.get("OMP_NUM_THREADS", "").strip()
-    return int(env) if env.isdigit() and int(env) > 0 else max(1, os.cpu_count() or 1)
-
-
 def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict, episodes: list[Episode],
                  out_jsonl: Path, video_dir: Path | None, video_keys: set, progress=None) -> None:
     """Run `episodes` in order, appending one JSON line per finished episode to out_jsonl."""
@@ -166,7 +170,7 @@ def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict,
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
-    torch.set_num_threads(int(params.get("threads") or default_threads()))
+    torch.set_num_threads(int(params.get("threads") or default_threads()))  # a worker's share, or the free cores
     head_art = store.get(head_id)
     canon_art = store.get(canon_id) if canon_id else None
     policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"))
@@ -200,14 +204,18 @@ def _video_name(ep: Episode) -> str:
 
 
 def run_one(env, policy, ep: Episode, params: dict, RotatedScene, video: Path | None) -> dict:
+    """One episode -> its record, with `phases_s`: its wall time split into PHASES (module docstring)."""
     import torch
 
     t0 = time.time()
-    scene = RotatedScene(env, ep.angle, oracle_view=params["canon_mode"] == "oracle-view")
-    obs = scene.reset(ep.init, seed=scene_seed(params["suite"], ep.task, ep.init))
+    timer = PhaseTimer()
+    with timer("reset"):
+        scene = RotatedScene(env, ep.angle, oracle_view=params["canon_mode"] == "oracle-view")
+        obs = scene.reset(ep.init, seed=scene_seed(params["suite"], ep.task, ep.init))
     executed = hashlib.sha256()
-    for _ in range(params["wait_steps"]):
-        obs, _, _, _ = scene.step(NOOP)
+    with timer("physics"):
+        for _ in range(params["wait_steps"]):
+            obs, _, _, _ = scene.step(NOOP)
     gen = torch.Generator().manual_seed(ep.noise_seed())
     queue: list[np.ndarray] = []
     thetas, frames = [], []
@@ -215,46 +223,38 @@ def run_one(env, policy, ep: Episode, params: dict, RotatedScene, video: Path | 
     while steps < params["max_steps"]:
         render_now = not queue or video is not None
         if render_now:
-            tp, wr = scene.render(), env.render(WRIST)
+            with timer("rendering"):
+                tp, wr = scene.render(), env.render(WRIST)
             if video is not None:
                 frames.append(np.concatenate([tp, wr], 1))
         if not queue:
-            chunk, info = policy.act(tp, wr, obs.state, math.radians(ep.angle), gen)
+            chunk, info = policy.act(tp, wr, obs.state, math.radians(ep.angle), gen, timer=timer)
             thetas.append(info["theta_hat"])
             queue = list(chunk[: params["n_exec"]])
         action = np.asarray(queue.pop(0), dtype=np.float64)
         executed.update(action.tobytes())
-        obs, _, done, _ = scene.step(action)
+        with timer("physics"):
+            obs, _, done, _ = scene.step(action)
         steps += 1
         if done:
             success = True
             break
     if video is not None and frames:
-        write_video(video, frames)
+        from savla_cli.video import write_video as write_mp4  # H.264 yuv420p: plays everywhere
+
+        write_mp4(video, frames, fps=20)  # LIBERO's control rate
     th = np.degrees(np.asarray(thetas)) if thetas else np.zeros(0)
     return {**asdict(ep), "success": success, "steps": steps, "queries": len(thetas),
             "theta_true_deg": ep.angle, "theta_hat_deg_first": float(th[0]) if len(th) else None,
             "theta_hat_deg_mean": float(th.mean()) if len(th) else None,
             "theta_abs_err_deg_mean": float(np.abs(th - ep.angle).mean()) if len(th) else None,
-            "actions_sha256": executed.hexdigest(), "wall_s": round(time.time() - t0, 3)}
-
-
-def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> None:
-    """MP4 of upright RGB frames (third-person | wrist side by side), via a temporary name."""
-    import cv2
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames[0].shape[:2]
-    tmp = path.with_name(f".{path.stem}.tmp.mp4")
-    vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    for f in frames:
-        vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    vw.release()
-    os.replace(tmp, path)
+            "actions_sha256": executed.hexdigest(), "wall_s": round(time.time() - t0, 3),
+            "phases_s": timer.split(PHASES)}
 
 
 def _worker(args) -> None:
     root, head_id, canon_id, params, episodes, out_jsonl, video_dir, video_keys = args
+    os.environ["LP_NUM_THREADS"] = str(params["threads"])  # llvmpipe too, before this process renders
     run_episodes(Store(root), head_id, canon_id, params, [Episode(**e) for e in episodes], Path(out_jsonl),
                  Path(video_dir) if video_dir else None, set(video_keys))
 
@@ -479,12 +479,23 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
             "wall_s_this_run": round(wall, 2), "episodes_this_run": len(todo),
             "episodes_per_hour": round(3600 * len(todo) / wall, 1) if todo and wall > 0 else None,
             "mean_steps": float(np.mean([r["steps"] for r in records])) if records else None,
+            "profile": profile(records),
         })
         plot_success(tmp / "success_vs_angle.png", {f"{meta['head']} ({canon_mode})": metrics})
         return metrics
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=p.inputs, work=work, name=name,
                        force=force, resumable=True)
+
+
+def profile(records: list[dict]) -> dict | None:
+    """metrics.json's `profile`: the episodes' `phases_s` summed (records from before the profile
+    existed have none and are left out), shares per phase and the share outside physics."""
+    b = breakdown([r.get("phases_s") for r in records])
+    if b is not None:
+        b["episodes"] = b.pop("runs")
+        b["non_physics_fraction"] = 1.0 - b["fraction"].get("physics", 0.0)
+    return b
 
 
 PART_GLOB = "episodes.part*.jsonl"
@@ -543,7 +554,7 @@ def _run_all(store, head, canon, params, todo, out, video_dir, video_keys, worke
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        threads = max(1, (os.cpu_count() or 1) // workers)
+        threads = max(1, default_threads() // workers)  # the free cores, shared out
         chunks = [todo[j::workers] for j in range(workers)]
         parts = [out.with_name(f"episodes.part{j}.jsonl") for j in range(workers)]
         stale = [p for p in parts if p.exists()]

@@ -283,6 +283,8 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
         inputs["rendered"] = rendered
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
+        import torch
+
         v = views if views is not None else SimViews(et.suite, et.task_index, image_size)
         try:
             cameras = v.cameras(tasks)
@@ -312,7 +314,7 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
         return {"params": count_params(model.scorer), "frames": len(frames), "steps": config.steps,
                 "rendered_pairs": 0 if pairs is None else len(pairs["x0"]),
                 "loss_first": round(float(np.mean(losses[:k])), 5), "loss_last": round(float(np.mean(losses[-k:])), 5),
-                "gain": model.gain, "passes_default": config.passes,
+                "gain": model.gain, "passes_default": config.passes, "threads": torch.get_num_threads(),
                 "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
                 "report": report}
 

@@ -15,14 +15,16 @@ unfinished window, so the resumed curve is the uninterrupted one too. Checkpoint
 level holds the last one. With torchrun (WORLD_SIZE > 1)
 the ranks train one DistributedDataParallel model (gloo on CPU, nccl on GPU) and rank 0 writes.
 
-Thread count: on CPU the forward and backward pass of every training step run on one torch thread
-(`one_thread`), so the weights are the same bits whatever `torch.set_num_threads` says. With more
+Thread count: on CPU the whole training loop runs on one torch thread (`one_thread`), so the
+weights are the same bits whatever `torch.set_num_threads` says, and a busy machine does not
+collapse it: measured beside one busy process, a step at 2 threads (set back and forth around the
+forward and backward pass, the optimizer at 2) ran ~10x slower than at 1 (`bench/contention.py`). With more
 threads, oneDNN / MKL split reductions across them and round differently: in the backward pass the
 weight gradients of LayerNorm (a sum over batch x tokens) and of linear maps over many rows (e.g.
 the SAVLA head's cond_V, the baseline's VL encoder norms); in the forward pass, at the paper's and
 the CPU presets' widths, linear maps with a long inner dimension and few rows (the baseline's state
-encoder 1024 -> width on 16 rows, the SAVLA FFN's down projection). Batch assembly, the optimizer
-step (elementwise) and validation keep torch's thread count: they do not change the weights.
+encoder 1024 -> width on 16 rows, the SAVLA FFN's down projection). The heads at CPU sizes gain
+little from a second thread, and GPU training is unaffected.
 
 Validation (`val_frac` > 0): a seeded share of each task's demos is held out (every row of those
 demos, augmented copies included; at least one demo per task that has two or more, never all of
@@ -218,9 +220,17 @@ class Validator:
         tgt = self.b["a_raw"]
         self.zero_err = self._err(np.zeros_like(tgt))
         self.mean_err = self._err(np.broadcast_to(self.mean_action, tgt.shape))
+        self.zero_parts = self._parts(np.zeros_like(tgt))
 
     def _err(self, pred: np.ndarray) -> float:
         return float((np.abs(pred - self.b["a_raw"]) * self.mask).sum() / self.n)
+
+    def _parts(self, pred: np.ndarray) -> dict:
+        """The same error per part of the action: translation (3 numbers), rotation (3), gripper
+        (1). The 7-number mean is dominated by the gripper's +-1, so a head can match another's mean
+        while its translation, what closed-loop success needs most, is no better than zeros."""
+        per = (np.abs(pred - self.b["a_raw"]) * self.mask).sum((0, 1)) / float(self.mask.sum())  # (7,)
+        return {part: float(per[sl].mean()) for part, sl in PARTS.items()}
 
     def __call__(self, head, step: int) -> dict:
         import torch
@@ -241,12 +251,15 @@ class Validator:
                 a_sca = self.norm.invert("a_sca", a_sca.double().cpu()).numpy()
                 preds.append(untyped_action(a_vec, a_sca))
         head.train(was_training)
-        return {"step": step, "val_err": self._err(np.concatenate(preds)), "zero_err": self.zero_err,
-                "mean_err": self.mean_err}
+        pred = np.concatenate(preds)
+        return {"step": step, "val_err": self._err(pred), "zero_err": self.zero_err, "mean_err": self.mean_err,
+                **{f"val_err_{k}": v for k, v in self._parts(pred).items()},
+                **{f"zero_err_{k}": v for k, v in self.zero_parts.items()}}
 
 
 VAL_METRIC = ("mean absolute error of the denormalised sampled chunk vs the demonstrated one, over the 7 raw "
               "action numbers and the chunk's steps inside the episode (LIBERO action units)")
+PARTS = {"xyz": slice(0, 3), "rot": slice(3, 6), "grip": slice(6, 7)}  # the raw action's 7 numbers
 MAX_HORIZON = 256  # longest action chunk fit-head accepts (the paper's is 16)
 DEVICE_HELP = "cpu, cuda or cuda:<index>"
 
@@ -380,6 +393,7 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
     head.train()
     t_last, s_last = time.perf_counter(), state["step"]
     with contextlib.ExitStack() as stack:  # the bar closes on every path, an exception's included
+        stack.enter_context(one_thread(device))  # one thread, every step (module docstring)
         bar = stack.enter_context(ui.progress("fit-head")) if progress and rank == 0 else None
         tid = bar.add_task("steps", total=tc.steps, completed=state["step"], info="") if bar else None
         if validate is not None and not state["val_curve"]:
@@ -397,16 +411,15 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
                 g["lr"] = tc.lr_at(k)
             torch.manual_seed(_seed(tc.seed, "dropout", k, rank))
             gen = torch.Generator(device=device).manual_seed(_seed(tc.seed, "noise", k, rank))
-            with one_thread(device):  # the weights must not depend on the thread count (module docstring)
-                loss = head.loss(b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
-                                 b["c_mask"], generator=gen) if world == 1 else _ddp_loss(model, head, b, gen)
-                value = float(loss.detach())
-                if not math.isfinite(value):
-                    raise NonFiniteLoss(f"fit-head: the training loss became {value} at step {k + 1} of "
-                                        f"{tc.steps} (lr {tc.lr_at(k):.3g}); nothing was stored: lower --lr, or "
-                                        f"check the features for NaN or inf")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
+            loss = head.loss(b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
+                             b["c_mask"], generator=gen) if world == 1 else _ddp_loss(model, head, b, gen)
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise NonFiniteLoss(f"fit-head: the training loss became {value} at step {k + 1} of "
+                                    f"{tc.steps} (lr {tc.lr_at(k):.3g}); nothing was stored: lower --lr, or "
+                                    f"check the features for NaN or inf")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
             opt.step()
             if device.startswith("cuda"):
                 torch.cuda.synchronize()
@@ -582,6 +595,8 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
             split = res["split"]
             extra = {"val_curve": st["val_curve"],
                      "final_val_err": st["val_curve"][-1]["val_err"] if st["val_curve"] else None,
+                     "final_val_err_parts": ({k: st["val_curve"][-1][f"val_err_{k}"] for k in PARTS}
+                                             if st["val_curve"] and "val_err_xyz" in st["val_curve"][-1] else None),
                      "val": {"frac": tc.val_frac, "every": tc.val_every, "seed": tc.val_seed,
                              "frames": res["val_rows"], "metric": VAL_METRIC,
                              "demos": split["demos"] if split else [],
@@ -595,7 +610,7 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
                 "final_loss": losses[-1] if losses else None, "loss_curve": st["losses"],
                 "compute_fraction": busy, "data_s": round(st["data_s"], 3), "compute_s": round(st["compute_s"], 3),
                 "steps_per_s": tc.steps / max(st["compute_s"] + st["data_s"], 1e-9), "wall_s_this_run": round(wall, 2),
-                "device": device, "world_size": world, "threads": torch.get_num_threads(),
+                "device": device, "world_size": world, "threads": 1 if device == "cpu" else torch.get_num_threads(),
                 "checkpoints": sorted(p.name for p in (tmp / "checkpoints").glob("step_*"))}
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"features": features}, work=work,

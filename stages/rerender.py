@@ -101,6 +101,7 @@ def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | N
     """Swept angles (every frame at every angle of `rotations`) or, with `random_deg`, one
     angle per frame drawn from U(-random_deg, random_deg) with `seed`."""
     tasks = D.load_demos(store, parent)
+    D.require_sim_states(tasks, "rerender")  # it replays each frame's MuJoCo state
     resolved = [td.libero_task() for td in tasks]
     if random_deg is not None:
         if not 0 < random_deg <= 180:

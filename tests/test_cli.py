@@ -148,18 +148,6 @@ def test_index_specs_bound_ranges_before_expanding_and_can_refuse_repeats():
         parse_indices("0-100", "--seeds", max_count=100)
 
 
-def test_eval_threads_follow_omp_num_threads(monkeypatch):
-    import os
-
-    from stages.evaluate import default_threads
-
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    assert default_threads() == 1
-    for unset in ("", "zero", "0"):
-        monkeypatch.setenv("OMP_NUM_THREADS", unset)
-        assert default_threads() == max(1, os.cpu_count() or 1)
-
-
 def test_report_table5_keeps_recipes_apart_and_columns_fractions():
     from stages.report import tables
 

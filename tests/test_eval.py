@@ -165,10 +165,24 @@ def test_eval_bounds_are_one_line_errors(kit, capsys, extra, message):
 
 # ---------------------------------------------------------------------------------- resuming
 
+PHASES_S = {"physics": 0.05, "reset": 0.02, "rendering": 0.01, "canonicalizer": 0.0, "backbone": 0.007,
+            "head": 0.011, "other": 0.002}  # an episode's phases_s, 0.1 s in all
+
+
 def _record(ep, success, tag=""):
     return {"task": ep.task, "angle": ep.angle, "seed": ep.seed, "init": ep.init, "success": success, "steps": 5,
             "queries": 2, "theta_true_deg": ep.angle, "theta_hat_deg_first": 0.0, "theta_hat_deg_mean": 0.0,
-            "theta_abs_err_deg_mean": abs(ep.angle), "actions_sha256": tag, "wall_s": 0.1}
+            "theta_abs_err_deg_mean": abs(ep.angle), "actions_sha256": tag, "wall_s": 0.1, "phases_s": PHASES_S}
+
+
+def check_profile(p: dict, episodes: int) -> None:
+    """metrics.json's profile: every phase, none negative, shares summing to 1."""
+    assert p["episodes"] == episodes
+    assert set(p["seconds"]) == set(p["fraction"]) == {*evaluate.PHASES, "other"}
+    assert all(v >= 0 for v in p["seconds"].values()) and all(f >= 0 for f in p["fraction"].values())
+    assert abs(sum(p["fraction"].values()) - 1) < 1e-9
+    assert abs(p["total_s"] - sum(p["seconds"].values())) < 1e-2
+    assert p["non_physics_fraction"] == pytest.approx(1 - p["fraction"]["physics"])
 
 
 def test_rerun_after_a_killed_workers_run_counts_each_episode_once(kit, capsys):
@@ -200,6 +214,40 @@ def test_rerun_after_a_killed_workers_run_counts_each_episode_once(kit, capsys):
     assert not list(art.path.glob("episodes.part*")) and not (art.path / ".episodes.jsonl.tmp").exists()
     assert store.verify(art) == [] and evaluate.episode_problems(art) == []
     assert art.metrics["init_states"] == [0, 1] and art.metrics["frontend"]["relation"] == "matched"
+    p = art.metrics["profile"]  # summed over the four folded records' phases_s
+    check_profile(p, 4)
+    assert p["seconds"]["physics"] == pytest.approx(0.2) and p["fraction"]["physics"] == pytest.approx(0.5)
+    assert evaluate.profile([{k: v for k, v in r.items() if k != "phases_s"} for r in recs]) is None  # old records
+
+
+def test_eval_profile_prints_the_breakdown(capsys):
+    from savla_cli.cli.evaluate import print_profile
+
+    eps = evaluate.plan([0], [0.0], [0], 2)
+    print_profile({"profile": evaluate.profile([_record(e, True) for e in eps])})
+    out = capsys.readouterr().out
+    assert "wall time of 2 episode(s), 0.2 s" in out and "outside physics: 50.0 %" in out
+    assert all(p in out for p in (*evaluate.PHASES, "other"))
+    print_profile({})  # an eval made before the profile existed
+    assert "profile: none recorded" in capsys.readouterr().out
+
+
+def test_the_phase_timer_splits_wall_time_without_double_counting(monkeypatch):
+    import time
+
+    from savla_cli.timing import PhaseTimer
+
+    clock = iter([0.0, 1.0, 1.5, 2.0, 2.25, 3.0])  # made; physics 1.0-1.5; rendering 2.0-2.25; split at 3.0
+    monkeypatch.setattr(time, "perf_counter", lambda: next(clock))
+    t = PhaseTimer()
+    with t("physics"):
+        pass
+    with t("rendering"):
+        pass
+    split = t.split(evaluate.PHASES)
+    assert list(split) == [*evaluate.PHASES, "other"]  # every phase, in order, 0 when never entered
+    assert split["physics"] == 0.5 and split["rendering"] == 0.25 and split["head"] == 0.0
+    assert split["other"] == 2.25  # the rest of the 3 s
 
 
 def test_verify_reports_duplicate_episode_keys(kit, capsys):
@@ -259,5 +307,11 @@ def test_an_episode_is_the_same_alone_and_after_another(kit):
     assert alone["steps"] == 15 or alone["success"]
     for key in ("actions_sha256", "success", "steps", "queries"):
         assert alone[key] == after[key], key
+    for rec in (alone, after):  # timed phases: none negative, together the episode's wall time
+        ph = rec["phases_s"]
+        assert set(ph) == {*evaluate.PHASES, "other"} and all(v >= 0 for v in ph.values())
+        assert ph["physics"] > 0 and ph["rendering"] > 0 and ph["head"] > 0
+        assert abs(sum(ph.values()) - rec["wall_s"]) < 0.05
+    check_profile(evaluate.profile([alone, after]), 2)
     assert np.array_equal(pos_alone, pos_after)
     assert not np.array_equal(pos_alone, pos_unseeded)  # the test would see a reset that ignored the seed

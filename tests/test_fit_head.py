@@ -224,6 +224,9 @@ def test_validation_error_matches_a_direct_computation(two_task_features):
     want = np.abs(pred - b["a_raw"])[m].mean()
     assert res["state"]["val_curve"][-1]["val_err"] == pytest.approx(want, rel=1e-6)
     assert res["state"]["val_curve"][-1]["zero_err"] == pytest.approx(np.abs(b["a_raw"])[m].mean(), rel=1e-9)
+    err = np.abs(pred - b["a_raw"])[m]  # (rows inside episodes, 7)
+    for part, cols in {"xyz": [0, 1, 2], "rot": [3, 4, 5], "grip": [6]}.items():
+        assert res["state"]["val_curve"][-1][f"val_err_{part}"] == pytest.approx(err[:, cols].mean(), rel=1e-6)
     assert not m.all()  # chunks running past the episode end are masked (horizon 4, short demos)
 
 

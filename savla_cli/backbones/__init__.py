@@ -6,7 +6,8 @@
     cond.layout                                         # kinds per token, patch centres
 
 Names: `default` (needs `store` for the converted checkpoint), `eagle` (needs `path=` a local
-GR00T N1.5 / Eagle checkpoint folder), `tiny` (random, for tests). This package knows nothing
+GR00T N1.5 or savla Eagle checkpoint folder; `eagle_config=` the Eagle architecture folder for
+GR00T's published layout), `tiny` (random, for tests). This package knows nothing
 of stages or the CLI; the store is used only to cache converted weights.
 """
 

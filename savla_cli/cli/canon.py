@@ -43,8 +43,8 @@ def fit_canon(
                            "warps.", show_default=False)] = None,
     rendered_frac: Annotated[float, typer.Option("--rendered-frac", help="With --rendered: fraction of every "
                                                  "batch that are rendered pairs, in (0, 1].")] = 0.5,
-    threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: their own, "
-                                                "one per core); 1 when other jobs share the cores.",
+    threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: free cores "
+                                                "from the load average, or $OMP_NUM_THREADS).",
                                                 show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
@@ -64,12 +64,9 @@ def fit_canon(
     check_seed(seed)
     check_float(rendered_frac, "--rendered-frac", 0, 1, lo_open=True, hint="a fraction of every batch")
     check_threads(threads)
-    if threads is not None:
-        import cv2
-        import torch
+    from savla_cli.threads import set_threads
 
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(threads)
+    set_threads(threads)
     from savla_cli import ui
     from savla_cli.canon.scorer import CanonConfig
     from stages import fit_canon as stage

@@ -27,6 +27,22 @@ def print_eval_table(metrics: dict, title: str) -> None:
             out.print(f"{what}: {100 * m['mean']:.1f} % (pooled 95 % [{100 * lo:.1f}, {100 * hi:.1f}], n={m['n']})")
 
 
+def print_profile(metrics: dict) -> None:
+    """The table of where the episodes' wall time went (metrics.json's `profile`)."""
+    p = metrics.get("profile")
+    if not p:
+        out.print("profile: none recorded (an eval made before savla timed its episodes)")
+        return
+    n = p["episodes"]
+    t = Table(title=f"wall time of {n} episode(s), {p['total_s']:.1f} s", title_justify="left")
+    for c in ("phase", "seconds", "share %", "ms per episode"):
+        t.add_column(c, justify="left" if c == "phase" else "right")
+    for phase, sec in p["seconds"].items():
+        t.add_row(phase, f"{sec:.2f}", f"{100 * p['fraction'][phase]:.1f}", f"{1e3 * sec / n:.0f}")
+    out.print(t)
+    out.print(f"outside physics: {100 * p['non_physics_fraction']:.1f} % of the episodes' wall time")
+
+
 @app.command("eval", rich_help_panel=PIPELINE)
 def evaluate(
     head: Annotated[str, typer.Option("--head", help="fit-head artifact (name, id or prefix) to evaluate.",
@@ -78,6 +94,11 @@ def evaluate(
                                                       "screen checkpoints on --init-states disjoint from the "
                                                       "reported evals' (`savla report --screening`).",
                                                       show_default=False)] = None,
+    profile: Annotated[bool, typer.Option("--profile", help="Also print where the episodes' wall time went: "
+                                          "physics (env.step), reset, rendering, canonicalizer, backbone, head "
+                                          "(sampling) and other, in seconds and shares. Always recorded in "
+                                          "metrics.json (`profile`), so a cache hit prints it too; it changes "
+                                          "neither the results nor the artifact id.")] = False,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Run closed-loop LIBERO episodes of a trained head under virtual scene rotations."""
@@ -115,5 +136,7 @@ def evaluate(
     print_eval_table(m, f"{m['head']} head, canon {m['canon_mode']}, {m['suite']}")
     if m.get("episodes_per_hour"):
         out.print(f"{m['episodes_per_hour']:.0f} episodes/hour this run")
+    if profile:
+        print_profile(m)
     out.print(f"plot: {art.path / 'success_vs_angle.png'}")
     report(art, store)

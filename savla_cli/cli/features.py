@@ -6,9 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
-import json
 import math
-from pathlib import Path
 
 from savla_cli.cli.app import (PIPELINE, DataDir, Force, Name, app, check_int, check_seed, check_threads, get_store,
                                out, report)
@@ -32,7 +30,8 @@ def _floats(text: str, flag: str, n: int) -> list[float]:
     return v
 
 
-def check_image_size(backbone: str, image_size: int | None, eagle_path: str | None) -> None:
+def check_image_size(backbone: str, image_size: int | None, eagle_path: str | None,
+                     eagle_config: str | None = None) -> None:
     """The input sizes each backbone takes: default, a multiple of 14 from 14 to 518; eagle, only its
     checkpoint's vision size (SigLIP's position embeddings are fixed); tiny pools any image, so none."""
     if image_size is None:
@@ -45,12 +44,10 @@ def check_image_size(backbone: str, image_size: int | None, eagle_path: str | No
             raise UserError(f"--image-size: {image_size} must be a multiple of {DEFAULT_PATCH} from {DEFAULT_PATCH} "
                             f"to {DEFAULT_MAX_SIZE} for the default backbone (ViT-S/14; default 126)")
     if backbone == "eagle" and eagle_path:
-        try:
-            cfg = json.loads((Path(eagle_path) / "config.json").read_text())
-            native = int(cfg["vision_config"].get("image_size", 224))
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            return  # the backbone's loader reports the checkpoint itself
-        if image_size != native:
+        from savla_cli.backbones.eagle import native_image_size
+
+        native = native_image_size(eagle_path, eagle_config)  # None: the backbone's loader reports the checkpoint
+        if native is not None and image_size != native:
             raise UserError(f"--image-size: {image_size} is not {native}, the only size the eagle checkpoint's "
                             f"vision tower takes (its position embeddings are fixed); drop --image-size")
 
@@ -62,8 +59,15 @@ def cache_features(
                                                  show_default=False)] = None,
     backbone: Annotated[str, typer.Option("--backbone", help="Frozen backbone: default (DINOv2 layer 8 + MiniLM, "
                                           "offline), eagle (GR00T N1.5 backbone, needs --eagle-path), tiny (tests).")] = "default",
-    eagle_path: Annotated[Optional[str], typer.Option("--eagle-path", help="Local GR00T N1.5 / Eagle checkpoint "
-                                                      "folder for --backbone eagle.", show_default=False)] = None,
+    eagle_path: Annotated[Optional[str], typer.Option("--eagle-path", help="Local checkpoint folder for --backbone "
+                                                      "eagle: GR00T N1.5 as published (config.json, sharded "
+                                                      "safetensors + model.safetensors.index.json; the action head "
+                                                      "is ignored) or savla's own Eagle layout.", show_default=False)] = None,
+    eagle_config: Annotated[Optional[str], typer.Option("--eagle-config", help="With a GR00T N1.5 --eagle-path: the "
+                                                        "folder of its Eagle architecture and tokenizer, "
+                                                        "gr00t/model/backbone/eagle2_hg_model of an Isaac-GR00T "
+                                                        "checkout (default: that of an installed gr00t package).",
+                                                        show_default=False)] = None,
     image_size: Annotated[Optional[int], typer.Option("--image-size", help="Backbone input size in pixels (default "
                                                       "backbone: a multiple of 14, default 126).", show_default=False)] = None,
     dtype: Annotated[str, typer.Option("--dtype", help="Stored token precision: float16 or float32.")] = "float16",
@@ -86,7 +90,8 @@ def cache_features(
     consistent_angle: Annotated[str, typer.Option("--consistent-angle", help="--recipe consistent: estimated "
                                                   "(--canon's theta_hat) or true (warp with the rendered angle; "
                                                   "no --canon).")] = "estimated",
-    threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: min(2, CPUs)).",
+    threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: free cores from the "
+                                                   "load average, at most 2, or $OMP_NUM_THREADS).",
                                                    show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
@@ -96,7 +101,9 @@ def cache_features(
 
     if backbone not in ("default", "eagle", "tiny"):
         raise UserError(f"--backbone: unknown backbone '{backbone}'; choose one of default, eagle, tiny")
-    check_image_size(backbone, image_size, eagle_path)
+    if eagle_config and backbone != "eagle":
+        raise UserError("--eagle-config: only --backbone eagle reads it; drop --eagle-config or use --backbone eagle")
+    check_image_size(backbone, image_size, eagle_path, eagle_config)
     check_threads(threads)
     check_int(batch_size, "--batch-size", 1, MAX_BATCH, "frames per backbone call")
     check_int(augment_warped, "--augment-warped", 0, MAX_AUGMENT, "copies per frame")
@@ -113,6 +120,8 @@ def cache_features(
         if not eagle_path:
             raise UserError("--backbone eagle needs --eagle-path FOLDER (a local GR00T N1.5 / Eagle checkpoint)")
         options["path"] = eagle_path
+        if eagle_config:
+            options["eagle_config"] = eagle_config
     if image_size is not None:
         options["image_size"] = image_size
     art = stage.run(store, art_demos, backbone=backbone, backbone_options=options, token_dtype=dtype,

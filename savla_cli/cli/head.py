@@ -157,6 +157,9 @@ def fit_head(
         out.print(f"validation at step {v['step']} on {m['val']['frames']} held-out frames of "
                   f"{m['val']['val_demos']} demos: open-loop error {v['val_err']:.4f} (zero predictor "
                   f"{v['zero_err']:.4f}, mean action {v['mean_err']:.4f}); curves: {art.path / 'curves.png'}")
+        if "val_err_xyz" in v:
+            out.print("  by part: " + ", ".join(f"{k} {v[f'val_err_{k}']:.4f} (zero {v[f'zero_err_{k}']:.4f})"
+                                                for k in ("xyz", "rot", "grip")))
     report(art, store)
 
 

@@ -23,8 +23,9 @@ def plan_cmd(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the expanded commands in order and run "
                                           "nothing.")] = False,
     jobs: Annotated[int, typer.Option("--jobs", help="Independent steps run at once; each gets "
-                                      "OMP_NUM_THREADS = cores // jobs (2 on this 2-core machine: two one-thread "
-                                      "processes).")] = 1,
+                                      "OMP_NUM_THREADS = free cores // jobs, at least 1 (free cores from the load "
+                                      "average when the plan starts, or $OMP_NUM_THREADS; 2 jobs on this 2-core "
+                                      "machine: two one-thread processes).")] = 1,
     only: Annotated[Optional[str], typer.Option("--only", help="Comma list of step ids to run (with the steps "
                                                 "they need). Default: all.", show_default=False)] = None,
     past_gate: Annotated[bool, typer.Option("--past-gate", help="Run the steps after a competence gate even when "

@@ -45,6 +45,7 @@ def quickstart(
     from savla_cli.cli.head import PRESETS
     from savla_cli.errors import UserError
     from savla_cli.specs import parse_indices, parse_rotations
+    from savla_cli.threads import set_threads
     from stages import cache_features, collect, evaluate, fit_canon, fit_head, report
 
     if preset not in PRESETS:
@@ -54,6 +55,7 @@ def quickstart(
     task_list = parse_indices(tasks, "--tasks")
     angles = parse_rotations(rotations)
     store = get_store(data_dir)
+    set_threads()  # torch and OpenCV threads of the stages below (cache-features and eval pick theirs alike)
     t_start = time.time()
     timings: dict[str, float] = {}
 

@@ -9,7 +9,8 @@ Conventions, stated once for the whole simulator layer:
 - The raw 8-D state is [eef position (3), eef orientation as axis-angle (3), gripper joints (2)],
   the orientation being that of `robot0_eef_quat` (as in LIBERO's `ee_ori` and the usual eval).
 Images are rendered only when asked for, through the env's own renderer (never a second GL
-context), with multisampling and planar reflections off.
+context), with multisampling and planar reflections off, on as many llvmpipe threads as the
+load leaves cores free (`savla_cli.threads.set_render_threads`; LP_NUM_THREADS when set).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 from savla_cli.demos import upright
 from savla_cli.errors import UserError
 from savla_cli.geometry import quat_xyzw_to_axis_angle
+from savla_cli.threads import set_render_threads
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 CAMERAS = ("agentview", "robot0_eye_in_hand")  # third-person, wrist
@@ -87,6 +89,22 @@ def task_index_of(suite: str | None, bddl_file_name: str) -> int | None:
     except ImportError:
         return None
     return None
+
+
+def tasks_with_language(language: str, suites=SUITES) -> list[tuple[str, int]]:
+    """(suite, task index) of every task of `suites` whose instruction is `language`, compared
+    without case, surrounding spaces or a final full stop; [] when LIBERO's task list is unavailable."""
+    def norm(s: str) -> str:
+        return " ".join(s.lower().split()).rstrip(".")
+
+    want, found = norm(language), []
+    try:
+        for suite in suites:
+            b = _benchmark(suite)
+            found += [(suite, i) for i in range(b.get_num_tasks()) if norm(b.get_task(i).language) == want]
+    except (ImportError, UserError):
+        return []
+    return found
 
 
 def task_info(suite: str, task_index: int) -> TaskInfo:
@@ -215,6 +233,8 @@ class LiberoEnv:
         self.image_size = int(image_size)
         self.cameras = tuple(cameras)
         self.rendering = bool(render)
+        if render:
+            set_render_threads()  # before the first render context: llvmpipe reads it once
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 self._env = ControlEnv(
@@ -327,6 +347,15 @@ class LiberoEnv:
 
     def check_success(self) -> bool:
         return bool(self._env.check_success())
+
+    def goal_atoms(self) -> list[tuple[str, ...]]:
+        """The task's BDDL goal as the atoms LIBERO conjoins, e.g. ("open", "wooden_cabinet_1_top_region")."""
+        return [tuple(a) for a in self._env.env.parsed_problem["goal_state"]]
+
+    def check_predicate(self, atom: tuple[str, ...]) -> bool:
+        """One goal atom (or any atom over the task's objects and regions) by LIBERO's own
+        evaluator, the one `check_success` conjoins over the goal."""
+        return bool(self._env.env._eval_predicate(list(atom)))
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
