@@ -7,11 +7,14 @@ in its own subprocess, with OMP_NUM_THREADS, MKL_NUM_THREADS and LP_NUM_THREADS 
 or llvmpipe start, and the stages' own `set_threads` (torch and OpenCV); the busy neighbour is
 `python -c "while True: pass"`. Workloads (setup and warm-up untimed):
 
-  head-savla, head-groot  fit-head's training step as the stage runs it (loss forward and backward
-             on one thread, `one_thread`, then the AdamW step at the thread count), --preset
+  head-savla, head-groot  fit-head's training step (loss forward and backward, AdamW step), all at
+             the thread count (fit-head itself runs its CPU loop on one), --preset
              cpu-fair sizes (the baseline budget-matched on the trunk), cond_dim 384, 104
              condition tokens (the default backbone at 84 px: 2 x 36 patches + 32 word pieces),
              batch 16; no batch assembly                                        unit: steps
+  head-savla-toggle  the SAVLA step as fit-head ran it before: forward and backward on one thread
+             (`one_thread`, which sets the count back and forth every step), AdamW at the count
+                                                                                unit: steps
   canon      fit-canon's scorer training step (savla_cli.canon.scorer.train, batch 32, 48 px
              candidates from 128 px frames)                                     unit: steps
   backbone   cache-features' backbone forward: the default backbone (DINOv2 ViT-S/14 layer 8 +
@@ -30,6 +33,7 @@ average says the machine is busy).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -45,13 +49,13 @@ sys.path.insert(0, str(ROOT))
 N_TOKENS = 2 * 36 + 32  # default backbone at 84 px: 6 x 6 patches per camera + 32 word pieces
 BATCH = 16  # fit-head's and cache-features' batch (paper)
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-WORKLOADS = {"head-savla": "steps", "head-groot": "steps", "canon": "steps", "backbone": "frames",
-             "render": "renders"}
+WORKLOADS = {"head-savla": "steps", "head-groot": "steps", "head-savla-toggle": "steps", "canon": "steps",
+             "backbone": "frames", "render": "renders"}
 
 
 # ---------------------------------------------------------------------------------- workloads (child side)
 
-def head_step(kind: str):
+def head_step(kind: str, toggle: bool = False):
     """fit-head's step (stages.fit_head.train) on one seeded batch of random inputs."""
     import torch
 
@@ -74,7 +78,7 @@ def head_step(kind: str):
     def unit() -> int:
         k[0] += 1
         gen = torch.Generator().manual_seed(k[0])
-        with one_thread():
+        with one_thread() if toggle else contextlib.nullcontext():
             loss = head.loss(a_vec, a_sca, *conds, generator=gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -142,6 +146,7 @@ def child(workload: str, threads: int, seconds: float, quick: bool, data_dir: st
 
     set_threads(threads)
     make = {"head-savla": lambda: head_step("savla"), "head-groot": lambda: head_step("groot"),
+            "head-savla-toggle": lambda: head_step("savla", toggle=True),
             "canon": canon_step, "backbone": lambda: backbone_forward(data_dir), "render": render_pair}[workload]
     unit = make()
     t_warm = time.perf_counter() + (0.0 if quick else 1.0)  # warm-up: one unit, or at least 1 s

@@ -22,7 +22,7 @@ the runner records each finished step (its expanded command and the artifact id 
 in `<store>/plans/<plan>-<scale>/state.json`, so a rerun skips those steps without starting a
 process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`. With `--jobs N`
 up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, free // N)`, free being
-the cores the load average leaves free when the plan starts (`savla_cli.threads.default_threads`,
+the cores the load average leaves free, less one, when the plan starts (`savla_cli.threads.default_threads`,
 or $OMP_NUM_THREADS): two one-thread processes share two cores, and a two-thread torch process
 beside another busy one runs many times slower. Read once at the start, as the plan's own steps
 would count in the load average later.

@@ -1,12 +1,23 @@
 """Thread counts shared by every stage: the default (`default_threads`, `set_threads`), llvmpipe's
-(`set_render_threads`) and a one-thread block for training steps (`one_thread`).
+(`set_render_threads`) and a one-thread block for training loops (`one_thread`).
 
-Why the default is load-aware: on a shared CPU a torch process with one intra-op thread per core
-collapses when anything else is busy. Measured on a 2-core machine beside one busy single-thread
-process: 2 torch threads ran 10-20x slower (each small op ends at a barrier where one thread
-waits for the other, which waits for the core), 1 thread only ~2x slower. So a stage takes only
-the cores that other work leaves free, read from the 1-minute load average as this process
-first saw it. Thread counts never enter an artifact's params: they do not change any output.
+Why the default leaves a core free: on a shared CPU a torch process with one intra-op thread per
+core collapses as soon as anything else is busy (each small op ends at a barrier where one thread
+waits for the other, which waits for the core). Measured on the 2-core machine with
+`bench/contention.py` (throughput beside one busy single-thread process / alone):
+
+    workload                      1 thread   2 threads   2 threads alone vs 1 alone
+    fit-head step, SAVLA            ~1.0       0.39        0.62x
+    fit-head step, baseline         0.78       0.53        1.22x
+    fit-canon scorer step           0.96       0.63        1.33x
+    backbone forward (84 px)        0.97       0.38        1.32x
+    two-camera render (llvmpipe)    0.79       1.05        0.95x
+
+A second thread gains at most 1.33x alone and loses up to 2.6x when a neighbour appears, which
+the start-up load cannot foresee (the plan's second job, a test run). So a stage takes the cores
+other work leaves free, as the 1-minute load average showed when this process started, less one
+kept free for whatever comes next: 1 thread on an idle 2-core machine, 15 on an idle 16-core one.
+Thread counts never enter an artifact's params: they do not change any output.
 """
 
 from __future__ import annotations
@@ -15,7 +26,7 @@ import contextlib
 import functools
 import os
 
-DEFAULT_HELP = "default: free cores from the load average, or $OMP_NUM_THREADS"
+DEFAULT_HELP = "default: $OMP_NUM_THREADS, else the cores the load average leaves free less one (1 on 2 cores)"
 
 
 @functools.cache
@@ -30,9 +41,10 @@ def start_load() -> float | None:
 
 def default_threads(cap: int | None = None) -> int:
     """Threads for this process when no --threads is given (callers pass an explicit flag first):
-    $OMP_NUM_THREADS if it is a positive integer, else the cores that other work leaves free,
-    max(1, min(cap or cpus, cpus - round(load))), with cpus the machine's (the load average counts
-    the whole machine) and load `start_load()`; 1 where there is no load average."""
+    $OMP_NUM_THREADS if it is a positive integer, else the cores that other work leaves free less
+    one kept in reserve, max(1, min(cap or cpus, cpus - round(load) - 1)), with cpus the machine's
+    (the load average counts the whole machine) and load `start_load()`; 1 where there is no load
+    average (module docstring: why one core stays free)."""
     env = os.environ.get("OMP_NUM_THREADS", "").strip()
     if env.isdigit() and int(env) > 0:
         return int(env)
@@ -40,7 +52,7 @@ def default_threads(cap: int | None = None) -> int:
     if load is None:
         return 1
     cpus = os.cpu_count() or 1
-    return max(1, min(cap or cpus, cpus - round(load)))
+    return max(1, min(cap or cpus, cpus - round(load) - 1))
 
 
 def set_render_threads() -> str:

@@ -32,12 +32,13 @@ def machine(monkeypatch):
 
 
 @pytest.mark.parametrize("cpus,load,cap,want", [
-    (2, 0.0, None, 2),  # an idle 2-core machine: both cores
+    (2, 0.0, None, 1),  # an idle 2-core machine: one thread, the other core kept free
     (2, 1.1, None, 1),  # one busy process beside us: one thread, not two that wait on each other
     (2, 2.7, None, 1),  # overloaded: never fewer than one
-    (16, 3.4, None, 13),
+    (16, 3.4, None, 12),
+    (16, 0.0, None, 15),
     (16, 0.2, 2, 2),  # the cap (cache-features' 2)
-    (2, 1.6, None, 1),  # rounds to 2 busy cores
+    (4, 1.6, None, 1),  # rounds to 2 busy cores, one kept free
 ])
 def test_default_threads_take_the_cores_the_load_leaves_free(machine, cpus, load, cap, want):
     machine(cpus, load)
@@ -59,10 +60,10 @@ def test_omp_num_threads_wins_over_the_load_when_it_is_a_positive_integer(machin
 
 
 def test_the_load_is_read_once_before_our_own_work_counts(machine, monkeypatch):
-    machine(2, 0.0)
-    assert T.default_threads() == 2
+    machine(4, 0.0)
+    assert T.default_threads() == 3
     monkeypatch.setattr(os, "getloadavg", lambda: (2.0, 2.0, 2.0))  # later, our own work shows in the average
-    assert T.default_threads() == 2
+    assert T.default_threads() == 3
 
 
 def test_an_explicit_count_wins(machine, monkeypatch):

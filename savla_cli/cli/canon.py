@@ -43,8 +43,9 @@ def fit_canon(
                            "warps.", show_default=False)] = None,
     rendered_frac: Annotated[float, typer.Option("--rendered-frac", help="With --rendered: fraction of every "
                                                  "batch that are rendered pairs, in (0, 1].")] = 0.5,
-    threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: free cores "
-                                                "from the load average, or $OMP_NUM_THREADS).",
+    threads: Annotated[int | None, typer.Option("--threads", help="torch and OpenCV threads (default: "
+                                                "$OMP_NUM_THREADS, else the cores the load average leaves free "
+                                                "less one: 1 on 2 cores).",
                                                 show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:

@@ -90,8 +90,9 @@ def cache_features(
     consistent_angle: Annotated[str, typer.Option("--consistent-angle", help="--recipe consistent: estimated "
                                                   "(--canon's theta_hat) or true (warp with the rendered angle; "
                                                   "no --canon).")] = "estimated",
-    threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: free cores from the "
-                                                   "load average, at most 2, or $OMP_NUM_THREADS).",
+    threads: Annotated[Optional[int], typer.Option("--threads", help="torch threads (default: $OMP_NUM_THREADS, "
+                                                   "else the cores the load average leaves free less one, at "
+                                                   "most 2: 1 on 2 cores).",
                                                    show_default=False)] = None,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
