@@ -2,8 +2,10 @@
 third-person image, then the view the frozen backbone is fed, warp(x, H(theta_hat)).
 
 `Policy` (test time) and `cache-features` (the consistent-training recipe and `--canon`) both
-call `front_end`, so training rows and eval queries go through the same code. Knows nothing of
-the simulator, the store or the backbone.
+call `front_end`, so training rows and eval queries go through the same code; `front_end_batch`
+is the same for B images in one canonicalizer pass. The canonicalizer runs where it was placed
+(`canon.load(..., device=, dtype=)` or `Canonicalizer.set_device`); the warps run on the CPU, and
+every result is numpy as before. Knows nothing of the simulator, the store or the backbone.
 """
 
 from __future__ import annotations
@@ -40,6 +42,30 @@ def front_end(image: np.ndarray, camera: PlaneCamera, *, mode: str, canonicalize
         raise ValueError(f"canon mode must be one of {CANON_MODES}, not {mode!r}")
     theta_hat = estimate_theta(mode, canonicalizer, image, camera, theta_true)
     return canonical_image(mode, image, theta_hat, camera), theta_hat
+
+
+def front_end_batch(images: np.ndarray, cameras, *, mode: str, canonicalizer=None,
+                    theta_true=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(backbone views (B, H, W, 3) uint8, theta_hat (B,) float64) of B upright images: `front_end`
+    per image, with the learned estimate in ONE batched canonicalizer pass. cameras: one
+    PlaneCamera or B of them; theta_true: a scalar or (B,). A batch's estimates agree with
+    `front_end`'s one-image ones to float rounding (a batched convolution may sum in another
+    order), not necessarily bit for bit."""
+    if mode not in CANON_MODES:
+        raise ValueError(f"canon mode must be one of {CANON_MODES}, not {mode!r}")
+    images = np.asarray(images)
+    B = len(images)
+    cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras] * B
+    if len(cams) != B:
+        raise ValueError(f"{len(cams)} cameras for {B} images")
+    if mode == "learned":
+        theta = np.asarray(canonicalizer.theta_hat(images, cams), np.float64).reshape(B)
+    elif mode == "none":
+        theta = np.zeros(B)
+    else:
+        theta = np.broadcast_to(np.asarray(theta_true, np.float64), (B,)).copy()
+    views = [canonical_image(mode, im, float(t), c) for im, t, c in zip(images, theta, cams)]
+    return (np.stack(views) if views else images.copy()), theta
 
 
 # ------------------------------------------------------------------ training vs. evaluation front end

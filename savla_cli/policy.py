@@ -17,6 +17,16 @@ canonicalization"), oracle-angle (the true angle, image still warped), oracle-vi
 angle and the true canonical render; the simulator must render the unrotated camera).
 The theta_hat + warp step is `savla_cli.frontend`, shared with cache-features' consistent recipe.
 This module assembles parts; it knows nothing of the store layout or of the simulator.
+
+Device and precision (`Policy(..., device=, dtype=)`): the head, the backbone and the
+canonicalizer run on `device`; actions come back as float64 numpy whatever it is. The head keeps
+float32 weights and runs in float32 unless dtype is bfloat16, which autocasts its forward passes
+(and puts the backbone's weights and the canonicalizer's scorer in bfloat16). bfloat16 breaks the
+SAVLA head's equivariance bound: rotated inputs give rotated actions within 1e-4 in float32 (5e-7
+measured for a small untrained head, outputs ~3), but only within ~2e-2 under bfloat16 autocast
+(1.5e-2 to 1.8e-2 measured on the CPU), which is why float32 is the default. The noise of
+the flow sampler is drawn on the CPU from the caller's generator on every device, so a seed gives
+the same noise on a GPU as on the CPU.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ import torch
 from savla_cli import frontend
 from savla_cli.backbones.base import THIRD_PERSON, Backbone
 from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_reference_points
+from savla_cli.device import autocast
 from savla_cli.frontend import CANON_MODES
 from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state, untyped_action
 from savla_cli.normalize import Normalizer
@@ -40,6 +51,12 @@ def condition_vectors(n_tokens: int, tp_index: np.ndarray, xi: np.ndarray) -> np
     out = np.zeros(xi.shape[:-2] + (n_tokens, 3), dtype=np.float64)
     out[..., tp_index, :] = xi
     return out
+
+
+def _module_device(module: torch.nn.Module) -> torch.device:
+    """Where a module's first parameter is (cpu for one without parameters)."""
+    p = next(iter(module.parameters()), None)
+    return p.device if p is not None else torch.device("cpu")
 
 
 @dataclass
@@ -57,11 +74,25 @@ class Policy:
     """A head with its backbone, canonicalizer and normalizer, acting in the rotated frame."""
 
     def __init__(self, head: torch.nn.Module, head_kind: str, backbone: Backbone, normalizer: Normalizer, *,
-                 canonicalizer=None, canon_mode: str = "learned", steps: int | None = None):
+                 canonicalizer=None, canon_mode: str = "learned", steps: int | None = None, device=None,
+                 dtype=None):
+        """device: "cpu", "cuda", "cuda:N", "auto" or a torch.device (None: cpu, or where the
+        parts already are: nothing is moved); dtype: "float32" (None: the default) or "bfloat16"
+        (module docstring: it breaks the float32 equivariance bound). The head, backbone and
+        canonicalizer are moved in place."""
+        from savla_cli.device import as_device, resolve_dtype
+
         if canon_mode not in CANON_MODES:
             raise ValueError(f"canon_mode must be one of {CANON_MODES}")
         if canon_mode == "learned" and canonicalizer is None:
             raise ValueError("canon_mode 'learned' needs a canonicalizer")
+        self.device = as_device(device) if device is not None else _module_device(head)
+        self.dtype = resolve_dtype(dtype)
+        if device is not None or dtype is not None:
+            head.to(self.device)  # weights stay float32: bfloat16 autocasts the forward passes
+            backbone.to(self.device, self.dtype)
+            if canonicalizer is not None and hasattr(canonicalizer, "set_device"):
+                canonicalizer.set_device(self.device, self.dtype)
         self.head = head.eval()
         self.kind = head_kind
         self.backbone = backbone
@@ -101,6 +132,7 @@ class Policy:
             c_sca = cond.tokens().float()  # (1, N_c, D0)
             c_mask = cond.mask()
         with phase("head"):
+            dev = self.device
             if self.kind == "savla":
                 xi = rotate_reference_points(t.xi0, theta_hat)  # (N_3p, 3): Eq. anchors
                 state = state8
@@ -111,8 +143,16 @@ class Policy:
             s_vec, s_sca = typed_state(state, t.c_ws)
             s_vec = self.norm.apply("s_vec", torch.from_numpy(s_vec).float()[None])
             s_sca = self.norm.apply("s_sca", torch.from_numpy(s_sca).float()[None])
-            a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, steps=self.steps,
-                                            generator=generator)
+            noise = None
+            if dev.type != "cpu":  # the CPU draw sample() would make, so a seed means one noise everywhere
+                T = self.head.cfg.horizon
+                noise = (torch.randn(1, T, 2, 3, generator=generator).to(dev),
+                         torch.randn(1, T, 1, generator=generator).to(dev))
+                s_vec, s_sca, c_sca, c_vec, c_mask = (v.to(dev) for v in (s_vec, s_sca, c_sca, c_vec, c_mask))
+            with autocast(dev, self.dtype):  # a no-op for float32
+                a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, noise=noise, steps=self.steps,
+                                                generator=generator)
+            a_vec, a_sca = a_vec.float().cpu(), a_sca.float().cpu()  # themselves on CPU float32
             a_vec = self.norm.invert("a_vec", a_vec)[0].double().numpy()  # (T_p, 2, 3)
             a_sca = self.norm.invert("a_sca", a_sca)[0].double().numpy()  # (T_p, 1)
             chunk = untyped_action(a_vec, a_sca)  # (T_p, 7)

@@ -10,7 +10,10 @@ Layout under the store root (`data/` by default, `--data-dir` or `SAVLA_DATA` to
     refs/<name>                  a name given with --name, pointing at an id
 
 An id is a hash of the stage name, its format version, the canonical JSON of its parameters
-and the ids of its input artifacts, so equal work gets an equal id and a rerun is a cache hit.
+and the ids of its input artifacts, so equal work gets an equal id and a rerun is a cache hit;
+for the stages whose output depends on the simulator also of the simulator's package versions
+(`simulator_dependent`). Every manifest records the software it was made with
+(`savla_cli.provenance`).
 A build writes into `.tmp-<id>` and is renamed into place only when complete: nothing that
 has a manifest in `<stage>/<id>/` is ever half-written; temporary files a stage leaves in its
 folder (`.<name>.tmp-<pid>` and the like, `is_temp_name`) are dropped before the manifest is made.
@@ -36,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from savla_cli import __version__
+from savla_cli import __version__, provenance
 from savla_cli.errors import UserError
 
 ID_LEN = 20  # hex characters of sha256 kept in an id (80 bits)
@@ -125,9 +128,16 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str]) -> str:
-    """The id of the artifact that `stage` at format `version` makes from these params and inputs."""
-    payload = canonical_json({"stage": stage, "version": version, "params": params, "inputs": inputs})
+def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str],
+                simulator: dict | None = None) -> str:
+    """The id of the artifact that `stage` at format `version` makes from these params and inputs,
+    and, for a stage whose output depends on the simulator, from the simulator's versions
+    (`savla_cli.provenance.simulator_versions`; left out of the payload when None, so the ids of
+    other stages are what they always were)."""
+    body = {"stage": stage, "version": version, "params": params, "inputs": inputs}
+    if simulator is not None:
+        body["simulator"] = simulator
+    payload = canonical_json(body)
     return hashlib.sha256(payload.encode()).hexdigest()[:ID_LEN]
 
 
@@ -390,8 +400,11 @@ class Store:
 
     def build(self, stage: str, *, version: int, kind: str, params: dict,
               inputs: dict[str, Artifact], work: Callable[[Path, BuildContext], dict | None],
-              name: str | None = None, force: bool = False, resumable: bool = False) -> Artifact:
+              name: str | None = None, force: bool = False, resumable: bool = False,
+              simulator_dependent: bool = False) -> Artifact:
         """Return the artifact for (stage, version, params, inputs), making it with `work` if needed.
+        With `simulator_dependent` the id also hashes the simulator's versions, so an artifact made
+        with another MuJoCo, robosuite or LIBERO package is a cache miss.
 
         `work(tmp_dir, ctx)` writes the artifact's files into `tmp_dir` and returns its metrics.
         Two processes building one id serialize on a lock; the second finds the first's result.
@@ -402,7 +415,8 @@ class Store:
         """
         input_ids = {k: a.id for k, a in sorted(inputs.items())}
         canonical_json(params)  # fail early on parameters that cannot be hashed
-        aid = artifact_id(stage, version, params, input_ids)
+        simulator = provenance.simulator_versions() if simulator_dependent else None
+        aid = artifact_id(stage, version, params, input_ids, simulator)
         sdir = self.root / stage
         final = sdir / aid
         if name:
@@ -444,6 +458,8 @@ class Store:
                 "stage": stage, "kind": kind, "id": aid, "format_version": version,
                 "params": params, "inputs": input_ids,
                 "savla_version": __version__, "git_commit": git_commit(),
+                "software": provenance.software_versions(),
+                **({"simulator": simulator} if simulator is not None else {}),
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "wall_s": round(wall, 3), "resumed": resumed,
                 "host": {"platform": platform.platform(), "cpus": os.cpu_count()},

@@ -250,7 +250,10 @@ class Options:
     checked on construction: a bad value raises the one-line UserError naming its flag.
     `geometry` gives per task {"c_ws", "camera" (PlaneCamera dict or None)}; without it, `c_ws`
     for every task, or else the simulator. recipe="consistent" needs a rerender, and a
-    canonicalizer unless consistent_angle="true" (`front_end_mode` checks that)."""
+    canonicalizer unless consistent_angle="true" (`front_end_mode` checks that). `device` and
+    `dtype` place the backbone (`--device`, `--dtype`); the canonicalizer of the front end stays on
+    the CPU in float32 (today's path). A bfloat16 backbone adds "dtype" to its own params, so the
+    id changes by itself; float32 adds nothing, and the device is not hashed."""
 
     backbone: str = "default"
     backbone_options: dict | None = None
@@ -267,10 +270,17 @@ class Options:
     threads: int | None = None  # torch threads; None: default_threads(cap=THREADS_CAP). Not hashed
     bench_batches: int = 3
     progress: bool = True
+    device: str = "cpu"  # where the backbone runs (`savla_cli.device.resolve_device`). Not hashed
+    dtype: str = "float32"  # the backbone's weights: float32 or bfloat16 (hashed through its params)
 
     def __post_init__(self):
+        from savla_cli.device import resolve_device, resolve_dtype
+
         if self.token_dtype not in TOKEN_DTYPES:
-            raise UserError(f"--dtype: '{self.token_dtype}' must be one of {', '.join(TOKEN_DTYPES)}")
+            raise UserError(f"--token-dtype: '{self.token_dtype}' must be one of {', '.join(TOKEN_DTYPES)} "
+                            f"(the stored token precision; --dtype is the backbone's)")
+        resolve_device(self.device)
+        resolve_dtype(self.dtype)
         if self.batch_size < 1 or self.rows_per_part < 1:
             raise UserError("--batch-size and rows per part must be at least 1")
         if self.augment_warped < 0:
@@ -351,10 +361,12 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, canon:
 
     from savla_cli.backbones import get_backbone
     from savla_cli.canon import require_canonicalizer
+    from savla_cli.device import resolve_device, resolve_dtype
 
     if options is not None and knobs:
         raise TypeError("give cache_features.run either an Options or keyword knobs, not both")
     opts = options if options is not None else Options(**knobs)
+    device, dtype = resolve_device(opts.device), resolve_dtype(opts.dtype)
     mode = opts.front_end_mode(canon=canon, rerendered=rerendered)
     torch.set_num_threads(opts.threads or default_threads(cap=THREADS_CAP))
     tasks = D.load_demos(store, demos)
@@ -371,7 +383,7 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, canon:
 
             canonicalizer, _ = load_canon(require_canonicalizer(canon, flag="--canon").path)
         options_bb = dict(opts.backbone_options or {})
-        bb = get_backbone(opts.backbone, store=store, **options_bb)
+        bb = get_backbone(opts.backbone, store=store, device=device, dtype=dtype, **options_bb)  # outputs CPU float32
         params = opts.params(bb.params, geometry)
         inputs = {"demos": demos, **getattr(bb, "inputs", {})}
         if canon is not None:
@@ -392,6 +404,8 @@ def _build(tmp: Path, ctx: BuildContext, opts: Options, bb, backbone_options: di
            source: Rerendered | None) -> dict:
     """The build itself: tables, then the backbone over every missing part, then the main file."""
     import torch
+
+    from savla_cli.device import dtype_name
 
     batch_size, rows_per_part, token_dtype = opts.batch_size, opts.rows_per_part, opts.token_dtype
     episodes, steps, rows = build_tables(tasks, geometry, augment_warped=opts.augment_warped,
@@ -449,6 +463,7 @@ def _build(tmp: Path, ctx: BuildContext, opts: Options, bb, backbone_options: di
          # machine this is the fair "raw" rate; the separate bench below sees other load
          "raw_frames_per_s": n_done / forward_s if forward_s > 0 else None,
          "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": opts.backbone,
+         "device": str(bb.device), "dtype": dtype_name(bb.dtype),
          "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype,
          "recipe": recipe, "copies_per_step": N // max(len(steps["t"]), 1) - 1, **dev}
     if fps:

@@ -16,6 +16,7 @@ import json
 import os
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,11 +55,10 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import PickPlaceExpert
 
-    env = make_env(suite, task_index, render=False, hard_reset=True)
-    expert = PickPlaceExpert()
-    kept, reasons, attempts = [], Counter(), 0
-    t0 = time.time()
-    try:
+    with make_env(suite, task_index, render=False, hard_reset=True) as env:
+        expert = PickPlaceExpert()
+        kept, reasons, attempts = [], Counter(), 0
+        t0 = time.time()
         while len(kept) < n_demos and attempts < max_attempts:
             s = episode_seed(seed, task_index, attempts)
             attempts += 1
@@ -74,8 +74,6 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
                              "seed": s, "layout_distance": dist})
                 if progress:
                     progress(len(kept))
-    finally:
-        env.close()
     secs = time.time() - t0
     return kept, {"attempts": attempts, "successes": len(kept), "outcomes": dict(reasons),
                   "seconds_states": round(secs, 2),
@@ -112,17 +110,16 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
     """Pass 2: render every kept demo and write the task's HDF5 file; returns seconds spent."""
     from savla_cli.sim import make_env
 
-    env = make_env(suite, task_index, image_size=image_size, render=True)
-    info = env.info
-    raw = env.raw
-    t0 = time.time()
-    env_args = {"type": 1, "env_name": raw.problem_name, "problem_info": {
-        "problem_name": raw.problem_name, "domain_name": raw.domain_name,
-        "language_instruction": raw.language_instruction},
-        "bddl_file": info.bddl_file, "env_kwargs": {
-            "robots": ["Panda"], "controller": "OSC_POSE", "camera_names": list(CAMERA_KEYS),
-            "camera_heights": image_size, "camera_widths": image_size, "control_freq": 20}}
-    try:
+    with make_env(suite, task_index, image_size=image_size, render=True) as env:
+        info = env.info
+        raw = env.raw
+        t0 = time.time()
+        env_args = {"type": 1, "env_name": raw.problem_name, "problem_info": {
+            "problem_name": raw.problem_name, "domain_name": raw.domain_name,
+            "language_instruction": raw.language_instruction},
+            "bddl_file": info.bddl_file, "env_kwargs": {
+                "robots": ["Panda"], "controller": "OSC_POSE", "camera_names": list(CAMERA_KEYS),
+                "camera_heights": image_size, "camera_widths": image_size, "control_freq": 20}}
         with D.LiberoFileWriter(path, env_name=raw.problem_name, problem_info=env_args["problem_info"],
                                 bddl_file_name=info.bddl_file, bddl_file_content=Path(info.bddl_file).read_text(),
                                 env_args=env_args) as w:
@@ -137,8 +134,6 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
                            init_state=demo["states"][0], model_file=demo["model_file"])
                 if progress:
                     progress(i + 1)
-    finally:
-        env.close()
     return time.time() - t0
 
 
@@ -174,29 +169,65 @@ def _task_worker(args: tuple) -> dict:
     return collect_task(suite, task_index, name, Path(tmp), **kw)
 
 
-def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed: int = 0,
-        image_size: int = 128, radius: float = 0.03, max_attempts_per_demo: float = 3.0, workers: int = 1,
-        name: str | None = None, force: bool = False) -> Artifact:
-    """`workers` processes collect whole tasks side by side (an execution knob: each task's demos
-    are a function of (seed, task) alone, so the artifact is the same at any count)."""
-    from savla_cli.sim.env import task_info
-    from savla_cli.sim.expert import covered
+EXPERT = "pick-place-v2"
 
-    infos = [task_info(suite, t) for t in tasks]
-    missing = [t for t in tasks if not covered(suite, t)]
-    if missing:
-        raise UserError(f"--tasks: the scripted expert does not cover {suite} task(s) "
-                        f"{','.join(map(str, missing))} (not a single pick-and-place)")
-    if demos_per_task < 1:
-        raise UserError("--demos-per-task: must be at least 1")
-    if workers < 1:
-        raise UserError("--workers: must be at least 1")
-    params = {"suite": suite, "tasks": list(tasks), "demos_per_task": demos_per_task, "seed": seed,
-              "image_size": image_size, "layout_radius": radius, "max_attempts_per_demo": max_attempts_per_demo,
-              "expert": "pick-place-v2"}
-    max_attempts = int(np.ceil(max_attempts_per_demo * demos_per_task)) + 2
-    kw = {"demos_per_task": demos_per_task, "seed": seed, "max_attempts": max_attempts, "radius": radius,
-          "image_size": image_size}
+
+@dataclass(frozen=True)
+class Options:
+    """collect's knobs, checked on construction: a bad value raises the one-line UserError naming
+    its flag (the suite and task indices are looked up in LIBERO's task list, no simulator runs).
+    `workers` processes collect whole tasks side by side: an execution knob, not hashed (each
+    task's demos are a function of (seed, task) alone, so the artifact is the same at any count)."""
+
+    suite: str
+    tasks: list[int]
+    demos_per_task: int
+    seed: int = 0
+    image_size: int = 128
+    radius: float = 0.03  # m: the widened layout perturbation (`demo_layout`)
+    max_attempts_per_demo: float = 3.0
+    workers: int = 1  # not hashed
+
+    def __post_init__(self):
+        from savla_cli.sim.env import task_info
+        from savla_cli.sim.expert import covered
+
+        for t in self.tasks:
+            task_info(self.suite, t)  # the suite and the index exist
+        missing = [t for t in self.tasks if not covered(self.suite, t)]
+        if missing:
+            raise UserError(f"--tasks: the scripted expert does not cover {self.suite} task(s) "
+                            f"{','.join(map(str, missing))} (not a single pick-and-place)")
+        if self.demos_per_task < 1:
+            raise UserError("--demos-per-task: must be at least 1")
+        if self.workers < 1:
+            raise UserError("--workers: must be at least 1")
+
+    def max_attempts(self) -> int:
+        """Expert rollouts allowed per task."""
+        return int(np.ceil(self.max_attempts_per_demo * self.demos_per_task)) + 2
+
+    def params(self) -> dict:
+        """The artifact's hashed params."""
+        return {"suite": self.suite, "tasks": list(self.tasks), "demos_per_task": self.demos_per_task,
+                "seed": self.seed, "image_size": self.image_size, "layout_radius": self.radius,
+                "max_attempts_per_demo": self.max_attempts_per_demo, "expert": EXPERT}
+
+
+def run(store: Store, options: Options | None = None, *, name: str | None = None, force: bool = False,
+        **knobs) -> Artifact:
+    """Build (or find) the demos artifact; the knobs are `Options` (given whole, or as keyword
+    arguments: run(store, suite="libero_object", tasks=[3], demos_per_task=1, workers=2))."""
+    from savla_cli.sim.env import task_info
+
+    if options is not None and knobs:
+        raise TypeError("give collect.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    suite, workers = opts.suite, opts.workers
+    infos = [task_info(suite, t) for t in opts.tasks]
+    params = opts.params()
+    kw = {"demos_per_task": opts.demos_per_task, "seed": opts.seed, "max_attempts": opts.max_attempts(),
+          "radius": opts.radius, "image_size": opts.image_size}
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         if ctx.resumed:  # a task file half-written when the last attempt was killed: redone below
@@ -243,4 +274,5 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
                 "per_task": {str(k): v for k, v in sorted(per_task.items())}}
 
     return store.build(STAGE, version=VERSION, kind=D.KIND, params=params, inputs={}, work=work, name=name,
-                       force=force, resumable=True)
+                       force=force, resumable=True,
+                       simulator_dependent=True)  # its output depends on the simulator's version

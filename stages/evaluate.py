@@ -53,6 +53,7 @@ the run that made them (an interrupted run's parts are folded in, deduplicated, 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -142,21 +143,24 @@ def head_folder(head_art: Artifact, checkpoint: int | None) -> Path:
 
 
 def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: Artifact | None,
-                 checkpoint: int | None = None):
-    """The Policy of `savla_cli.policy` from a fit-head artifact (and a fit-canon artifact)."""
+                 checkpoint: int | None = None, *, device=None, dtype=None):
+    """The Policy of `savla_cli.policy` from a fit-head artifact (and a fit-canon artifact), with the
+    head, backbone and canonicalizer on `device` in `dtype` (None: cpu, float32: today's path). The
+    head's metadata does not record its features' backbone dtype: the backbone is built in `dtype`."""
     from savla_cli.backbones import get_backbone
     from savla_cli.heads_io import load_head
     from savla_cli.policy import Policy
 
     head, meta, norm = load_head(head_folder(head_art, checkpoint))
     bb = meta["backbone"]
-    backbone = get_backbone(bb["name"], store=store, **bb.get("options", {}))
+    backbone = get_backbone(bb["name"], store=store, **bb.get("options", {}))  # Policy places it
     canonicalizer = None
     if canon_mode == "learned" and canon_art is not None:
         from savla_cli.canon.scorer import load
 
         canonicalizer, _ = load(canon_art.path)
-    return Policy(head, meta["head"], backbone, norm, canonicalizer=canonicalizer, canon_mode=canon_mode), meta
+    return Policy(head, meta["head"], backbone, norm, canonicalizer=canonicalizer, canon_mode=canon_mode,
+                  device=device, dtype=dtype), meta
 
 
 def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict, episodes: list[Episode],
@@ -173,26 +177,23 @@ def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict,
     torch.set_num_threads(int(params.get("threads") or default_threads()))  # a worker's share, or the free cores
     head_art = store.get(head_id)
     canon_art = store.get(canon_id) if canon_id else None
-    policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"))
+    device, dtype = params.get("device", "cpu"), params.get("dtype", "float32")
+    default = device == "cpu" and dtype == "float32"  # today's path: nothing is moved or cast
+    policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"),
+                                device=None if default else device, dtype=None if default else dtype)
     size = int(meta["image_size"])
-    env = None
-    current = None
-    for ep in episodes:
-        if ep.task != current:
-            if env is not None:
-                env.close()
-            env = make_env(params["suite"], ep.task, image_size=size, render=True)
-            current = ep.task
+    for task, eps in itertools.groupby(episodes, key=lambda e: e.task):  # one env per run of one task's episodes
+        with make_env(params["suite"], task, image_size=size, render=True) as env:
             camera = PlaneCamera.from_geometry(env.camera_geometry())  # canonical: before any orbit
             policy.bind_task(env.instruction, camera, env.c_ws)
-        rec = run_one(env, policy, ep, params, RotatedScene,
-                      video_dir / f"{_video_name(ep)}.mp4" if video_dir is not None and _key(ep) in video_keys else None)
-        with open(out_jsonl, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        if progress is not None:
-            progress(rec)
-    if env is not None:
-        env.close()
+            for ep in eps:
+                video = (video_dir / f"{_video_name(ep)}.mp4" if video_dir is not None and _key(ep) in video_keys
+                         else None)
+                rec = run_one(env, policy, ep, params, RotatedScene, video)
+                with open(out_jsonl, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+                if progress is not None:
+                    progress(rec)
 
 
 def _key(ep: Episode) -> str:
@@ -354,6 +355,129 @@ def eval_init_states(params: dict) -> list[int]:
     return list(params.get("init_states") or range(int(params["episodes_per_angle"])))
 
 
+@dataclass(frozen=True)
+class Options:
+    """eval's knobs, checked on construction: a bad value raises the one-line UserError naming its
+    flag (the suite's task count is read from LIBERO's task list, no simulator runs). What needs the
+    head (n_exec against its chunk length, its canonicalizer, the front-end rule) `prepare` checks.
+    Episodes: every task, angle and seed runs `init_states` (default 0..episodes_per_angle-1,
+    10 when neither is given). `workers` (local processes) and `allow_frontend_mismatch` (a guard:
+    the same episodes run) are not hashed; `shard_spec` (i/n) is, as the shard of episodes it runs.
+    `device` (where the head, backbone and canonicalizer run; not hashed) and `dtype` (float32 or
+    bfloat16 for all three, `savla_cli.policy`; hashed only when not float32, so ids stay)."""
+
+    suite: str
+    tasks: list[int]
+    rotations: list[float]
+    episodes_per_angle: int | None = None
+    seeds: list[int] = (0,)
+    canon_mode: str = "learned"
+    n_exec: int = 8
+    max_steps: int | None = None  # None: the suite's (MAX_STEPS)
+    wait_steps: int = WAIT_STEPS
+    videos: int = 0
+    workers: int = 1  # not hashed
+    shard_spec: str | None = None
+    checkpoint: int | None = None
+    init_states: list[int] | None = None
+    allow_frontend_mismatch: bool = False  # not hashed
+    device: str = "cpu"  # not hashed
+    dtype: str = "float32"  # hashed only when not float32
+
+    def __post_init__(self):
+        from savla_cli.device import resolve_device, resolve_dtype
+        from savla_cli.sim.env import SUITES, num_tasks
+
+        resolve_device(self.device)
+        resolve_dtype(self.dtype)
+
+        suite, tasks = self.suite, self.tasks
+        if suite not in SUITES:
+            raise UserError(f"--suite: unknown suite '{suite}'; choose one of {', '.join(SUITES)}")
+        if self.canon_mode not in FE.CANON_MODES:
+            raise UserError(f"--canon-mode: '{self.canon_mode}' is not one of {', '.join(FE.CANON_MODES)}")
+        n = num_tasks(suite)
+        if not tasks:
+            raise UserError("--tasks: give at least one task")
+        bad = [t for t in tasks if not 0 <= t < n]
+        if bad:
+            raise UserError(f"--tasks: {bad[:10]}{' ...' if len(bad) > 10 else ''} out of range: {suite} has {n} "
+                            f"tasks (0-{n - 1})")
+        if len(set(tasks)) != len(tasks):
+            raise UserError(f"--tasks: {list(tasks)} repeats a task; give each once")
+        check_angles([float(a) for a in self.rotations], "--rotations")
+        seeds = self.seed_list()
+        if not 1 <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds):
+            raise UserError(f"--seeds: give 1-{MAX_SEEDS} distinct seeds (got {len(seeds)})")
+        epa = self.episodes_per_angle
+        if self.init_states is not None:
+            inits = check_init_states(self.init_states)
+            if epa is not None and epa != len(inits):
+                raise UserError(f"--episodes-per-angle: {epa} disagrees with --init-states, which gives "
+                                f"{len(inits)}; drop --episodes-per-angle (the init states define the episodes)")
+        elif not 1 <= (10 if epa is None else int(epa)) <= N_INIT_STATES:
+            raise UserError(f"--episodes-per-angle: must be in 1-{N_INIT_STATES} (LIBERO has {N_INIT_STATES} fixed "
+                            f"init states per task)")
+        if self.max_steps is not None and not 1 <= int(self.max_steps) <= MAX_STEPS_LIMIT:
+            raise UserError(f"--max-steps: {self.max_steps} must be in 1-{MAX_STEPS_LIMIT} (steps per episode; leave "
+                            f"it out for the suite's limit, {MAX_STEPS[suite]} for {suite})")
+        if self.wait_steps < 0:
+            raise UserError(f"wait_steps: {self.wait_steps} must be >= 0")
+        if self.n_exec < 1:
+            raise UserError("--n-exec: must be at least 1")
+        if self.videos < 0:
+            raise UserError("--videos: must be 0 or more")
+        if self.workers < 1:
+            raise UserError("--workers: must be at least 1")
+        parse_shard(self.shard_spec)
+
+    def seed_list(self) -> list[int]:
+        return [int(x) for x in self.seeds]
+
+    def inits(self) -> list[int]:
+        """The init states of every (task, angle, seed), sorted."""
+        if self.init_states is not None:
+            return check_init_states(self.init_states)
+        return list(range(10 if self.episodes_per_angle is None else int(self.episodes_per_angle)))
+
+    def shard(self) -> tuple[int, int]:
+        return parse_shard(self.shard_spec)
+
+    def params(self) -> dict:
+        """The artifact's hashed params. checkpoint and init_states only when given and not the
+        default, so the ids of final-head evals on init states 0..n-1 stay as they were."""
+        inits = self.inits()
+        steps = MAX_STEPS[self.suite] if self.max_steps is None else int(self.max_steps)
+        p = {"suite": self.suite, "tasks": list(self.tasks), "rotations": [float(a) for a in self.rotations],
+             "episodes_per_angle": len(inits), "seeds": self.seed_list(), "canon_mode": self.canon_mode,
+             "n_exec": self.n_exec, "max_steps": steps, "wait_steps": self.wait_steps, "videos": self.videos,
+             "shard": list(self.shard())}
+        if self.checkpoint is not None:
+            p["checkpoint"] = int(self.checkpoint)
+        if inits != list(range(len(inits))):
+            p["init_states"] = inits
+        from savla_cli.device import hash_dtype
+
+        return hash_dtype(p, self.dtype)
+
+    def dtype_name(self) -> str:
+        """The canonical --dtype name ("bf16" -> "bfloat16")."""
+        from savla_cli.device import canonical_dtype
+
+        return canonical_dtype(self.dtype)
+
+    def placement(self) -> dict:
+        """{"device", "dtype"} as the episodes run them (resolved: "auto" -> cuda or cpu); not hashed."""
+        from savla_cli.device import resolve_device
+
+        return {"device": str(resolve_device(self.device)), "dtype": self.dtype_name()}
+
+    def episodes(self) -> list[Episode]:
+        """This shard's episodes, in plan order."""
+        return shard(plan(list(self.tasks), [float(a) for a in self.rotations], self.seed_list(), self.inits()),
+                     *self.shard())
+
+
 @dataclass
 class Prepared:
     """What `run` builds, checked: the params and inputs that make the id, the episodes, the
@@ -365,51 +489,19 @@ class Prepared:
     meta: dict
     canon: Artifact | None
     frontend: dict
+    options: Options | None = None
 
 
-def prepare(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations: list[float],
-            episodes_per_angle: int | None = None, seeds: list[int] = (0,), canon_mode: str = "learned",
-            canon: Artifact | None = None, n_exec: int = 8, max_steps: int | None = None,
-            wait_steps: int = WAIT_STEPS, videos: int = 0, shard_spec: str | None = None,
-            checkpoint: int | None = None, init_states: list[int] | None = None,
-            allow_frontend_mismatch: bool = False) -> Prepared:
-    """Check every argument and work out the eval's params, inputs and episodes (no episode runs)."""
-    from savla_cli.sim.env import SUITES, num_tasks
-
-    if suite not in SUITES:
-        raise UserError(f"--suite: unknown suite '{suite}'; choose one of {', '.join(SUITES)}")
-    if canon_mode not in FE.CANON_MODES:
-        raise UserError(f"--canon-mode: '{canon_mode}' is not one of {', '.join(FE.CANON_MODES)}")
-    n = num_tasks(suite)
-    if not tasks:
-        raise UserError("--tasks: give at least one task")
-    bad = [t for t in tasks if not 0 <= t < n]
-    if bad:
-        raise UserError(f"--tasks: {bad[:10]}{' ...' if len(bad) > 10 else ''} out of range: {suite} has {n} "
-                        f"tasks (0-{n - 1})")
-    if len(set(tasks)) != len(tasks):
-        raise UserError(f"--tasks: {list(tasks)} repeats a task; give each once")
-    check_angles([float(a) for a in rotations], "--rotations")
-    seeds = [int(x) for x in seeds]
-    if not 1 <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds):
-        raise UserError(f"--seeds: give 1-{MAX_SEEDS} distinct seeds (got {len(seeds)})")
-    if init_states is not None:
-        inits = check_init_states(init_states)
-        if episodes_per_angle is not None and episodes_per_angle != len(inits):
-            raise UserError(f"--episodes-per-angle: {episodes_per_angle} disagrees with --init-states, which gives "
-                            f"{len(inits)}; drop --episodes-per-angle (the init states define the episodes)")
-    else:
-        epa = 10 if episodes_per_angle is None else int(episodes_per_angle)
-        if not 1 <= epa <= N_INIT_STATES:
-            raise UserError(f"--episodes-per-angle: must be in 1-{N_INIT_STATES} (LIBERO has {N_INIT_STATES} fixed "
-                            f"init states per task)")
-        inits = list(range(epa))
-    if max_steps is not None and not 1 <= int(max_steps) <= MAX_STEPS_LIMIT:
-        raise UserError(f"--max-steps: {max_steps} must be in 1-{MAX_STEPS_LIMIT} (steps per episode; leave it out "
-                        f"for the suite's limit, {MAX_STEPS[suite]} for {suite})")
-    if wait_steps < 0:
-        raise UserError(f"wait_steps: {wait_steps} must be >= 0")
-    meta = json.loads((head_folder(head, checkpoint) / "head.json").read_text())
+def prepare(store: Store, head: Artifact, options: Options | None = None, *, canon: Artifact | None = None,
+            **knobs) -> Prepared:
+    """Check every argument against the head and work out the eval's params, inputs and episodes
+    (no episode runs). The knobs are `Options` (given whole, or as keyword arguments); `canon` is a
+    fit-canon artifact for canon_mode "learned" (default: the one the head's features were made with)."""
+    if options is not None and knobs:
+        raise TypeError("give evaluate.prepare either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    canon_mode, n_exec = opts.canon_mode, opts.n_exec
+    meta = json.loads((head_folder(head, opts.checkpoint) / "head.json").read_text())
     horizon = int(meta["config"]["horizon"])
     if not 1 <= n_exec <= horizon:
         raise UserError(f"--n-exec: {n_exec} must be in 1-{horizon} (the head's chunk length)")
@@ -424,36 +516,26 @@ def prepare(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotat
         from savla_cli.canon import require_canonicalizer
 
         require_canonicalizer(canon, flag="--canon")
-    fe = check_frontend(store, head, meta, canon_mode, canon, allow_frontend_mismatch)
-    i, k = parse_shard(shard_spec)
-    steps = MAX_STEPS[suite] if max_steps is None else int(max_steps)
-    params = {"suite": suite, "tasks": list(tasks), "rotations": [float(a) for a in rotations],
-              "episodes_per_angle": len(inits), "seeds": seeds, "canon_mode": canon_mode,
-              "n_exec": n_exec, "max_steps": steps, "wait_steps": wait_steps, "videos": videos,
-              "shard": [i, k]}
-    if checkpoint is not None:  # only when given, so ids of final-head evals stay as they were
-        params["checkpoint"] = int(checkpoint)
-    if inits != list(range(len(inits))):  # only when not the default 0..n-1, so ids stay as they were
-        params["init_states"] = inits
-    episodes = shard(plan(list(tasks), params["rotations"], seeds, inits), i, k)
+    fe = check_frontend(store, head, meta, canon_mode, canon, opts.allow_frontend_mismatch)
     inputs = {"head": head, **({"canon": canon} if canon else {})}
-    return Prepared(params, inputs, episodes, meta, canon, fe)
+    return Prepared(opts.params(), inputs, opts.episodes(), meta, canon, fe, opts)
 
 
-def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations: list[float],
-        episodes_per_angle: int | None = None, seeds: list[int] = (0,), canon_mode: str = "learned",
-        canon: Artifact | None = None, n_exec: int = 8, max_steps: int | None = None,
-        wait_steps: int = WAIT_STEPS, videos: int = 0, workers: int = 1, shard_spec: str | None = None,
-        checkpoint: int | None = None, init_states: list[int] | None = None,
-        allow_frontend_mismatch: bool = False, name: str | None = None, force: bool = False) -> Artifact:
-    """Run (or find) an eval; see `prepare` for the arguments and the module docstring for the rules."""
-    p = prepare(store, head, suite=suite, tasks=tasks, rotations=rotations, episodes_per_angle=episodes_per_angle,
-                seeds=seeds, canon_mode=canon_mode, canon=canon, n_exec=n_exec, max_steps=max_steps,
-                wait_steps=wait_steps, videos=videos, shard_spec=shard_spec, checkpoint=checkpoint,
-                init_states=init_states, allow_frontend_mismatch=allow_frontend_mismatch)
+def run(store: Store, head: Artifact, options: Options | None = None, *, canon: Artifact | None = None,
+        name: str | None = None, force: bool = False, **knobs) -> Artifact:
+    """Run (or find) an eval; see `Options` and `prepare` for the arguments and the module docstring
+    for the rules."""
+    if options is not None and knobs:
+        raise TypeError("give evaluate.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    p = prepare(store, head, opts, canon=canon)
     params, episodes, meta, canon = p.params, p.episodes, p.meta, p.canon
+    canon_mode, suite, videos, workers = opts.canon_mode, opts.suite, opts.videos, opts.workers
     video_keys = {_key(e) for e in episodes[:videos]}
     order = {_key(e): j for j, e in enumerate(episodes)}
+
+    placement = opts.placement()
+    run_params = dict(params, **placement)  # what the episodes run with; only `params` is hashed
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         out = tmp / "episodes.jsonl"
@@ -463,7 +545,7 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
         if done:
             ui.log(f"resuming: {len(done)} of {len(episodes)} episodes already done")
         started = time.time()
-        _run_all(store, head, canon, params, todo, out, tmp / "videos" if videos else None, video_keys, workers,
+        _run_all(store, head, canon, run_params, todo, out, tmp / "videos" if videos else None, video_keys, workers,
                  len(done), len(episodes))
         wall = time.time() - started
         records = fold_parts(tmp, order)
@@ -479,13 +561,14 @@ def run(store: Store, head: Artifact, *, suite: str, tasks: list[int], rotations
             "wall_s_this_run": round(wall, 2), "episodes_this_run": len(todo),
             "episodes_per_hour": round(3600 * len(todo) / wall, 1) if todo and wall > 0 else None,
             "mean_steps": float(np.mean([r["steps"] for r in records])) if records else None,
-            "profile": profile(records),
+            "profile": profile(records), **placement,
         })
         plot_success(tmp / "success_vs_angle.png", {f"{meta['head']} ({canon_mode})": metrics})
         return metrics
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=p.inputs, work=work, name=name,
-                       force=force, resumable=True)
+                       force=force, resumable=True,
+                       simulator_dependent=True)  # its output depends on the simulator's version
 
 
 def profile(records: list[dict]) -> dict | None:

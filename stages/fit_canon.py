@@ -10,6 +10,7 @@ The renders come from a `Views` object (default `SimViews`, one rendering env pe
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Callable
@@ -143,14 +144,9 @@ def _frames(tasks: list[D.TaskDemos], max_frames: int, size: int) -> tuple[np.nd
 
 
 def _estimate(model: Canonicalizer, images: np.ndarray, camera: PlaneCamera, passes: int) -> np.ndarray:
-    """Raw (ungained) estimates in radians."""
-    import torch
-
-    from savla_cli.canon.scorer import to_tensor
-
-    with torch.no_grad():
-        x = to_tensor(prepare(images, model.config.image_size))
-        return model.raw_theta(x, [camera] * len(x), passes=passes).double().numpy()
+    """Raw (ungained) estimates in radians (float64), all images in one batched pass on the model's
+    device and in its dtype (on CPU float32 the same bits as raw_theta on the prepared images)."""
+    return model.estimate(images, camera, passes=passes, gained=False)
 
 
 def _summary(true_deg: np.ndarray, est_deg: np.ndarray, lo: float | None = None, hi: float | None = None) -> dict:
@@ -254,39 +250,96 @@ def rendered_pairs(tasks: list[D.TaskDemos], rendered: Artifact, max_pairs: int,
             "delta": np.concatenate(delta)[:max_pairs], "camera": np.asarray(owner[:max_pairs])}
 
 
-def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max_frames: int = 4000,
-        n_cal: int = 12, n_eval: int = 3, eval_task: int = 0, seed: int = 0, views: Views | None = None,
-        cal_deg: float = CAL_DEG, rendered: Artifact | None = None, rendered_frac: float = 0.5,
-        name: str | None = None, force: bool = False, on_step=None, log: Callable[[str], None] = lambda m: None,
-        ) -> Artifact:
-    """Train, calibrate and report; `eval_task` indexes the demos artifact's tasks (the rendering task).
-    rendered (not the paper): a rerender artifact of these demos; rendered_frac of every batch are
-    its (frame, real render at delta) pairs instead of synthetic warps (closing the warp-vs-render gap)."""
-    config = config or CanonConfig()
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """fit-canon's knobs, checked on construction: a bad value raises the one-line UserError naming
+    its flag. `config` is the scorer and its training (CanonConfig; None: the paper's); `eval_task`
+    indexes the demos artifact's tasks (the rendering task, checked against them by `run`);
+    `rendered_frac` counts only with a `rendered` input. `device` (not hashed) and `dtype` (hashed
+    only when not float32, so existing ids stay) are where and in what precision the scorer trains
+    and scores the calibration and report frames (`Canonicalizer.set_device`: bfloat16 autocasts
+    its convolutions, its weights stay float32)."""
+
+    config: CanonConfig | None = None
+    max_frames: int = 4000
+    n_cal: int = 12
+    n_eval: int = 3
+    eval_task: int = 0
+    seed: int = 0
+    cal_deg: float = CAL_DEG
+    rendered_frac: float = 0.5
+    device: str = "cpu"  # not hashed
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        from savla_cli.device import resolve_device, resolve_dtype
+
+        resolve_device(self.device)
+        resolve_dtype(self.dtype)
+        if self.config is None:
+            object.__setattr__(self, "config", CanonConfig())
+        if self.n_cal < 1 or self.n_eval < 1 or self.max_frames < 1:
+            raise UserError("--n-cal, --n-eval and --max-frames must be at least 1")
+        if not 0 < self.cal_deg <= 180:
+            raise UserError(f"--cal-deg: {self.cal_deg:g} must be in (0, 180] degrees")
+        if not 0 < self.rendered_frac <= 1:
+            raise UserError(f"--rendered-frac: {self.rendered_frac:g} must be in (0, 1]")
+
+    def params(self, eval_task: tuple[str, int], rendered: bool) -> dict:
+        """The artifact's hashed params, given the rendering task's (suite, task index) and whether a
+        rendered input is given (rendered_frac only then, so the paper recipe's ids stay as they were)."""
+        p = {"config": self.config.to_dict(), "max_frames": self.max_frames, "n_cal": self.n_cal,
+             "n_eval": self.n_eval, "cal_deg": float(self.cal_deg), "eval_task": list(eval_task), "seed": self.seed}
+        if rendered:
+            p["rendered_frac"] = float(self.rendered_frac)
+        dtype = _dtype_name(self.dtype)
+        if dtype != "float32":  # only then, so float32 ids stay as they were
+            p["dtype"] = dtype
+        return p
+
+
+def _dtype_name(spec: str) -> str:
+    """The canonical --dtype name of spec ("bf16" -> "bfloat16")."""
+    from savla_cli.device import dtype_name, resolve_dtype
+
+    return dtype_name(resolve_dtype(spec))
+
+
+def run(store: Store, demos: Artifact, options: Options | None = None, *, rendered: Artifact | None = None,
+        views: Views | None = None, on_step=None, log: Callable[[str], None] = lambda m: None,
+        name: str | None = None, force: bool = False, **knobs) -> Artifact:
+    """Train, calibrate and report. The knobs are `Options` (given whole, or as keyword arguments:
+    run(store, demos, config=CanonConfig(steps=300), n_cal=6)); `views` is where renders come from
+    (default `SimViews` of the rendering task), `on_step(step, loss, stats)` and `log(message)`
+    report progress. rendered (not the paper): a rerender artifact of these demos; rendered_frac of
+    every batch are its (frame, real render at delta) pairs instead of synthetic warps (closing the
+    warp-vs-render gap)."""
+    if options is not None and knobs:
+        raise TypeError("give fit_canon.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    config, max_frames, n_cal, n_eval, seed = opts.config, opts.max_frames, opts.n_cal, opts.n_eval, opts.seed
+    cal_deg, rendered_frac, eval_task = opts.cal_deg, opts.rendered_frac, opts.eval_task
     tasks = D.load_demos(store, demos)
     if not 0 <= eval_task < len(tasks):
         raise UserError(f"--eval-task: {eval_task} is out of range; the demos artifact has {len(tasks)} task(s)")
     tasks = [_with_task_index(t) for t in tasks]
-    if n_cal < 1 or n_eval < 1 or max_frames < 1:
-        raise UserError("--n-cal, --n-eval and --max-frames must be at least 1")
-    if not 0 < cal_deg <= 180:
-        raise UserError(f"--cal-deg: {cal_deg:g} must be in (0, 180] degrees")
     image_size = int(tasks[0].entry.get("image_size", [128])[0])
     et = tasks[eval_task]
-    params = {"config": config.to_dict(), "max_frames": max_frames, "n_cal": n_cal, "n_eval": n_eval,
-              "cal_deg": float(cal_deg), "eval_task": [et.suite, et.task_index], "seed": seed}
+    params = opts.params((et.suite, et.task_index), rendered is not None)
     inputs = {"demos": demos}
     if rendered is not None:  # only then, so the paper recipe's ids stay as they were
-        if not 0 < rendered_frac <= 1:
-            raise UserError(f"--rendered-frac: {rendered_frac:g} must be in (0, 1]")
-        params["rendered_frac"] = float(rendered_frac)
         inputs["rendered"] = rendered
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         import torch
 
-        v = views if views is not None else SimViews(et.suite, et.task_index, image_size)
-        try:
+        from savla_cli.device import resolve_device
+
+        device = resolve_device(opts.device)
+        with contextlib.ExitStack() as stack:  # the views' renderer closes on every path
+            v = views if views is not None else SimViews(et.suite, et.task_index, image_size)
+            if hasattr(v, "close"):
+                stack.callback(v.close)
             cameras = v.cameras(tasks)
             frames, owner = _frames(tasks, max_frames, config.image_size)
             log(f"{len(frames)} canonical frames from {len(tasks)} task(s); scorer "
@@ -298,12 +351,9 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
                 log(f"{len(pairs['x0'])} rendered pairs (|delta| up to "
                     f"{np.degrees(np.abs(pairs['delta'])).max():.0f} deg), {rendered_frac:.0%} of every batch")
             losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step, pairs=pairs,
-                           pair_frac=rendered_frac)
+                           pair_frac=rendered_frac, device=device, dtype=opts.dtype)  # leaves the model there
             report = accuracy_report(model, v, n_cal=n_cal, n_eval=n_eval, seed=seed + 1, log=log,
                                      passes=sorted({*PASSES, config.passes}), cal_deg=cal_deg)
-        finally:
-            if hasattr(v, "close"):
-                v.close()
         gains = {p: r["gain"] for p, r in report["passes"].items()}
         model.gain = gains[str(config.passes)]
         by_task = {f"{t.suite}/{t.task_index}": c for t, c in zip(tasks, cameras)}
@@ -315,6 +365,7 @@ def run(store: Store, demos: Artifact, *, config: CanonConfig | None = None, max
                 "rendered_pairs": 0 if pairs is None else len(pairs["x0"]),
                 "loss_first": round(float(np.mean(losses[:k])), 5), "loss_last": round(float(np.mean(losses[-k:])), 5),
                 "gain": model.gain, "passes_default": config.passes, "threads": torch.get_num_threads(),
+                "device": str(device), "dtype": _dtype_name(opts.dtype),
                 "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
                 "report": report}
 

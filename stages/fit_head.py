@@ -261,28 +261,15 @@ VAL_METRIC = ("mean absolute error of the denormalised sampled chunk vs the demo
               "action numbers and the chunk's steps inside the episode (LIBERO action units)")
 PARTS = {"xyz": slice(0, 3), "rot": slice(3, 6), "grip": slice(6, 7)}  # the raw action's 7 numbers
 MAX_HORIZON = 256  # longest action chunk fit-head accepts (the paper's is 16)
-DEVICE_HELP = "cpu, cuda or cuda:<index>"
+DEVICE_HELP = "cpu, cuda or cuda:<index>"  # savla_cli.device.DEVICE_HELP
 
 
 def resolve_device(device: str | None) -> str:
-    """The torch device to train on: the given one after checking it exists, or cuda if available."""
-    import re
+    """The torch device to train on, as a string: the given one after checking it exists, or (None)
+    cuda if available, else cpu (`savla_cli.device.resolve_device` with default "auto")."""
+    from savla_cli.device import resolve_device as resolve
 
-    import torch
-
-    if device is None:
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cpu":
-        return device
-    m = re.fullmatch(r"cuda(?::(\d+))?", device)
-    if not m:
-        raise UserError(f"--device: '{device}' must be {DEVICE_HELP}")
-    if not torch.cuda.is_available():
-        raise UserError(f"--device {device}: this machine has no CUDA device that torch can use; use --device cpu")
-    if m.group(1) is not None and int(m.group(1)) >= torch.cuda.device_count():
-        raise UserError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here "
-                        f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})")
-    return device
+    return str(resolve(device, default="auto"))
 
 
 def check_train_config(tc: TrainConfig) -> None:
@@ -335,12 +322,15 @@ class NonFiniteLoss(UserError):
 
 def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, resume: bool = True,
           device: str = "cpu", rank: int = 0, world: int = 1, progress: bool = True, on_step=None,
-          canonical_frame: bool = False, action_norm: str | None = None) -> dict:
+          canonical_frame: bool = False, action_norm: str | None = None, dtype: str = "float32") -> dict:
     """The training loop; rank 0 writes checkpoints and the resume state into `out`.
     `on_step(step, loss)` is called after every step (and may raise to interrupt). Raises
-    NonFiniteLoss (a UserError) when the loss becomes NaN or inf."""
+    NonFiniteLoss (a UserError) when the loss becomes NaN or inf. dtype "bfloat16" autocasts the
+    loss's forward pass (weights, gradients and optimizer state stay float32; validation samples in
+    float32); "float32" is the plain code path."""
     import torch
 
+    from savla_cli.device import autocast
     from savla_cli.heads_io import save_head
     from savla_cli.models import HEADS
 
@@ -411,8 +401,10 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
                 g["lr"] = tc.lr_at(k)
             torch.manual_seed(_seed(tc.seed, "dropout", k, rank))
             gen = torch.Generator(device=device).manual_seed(_seed(tc.seed, "noise", k, rank))
-            loss = head.loss(b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
-                             b["c_mask"], generator=gen) if world == 1 else _ddp_loss(model, head, b, gen)
+            with autocast(device, dtype):  # a no-op for float32
+                loss = head.loss(b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
+                                 b["c_mask"], generator=gen) if world == 1 else _ddp_loss(model, head, b, gen)
+            loss = loss.float()
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise NonFiniteLoss(f"fit-head: the training loss became {value} at step {k + 1} of "
@@ -506,46 +498,122 @@ def check_run_args(head: str, state_frame: str, action_norm: str | None, match_b
         raise UserError(f"--match-scope: '{match_budget}' must be one of {', '.join(MATCH_SCOPES)}")
 
 
-def run(store: Store, features: Artifact, *, head: str = "savla", config: dict | None = None,
-        train_config: TrainConfig | None = None, match_budget: bool | str = True, state_frame: str = "observed",
-        action_norm: str | None = None, device: str | None = None, name: str | None = None, force: bool = False,
-        progress: bool = True) -> Artifact:
-    """Train (or find) a head. state_frame (baseline only): "observed" trains on each row's state and
-    actions as recorded or augmented; "canonical" first rotates them by Rz(-theta_hat_row), the frame
-    the full canonicalization wrapper gives the baseline at test time (rows whose front end was the
-    canonicalizer, e.g. consistent-training features). match_budget: see head_config. action_norm:
-    "rms" or "minmax" for the action vectors (None = the head's default, `normalize`)."""
+@dataclass(frozen=True)
+class Options:
+    """fit-head's knobs, checked on construction (before any features are read): a bad value
+    raises the one-line UserError naming its flag. `config`: HeadConfig overrides (a preset of
+    cli.head.PRESETS; its "match_scope" is the scope `match_budget=True` then uses); `train_config`:
+    the optimisation (None: TrainConfig()); `match_budget`: see head_config; `state_frame`
+    (baseline only): "observed" trains on each row's state and actions as recorded or augmented,
+    "canonical" first rotates them by Rz(-theta_hat_row), the frame the full canonicalization
+    wrapper gives the baseline at test time (rows whose front end was the canonicalizer, e.g.
+    consistent-training features); `action_norm`: "rms" or "minmax" for the action vectors (None =
+    the head's default, `normalize`). `device` and `progress` are execution knobs, not hashed;
+    `dtype` ("float32" or "bfloat16": autocast of the training forward pass) is hashed only when
+    not float32, so existing ids stay as they were."""
+
+    head: str = "savla"
+    config: dict | None = None
+    train_config: TrainConfig | None = None
+    match_budget: bool | str = True
+    state_frame: str = "observed"
+    action_norm: str | None = None
+    device: str | None = None  # cpu, cuda, cuda:<index>, auto (`resolve_device`; None: cuda if available). Not hashed
+    progress: bool = True  # not hashed
+    dtype: str = "float32"  # float32 or bfloat16; hashed only when not float32
+
+    def __post_init__(self):
+        from savla_cli.device import resolve_dtype
+
+        resolve_device(self.device)
+        resolve_dtype(self.dtype)
+        if self.train_config is None:
+            object.__setattr__(self, "train_config", TrainConfig())
+        check_run_args(self.head, self.state_frame, self.action_norm, self.budget())
+        check_train_config(self.train_config)
+        head_config(0, self.overrides())  # sizes checked before the features are read (cond_dim comes from them)
+
+    def overrides(self) -> dict:
+        """The HeadConfig overrides (the preset's match_scope left out)."""
+        return {k: v for k, v in (self.config or {}).items() if k != "match_scope"}
+
+    def budget(self) -> bool | str:
+        """match_budget, a preset's scope in place of True."""
+        scope = (self.config or {}).get("match_scope")
+        return scope if self.match_budget is True and scope is not None else self.match_budget
+
+    def head_config(self, cond_dim: int):
+        """The HeadConfig trained at the features' width `cond_dim`."""
+        return head_config(cond_dim, self.overrides(), match_budget=self.budget())
+
+    def train_params(self) -> dict:
+        """The hashed TrainConfig: checkpoints sorted and deduplicated; without validation
+        (val_frac 0) the parameters (and id) of a run from before validation existed."""
+        tc = self.train_config
+        d = asdict(tc)
+        d["checkpoints"] = sorted(set(tc.checkpoints))
+        if tc.val_frac == 0:
+            for k in VAL_FIELDS:
+                d.pop(k)
+        return d
+
+    def params(self, cfg, world: int = 1) -> dict:
+        """The artifact's hashed params, given the HeadConfig (`head_config(features' width)`) and the
+        torchrun world size. state_frame and action_norm only when not the default, so ids stay as
+        they were."""
+        from savla_cli.normalize import default_action_norm
+
+        p = {"head": self.head, "config": asdict(cfg), "train": self.train_params(), "world_size": world}
+        if self.state_frame != "observed":
+            p["state_frame"] = self.state_frame
+        if self.action_norm is not None and self.action_norm != default_action_norm(self.head):
+            p["action_norm"] = self.action_norm
+        from savla_cli.device import hash_dtype
+
+        return hash_dtype(p, self.dtype)
+
+    def dtype_name(self) -> str:
+        """The canonical --dtype name ("bf16" -> "bfloat16")."""
+        from savla_cli.device import canonical_dtype
+
+        return canonical_dtype(self.dtype)
+
+
+def run(store: Store, features: Artifact, options: Options | None = None, *, name: str | None = None,
+        force: bool = False, **knobs) -> Artifact:
+    """Train (or find) a head on a features artifact. The knobs are `Options` (given whole, or as
+    keyword arguments: run(store, feats, head="groot", config=PRESETS["cpu"], train_config=tc)).
+    Under torchrun the ranks other than 0 train alongside rank 0 and return None. The features
+    reader is closed when it returns or raises."""
+    from savla_cli.features import FeatureReader
+
+    if options is not None and knobs:
+        raise TypeError("give fit_head.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    device = resolve_device(opts.device)
+    if device == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:  # torchrun: one GPU per local rank
+        device = resolve_device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
+    with contextlib.closing(FeatureReader(features.path, preload=_fits_in_memory(features))) as reader:
+        return _run(store, features, opts, reader, device, name=name, force=force)
+
+
+def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *, name: str | None,
+         force: bool) -> Artifact | None:
     import torch
 
-    from savla_cli.features import FeatureReader
     from savla_cli.heads_io import save_head
     from savla_cli.models import HEADS, param_count, param_split
     from savla_cli.normalize import default_action_norm
     from savla_cli.plots import plot_losses, plot_train_val
 
-    config = dict(config or {})
-    scope = config.pop("match_scope", None)  # a preset's scope (cli.head.PRESETS), used unless told otherwise
-    if match_budget is True and scope is not None:
-        match_budget = scope
-    check_run_args(head, state_frame, action_norm, match_budget)
-    tc = train_config or TrainConfig()
-    check_train_config(tc)
-    head_config(0, config)  # sizes checked before the features are read (cond_dim comes from them)
-    device = resolve_device(device)
-    reader = FeatureReader(features.path, preload=_fits_in_memory(features))
-    cfg = head_config(reader, config, match_budget=match_budget)
+    head, tc, state_frame, action_norm, progress = (opts.head, opts.train_config, opts.state_frame,
+                                                    opts.action_norm, opts.progress)
+    cfg = opts.head_config(reader.dim)
+    dtype = opts.dtype_name()
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
-    tc_dict = asdict(tc)
-    tc_dict["checkpoints"] = sorted(set(tc.checkpoints))
-    if tc.val_frac == 0:  # no validation: the parameters (and id) of a run from before validation existed
-        for k in VAL_FIELDS:
-            tc_dict.pop(k)
-    params = {"head": head, "config": asdict(cfg), "train": tc_dict, "world_size": world}
-    if state_frame != "observed":
-        params["state_frame"] = state_frame
-    if action_norm is not None and action_norm != default_action_norm(head):
-        params["action_norm"] = action_norm
+    tc_dict = opts.train_params()
+    params = opts.params(cfg, world)
     backbone = {"name": reader.backbone, "options": reader.backbone_options}
     canon_id = reader.attrs.get("canon") or None
     if world > 1:
@@ -561,7 +629,7 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
             return store.get(aid) if rank == 0 else None
         if rank != 0:  # the other ranks train alongside rank 0, which alone owns the artifact
             train(reader, head, cfg, tc, None, device=device, rank=rank, world=world, progress=False,
-                  canonical_frame=state_frame == "canonical", action_norm=action_norm)
+                  canonical_frame=state_frame == "canonical", action_norm=action_norm, dtype=dtype)
             return None
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
@@ -570,7 +638,8 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
         t0 = time.perf_counter()
         try:
             res = train(reader, head, cfg, tc, tmp, resume=ctx.resumed, device=device, rank=rank, world=world,
-                        progress=progress, canonical_frame=state_frame == "canonical", action_norm=action_norm)
+                        progress=progress, canonical_frame=state_frame == "canonical", action_norm=action_norm,
+                        dtype=dtype)
         except NonFiniteLoss:  # a resume would only diverge again: leave nothing of this build behind
             for p in tmp.iterdir():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
@@ -610,7 +679,7 @@ def run(store: Store, features: Artifact, *, head: str = "savla", config: dict |
                 "final_loss": losses[-1] if losses else None, "loss_curve": st["losses"],
                 "compute_fraction": busy, "data_s": round(st["data_s"], 3), "compute_s": round(st["compute_s"], 3),
                 "steps_per_s": tc.steps / max(st["compute_s"] + st["data_s"], 1e-9), "wall_s_this_run": round(wall, 2),
-                "device": device, "world_size": world, "threads": 1 if device == "cpu" else torch.get_num_threads(),
+                "device": device, "dtype": dtype, "world_size": world, "threads": 1 if device == "cpu" else torch.get_num_threads(),
                 "checkpoints": sorted(p.name for p in (tmp / "checkpoints").glob("step_*"))}
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"features": features}, work=work,
@@ -623,7 +692,10 @@ def _fits_in_memory(features: Artifact, budget: float = 4e9) -> bool:
 
 
 def _init_distributed(device: str, rank: int, world: int) -> None:
+    import torch
     import torch.distributed as dist
 
+    if device.startswith("cuda"):  # nccl's object collectives use the current device
+        torch.cuda.set_device(torch.device(device))
     if not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")

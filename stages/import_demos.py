@@ -49,8 +49,34 @@ class LeRobotOptions:
             raise UserError(f"--suite: unknown suite '{self.suite}'; choose one of {', '.join(SUITES)}")
 
 
-def run(store: Store, paths: list[Path], *, name: str | None = None, force: bool = False,
-        lerobot: LeRobotOptions | None = None) -> Artifact:
+@dataclass(frozen=True)
+class Options:
+    """import-demos' knobs: how a LeRobot dataset folder is read (`lerobot`; None: LeRobot's usual
+    names, for a LeRobot folder; official HDF5 files take none). The HDF5 path's params are its
+    files' names and contents (`params`), a LeRobot dataset's `run_lerobot` works out."""
+
+    lerobot: LeRobotOptions | None = None
+
+    def __post_init__(self):
+        if self.lerobot is not None and not isinstance(self.lerobot, LeRobotOptions):
+            raise TypeError(f"import_demos.Options: lerobot must be a LeRobotOptions, not "
+                            f"{type(self.lerobot).__name__}")
+
+    @staticmethod
+    def params(files: list[dict]) -> dict:
+        """The hashed params of official HDF5 files: [{"name", "sha256"}] sorted by name, so the same
+        files at any paths, given in any order, are one artifact."""
+        return {"files": files}
+
+
+def run(store: Store, paths: list[Path], options: Options | None = None, *, name: str | None = None,
+        force: bool = False, **knobs) -> Artifact:
+    """Register official LIBERO HDF5 files, or ONE LeRobot dataset folder, as a demos artifact; the
+    knobs are `Options` (given whole, or as keyword arguments: run(store, [folder], lerobot=LeRobotOptions(...)))."""
+    if options is not None and knobs:
+        raise TypeError("give import_demos.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
+    lerobot = opts.lerobot
     if not paths:
         raise UserError("import-demos: give at least one LIBERO .hdf5 file or one LeRobot dataset folder")
     folders = [Path(p) for p in paths if LR.is_lerobot_dataset(p)]
@@ -82,7 +108,7 @@ def run(store: Store, paths: list[Path], *, name: str | None = None, force: bool
         return {"tasks": len(tasks), "demos": sum(len(i.demos) for i in infos),
                 "frames": sum(sum(i.lengths.values()) for i in infos)}
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params={"files": files}, inputs={},
+    return store.build(STAGE, version=VERSION, kind=D.KIND, params=opts.params(files), inputs={},
                        work=work, name=name, force=force)
 
 

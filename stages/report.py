@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 from savla_cli import stats
@@ -292,8 +293,28 @@ def markdown(tabs: dict[str, dict]) -> str:
     return "\n".join(out)
 
 
-def run(store: Store, evals: list[Artifact], *, screening: list[Artifact] | None = None, name: str | None = None,
-        force: bool = False) -> Artifact:
+@dataclass(frozen=True)
+class Options:
+    """report's knobs: none (what it reports is its input artifacts, the evals and the screening
+    evals); kept so that report takes its params the way every stage does."""
+
+    def params(self, eval_ids: list[str], screening_ids: list[str]) -> dict:
+        """The artifact's hashed params: the sorted ids of the evals, and of the screening evals
+        only when given, so ids of reports without screening stay as they were."""
+        p = {"evals": sorted(eval_ids)}
+        if screening_ids:
+            p["screening"] = sorted(screening_ids)
+        return p
+
+
+def run(store: Store, evals: list[Artifact], options: Options | None = None, *,
+        screening: list[Artifact] | None = None, name: str | None = None, force: bool = False,
+        **knobs) -> Artifact:
+    """Build (or find) the report of `evals` (each eval once, whatever the order), with checkpoint
+    screening over `screening` (module docstring)."""
+    if options is not None and knobs:
+        raise TypeError("give report.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
     if not evals:
         raise UserError("report: give at least one eval artifact")
     ids = sorted({e.id for e in evals})
@@ -321,10 +342,8 @@ def run(store: Store, evals: list[Artifact], *, screening: list[Artifact] | None
                     "candidates": [{k: t[k] for k in ("step", "successes", "n", "rate")} for t in s["candidates"]]}
                     for h, s in screened.items()}}
 
-    params = {"evals": ids}
+    params = opts.params(ids, screen_ids)
     inputs = {f"eval{j}": e for j, e in enumerate(evals)}
-    if screen_ids:  # only when given, so ids of reports without screening stay as they were
-        params["screening"] = screen_ids
-        inputs.update({f"screen{j}": e for j, e in enumerate(screening)})
+    inputs.update({f"screen{j}": e for j, e in enumerate(screening)})
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work, name=name,
                        force=force)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -96,20 +97,44 @@ def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[
     return frames
 
 
-def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | None = None,
-        force: bool = False, random_deg: float | None = None, seed: int = 0) -> Artifact:
-    """Swept angles (every frame at every angle of `rotations`) or, with `random_deg`, one
-    angle per frame drawn from U(-random_deg, random_deg) with `seed`."""
+@dataclass(frozen=True)
+class Options:
+    """rerender's knobs, checked on construction: a bad value raises the one-line UserError naming
+    its flag. Swept angles (every frame at every angle of `rotations`, degrees) or, with
+    `random_deg`, one angle per frame from U(-random_deg, random_deg) drawn with `seed` (then
+    `rotations` is ignored)."""
+
+    rotations: list[float]
+    random_deg: float | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.random_deg is not None and not 0 < self.random_deg <= 180:
+            raise UserError(f"--random-deg: {self.random_deg:g} must be in (0, 180] degrees")
+
+    def angles(self) -> list[float]:
+        """The swept angles every frame is rendered at ([] with random_deg)."""
+        return [] if self.random_deg is not None else [float(r) for r in self.rotations]
+
+    def params(self) -> dict:
+        """The artifact's hashed params."""
+        if self.random_deg is not None:
+            return {"rotations_deg": [], "random_deg": float(self.random_deg), "seed": int(self.seed),
+                    "camera": "agentview"}
+        return {"rotations_deg": self.angles(), "camera": "agentview"}
+
+
+def run(store: Store, parent: Artifact, options: Options | None = None, *, name: str | None = None,
+        force: bool = False, **knobs) -> Artifact:
+    """Build (or find) the rerender of the demos artifact `parent`; the knobs are `Options` (given
+    whole, or as keyword arguments: run(store, demos, rotations=[0, 15], random_deg=None, seed=0))."""
+    if options is not None and knobs:
+        raise TypeError("give rerender.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
     tasks = D.load_demos(store, parent)
     D.require_sim_states(tasks, "rerender")  # it replays each frame's MuJoCo state
     resolved = [td.libero_task() for td in tasks]
-    if random_deg is not None:
-        if not 0 < random_deg <= 180:
-            raise UserError(f"--random-deg: {random_deg:g} must be in (0, 180] degrees")
-        rotations = []
-        params = {"rotations_deg": [], "random_deg": float(random_deg), "seed": int(seed), "camera": "agentview"}
-    else:
-        params = {"rotations_deg": [float(r) for r in rotations], "camera": "agentview"}
+    params, rotations, random_deg, seed = opts.params(), opts.angles(), opts.random_deg, opts.seed
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         (tmp / "tasks").mkdir(exist_ok=True)
@@ -135,4 +160,5 @@ def run(store: Store, parent: Artifact, *, rotations: list[float], name: str | N
                 "renders_per_s": round(renders / max(secs, 1e-9), 2)}
 
     return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": parent}, work=work,
-                       name=name, force=force, resumable=True)
+                       name=name, force=force, resumable=True,
+                       simulator_dependent=True)  # its output depends on the simulator's version

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +44,32 @@ def choose(tasks: list[D.TaskDemos], fraction: float, seed: int) -> list[list[st
     return out
 
 
-def run(store: Store, demos: Artifact, *, fraction: float, seed: int = 0, name: str | None = None,
-        force: bool = False) -> Artifact:
-    if not (0.0 < fraction <= 1.0) or not math.isfinite(fraction):
-        raise UserError(f"--fraction: {fraction} must be in (0, 1], e.g. 0.1 for 10 %")
+@dataclass(frozen=True)
+class Options:
+    """subset's knobs, checked on construction: a bad value raises the one-line UserError naming
+    its flag."""
+
+    fraction: float  # of each task's demos, in (0, 1]
+    seed: int = 0  # of the per-task demo order
+
+    def __post_init__(self):
+        if not (0.0 < self.fraction <= 1.0) or not math.isfinite(self.fraction):
+            raise UserError(f"--fraction: {self.fraction} must be in (0, 1], e.g. 0.1 for 10 %")
+
+    def params(self) -> dict:
+        """The artifact's hashed params (the fraction as given: 1 and 1.0 hash differently)."""
+        return {"fraction": self.fraction, "seed": self.seed}
+
+
+def run(store: Store, demos: Artifact, options: Options | None = None, *, name: str | None = None,
+        force: bool = False, **knobs) -> Artifact:
+    """Build (or find) the subset of `demos`; the knobs are `Options` (given whole, or as keyword
+    arguments: run(store, demos, fraction=0.1, seed=0))."""
+    if options is not None and knobs:
+        raise TypeError("give subset.run either an Options or keyword knobs, not both")
+    opts = options if options is not None else Options(**knobs)
     tasks = D.load_demos(store, demos)
-    chosen = choose(tasks, fraction, seed)
+    chosen = choose(tasks, opts.fraction, opts.seed)
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         index = []
@@ -59,5 +80,5 @@ def run(store: Store, demos: Artifact, *, fraction: float, seed: int = 0, name: 
                 "parent_demos": sum(len(t.demos) for t in tasks),
                 "per_task": {t.language: len(k) for t, k in zip(tasks, chosen)}}
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params={"fraction": fraction, "seed": seed},
-                       inputs={"demos": demos}, work=work, name=name, force=force)
+    return store.build(STAGE, version=VERSION, kind=D.KIND, params=opts.params(), inputs={"demos": demos},
+                       work=work, name=name, force=force)

@@ -11,6 +11,7 @@ import pytest
 from evalkit import kit_in, run_cli, records_of
 from savla_cli.errors import UserError
 from savla_cli.frontend import relation
+from savla_cli import provenance
 from savla_cli.store import artifact_id
 from stages import evaluate
 
@@ -195,7 +196,8 @@ def test_rerun_after_a_killed_workers_run_counts_each_episode_once(kit, capsys):
     p = evaluate.prepare(store, head, **kw)
     eps = p.episodes
     assert len(eps) == 4
-    aid = artifact_id(evaluate.STAGE, evaluate.VERSION, p.params, {n: a.id for n, a in p.inputs.items()})
+    aid = artifact_id(evaluate.STAGE, evaluate.VERSION, p.params, {n: a.id for n, a in p.inputs.items()},
+                      provenance.simulator_versions())  # eval's ids hash the simulator's versions
     tmp = store.root / evaluate.STAGE / f".tmp-{aid}"
     tmp.mkdir(parents=True)
     first = json.dumps(_record(eps[0], True, "main"))

@@ -4,6 +4,12 @@ A backbone maps (third-person image, wrist image, instruction) to the scalar con
 the paper (N_c x D0 tokens with a padding mask) and says which token is what. It never trains:
 weights are frozen, modules are in eval mode, and every call runs under `torch.inference_mode`.
 
+Device and precision (`Backbone.to(device, dtype)`, or `get_backbone(..., device=, dtype=)`): the
+networks run on `device` with their weights in `dtype` (float32 or bfloat16), but `encode` and
+`task_tokens` always RETURN CPU float32 tensors, as callers store them. The default, CPU float32,
+is today's code path bit for bit. A bfloat16 backbone makes other features (~1e-2 relative), so
+`params` then carries "dtype": "bfloat16" (float32 adds nothing: artifact ids are unchanged).
+
 Conventions (the project's, see `savla_cli/sim/env.py`): images go in UPRIGHT (row 0 = top),
 uint8 (B, H, W, 3) RGB; pixel coordinates are (u, v) = (column, row) of that input image with
 pixel centres at INTEGER coordinates (OpenCV), so a patch covering pixels 0..13 has centre 6.5.
@@ -113,10 +119,48 @@ class Backbone(ABC):
     name: str
     dim: int
     params: dict
+    device: torch.device = torch.device("cpu")  # where the networks run (`to`)
+    dtype: torch.dtype = torch.float32  # their weights' dtype (`to`); outputs are float32 whatever it is
 
     def __init__(self) -> None:
         self._task_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         self._lock = threading.Lock()
+
+    def to(self, device=None, dtype=None) -> Backbone:
+        """Run on `device` ("cpu", "cuda", "cuda:N", "auto" or a torch.device) with weights in
+        `dtype` ("float32", "bfloat16" or a torch dtype); None keeps the current one. Returns self.
+        Outputs stay CPU float32. Subclasses move their networks in `_move`. Casting to bfloat16
+        rounds the weights: for float32 again, build a fresh backbone."""
+        from savla_cli.device import as_device, dtype_name, resolve_dtype
+
+        dev = self.device if device is None else as_device(device)
+        dt = self.dtype if dtype is None else resolve_dtype(dtype)
+        with self._lock:
+            if dt != self.dtype:
+                self._task_cache.clear()  # other weights, other task tokens
+            self.device, self.dtype = dev, dt
+            params = {k: v for k, v in self.params.items() if k != "dtype"}
+            if dt != torch.float32:
+                params["dtype"] = dtype_name(dt)
+            self.params = params
+            self._move()
+        return self
+
+    def _move(self) -> None:
+        """Put the networks built so far on (self.device, self.dtype); lazily built ones use `_place`."""
+        return None  # a backbone without networks has nothing to move
+
+    def _place(self, module: torch.nn.Module) -> torch.nn.Module:
+        """`module` on this backbone's device, its floating-point PARAMETERS in its dtype (values
+        untouched on CPU float32). Floating-point buffers keep their own dtype: a rotary
+        embedding's inv_freq rounded to bfloat16 would shift every position's phase."""
+        keep = {n: b for n, b in module.named_buffers() if b.is_floating_point()}
+        module.to(device=self.device, dtype=self.dtype)
+        for n, b in keep.items():
+            owner, _, leaf = n.rpartition(".")
+            sub = module.get_submodule(owner) if owner else module
+            sub._buffers[leaf] = b.to(self.device)
+        return module
 
     @abstractmethod
     def layout(self, image_hw: tuple[int, int]) -> TokenLayout:
@@ -125,11 +169,12 @@ class Backbone(ABC):
     @abstractmethod
     def _encode_frames(self, third_person: torch.Tensor, wrist: torch.Tensor,
                        instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """uint8 (B, H, W, 3) x 2 -> frame tokens (B, n_frame, D0) float32, mask (B, n_frame)."""
+        """uint8 (B, H, W, 3) x 2 on self.device -> frame tokens (B, n_frame, D0), mask (B, n_frame),
+        on any device in any float dtype (`encode` returns them as CPU float32)."""
 
     @abstractmethod
     def _encode_task(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """instruction -> task tokens (n_task, D0) float32, mask (n_task,) bool."""
+        """instruction -> task tokens (n_task, D0), mask (n_task,) bool (returned as CPU float32)."""
 
     def frozen(self, *modules: torch.nn.Module) -> None:
         for m in modules:
@@ -140,17 +185,21 @@ class Backbone(ABC):
         with self._lock:
             if instruction not in self._task_cache:
                 with torch.inference_mode():
-                    self._task_cache[instruction] = self._encode_task(instruction)
+                    tt, tm = self._encode_task(instruction)
+                    self._task_cache[instruction] = _cpu_float(tt), tm.cpu()
             return self._task_cache[instruction]
 
     def encode(self, third_person, wrist, instruction: str) -> Condition:
-        """Encode B frames of one task. Images: upright uint8 (B, H, W, 3) arrays or tensors
-        (a single (H, W, 3) image is treated as B = 1); both cameras must share B."""
+        """Encode B frames of one task in one batched forward pass on `self.device`. Images:
+        upright uint8 (B, H, W, 3) arrays or tensors (a single (H, W, 3) image is treated as B = 1);
+        both cameras must share B. The Condition's tensors are CPU float32 (masks bool)."""
         tp, wr = _as_batch(third_person), _as_batch(wrist)
         if tp.shape[0] != wr.shape[0]:
             raise ValueError(f"third-person batch {tp.shape[0]} != wrist batch {wr.shape[0]}")
         with torch.inference_mode():
-            ft, fm = self._encode_frames(tp, wr, instruction)
+            # uint8 crosses to the device (a quarter of float32's bytes); a no-op on CPU
+            ft, fm = self._encode_frames(tp.to(self.device), wr.to(self.device), instruction)
+            ft, fm = _cpu_float(ft), fm.cpu()
         tt, tm = self.task_tokens(instruction)
         return Condition(ft, fm, tt, tm, self.layout(tuple(tp.shape[1:3])))
 
@@ -165,6 +214,11 @@ def quiet_transformers() -> None:
     logging.disable_progress_bar()
 
 
+def _cpu_float(t: torch.Tensor) -> torch.Tensor:
+    """t as CPU float32: t itself when it already is (CPU float32 stays bit-identical)."""
+    return t.to(device="cpu", dtype=torch.float32)
+
+
 def _as_batch(x) -> torch.Tensor:
     t = torch.as_tensor(np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x)
     if t.ndim == 3:
@@ -175,12 +229,13 @@ def _as_batch(x) -> torch.Tensor:
 
 
 def to_model_input(images: torch.Tensor, size: tuple[int, int], mean, std) -> torch.Tensor:
-    """uint8 (B, H, W, 3) -> normalised float (B, 3, h, w): bilinear resize (antialiased when
-    shrinking, half-pixel centres, so `grid_patch_centers` holds), then (x/255 - mean) / std."""
+    """uint8 (B, H, W, 3) -> normalised float32 (B, 3, h, w) on the images' device: bilinear resize
+    (antialiased when shrinking, half-pixel centres, so `grid_patch_centers` holds), then
+    (x/255 - mean) / std."""
     x = images.permute(0, 3, 1, 2).float().div_(255.0)
     if tuple(x.shape[-2:]) != tuple(size):
         x = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False,
                                             antialias=True)
-    m = torch.tensor(mean, dtype=x.dtype).view(1, 3, 1, 1)
-    s = torch.tensor(std, dtype=x.dtype).view(1, 3, 1, 1)
+    m = torch.tensor(mean, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    s = torch.tensor(std, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     return (x - m) / s

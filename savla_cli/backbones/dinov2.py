@@ -225,6 +225,7 @@ class DefaultBackbone(Backbone):
         if self._vit is None:
             self._vit, _ = load_dinov2(self._store, self.layer)
             self.frozen(self._vit)
+            self._place(self._vit)
         return self._vit
 
     @property
@@ -236,7 +237,13 @@ class DefaultBackbone(Backbone):
             self._lang = MiniLM(max_tokens=self.max_lang)
             assert {k: self.params[k] for k in self._lang.params} == self._lang.params
             self.frozen(self._lang.model)
+            self._place(self._lang.model)
         return self._lang
+
+    def _move(self):
+        for m in (self._vit, self._lang.model if self._lang is not None else None):
+            if m is not None:
+                self._place(m)
 
     @property
     def inputs(self) -> dict:
@@ -257,7 +264,7 @@ class DefaultBackbone(Backbone):
         h = self.vit(pixel_values=x, output_hidden_states=True).hidden_states[self.layer]  # (2B, 1+g*g, 384)
         h = h[:, 1:]  # patch tokens, row-major; the class token is dropped
         tokens = torch.cat([h[:B], h[B:]], 1)  # (B, 2 g*g, 384)
-        return tokens.float(), torch.ones(tokens.shape[:2], dtype=torch.bool)
+        return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool)
 
     def _encode_task(self, instruction):
         return self.lang.encode(instruction)

@@ -110,7 +110,7 @@ class EagleModel(nn.Module):
         img = img.reshape(B, -1, img.shape[-1])
         txt = self.language_model.get_input_embeddings()(input_ids)
         emb = torch.cat([img, txt], 1)
-        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.long), text_mask.long()], 1)
+        mask = torch.cat([torch.ones(img.shape[:2], dtype=torch.long, device=img.device), text_mask.long()], 1)
         return self.language_model(inputs_embeds=emb, attention_mask=mask).last_hidden_state
 
 
@@ -369,9 +369,13 @@ class EagleBackbone(Backbone):
         px = torch.stack([to_model_input(third_person, size, SIGLIP_MEAN, SIGLIP_STD),
                           to_model_input(wrist, size, SIGLIP_MEAN, SIGLIP_STD)], 1).flatten(0, 1)  # (2B, 3, S, S)
         ids, tmask = self._text(instruction, B)
+        ids, tmask = ids.to(px.device), tmask.to(px.device)
         h = self.model(px, ids, tmask, n_images=2)  # (B, 2m + L, D)
-        mask = torch.cat([torch.ones(B, 2 * self.grid * self.grid, dtype=torch.bool), tmask], 1)
+        mask = torch.cat([torch.ones(B, 2 * self.grid * self.grid, dtype=torch.bool, device=px.device), tmask], 1)
         return (h.float() * mask[..., None]), mask
+
+    def _move(self):
+        self._place(self.model)
 
     def _encode_task(self, instruction):
         return torch.zeros(0, self.dim), torch.zeros(0, dtype=torch.bool)  # text rides in the frame tokens

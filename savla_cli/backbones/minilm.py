@@ -23,7 +23,7 @@ def model_dir():
 
 
 class MiniLM:
-    """Instruction -> word-piece tokens (max_tokens, 384) float32 and mask (max_tokens,) bool,
+    """Instruction -> word-piece tokens (max_tokens, 384) CPU float32 and mask (max_tokens,) bool,
     [CLS] ... [SEP] then padding; longer instructions are truncated (LIBERO's are < 25 pieces)."""
 
     def __init__(self, max_tokens: int = 32):
@@ -43,7 +43,9 @@ class MiniLM:
     def encode(self, text: str) -> tuple[torch.Tensor, torch.Tensor]:
         enc = self.tokenizer(text, padding="max_length", truncation=True, max_length=self.max_tokens,
                              return_tensors="pt")
+        dev = self.model.device  # the ids go where the model is; the tokens come back as CPU float32
         with torch.inference_mode():
-            h = self.model(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).last_hidden_state
+            h = self.model(input_ids=enc["input_ids"].to(dev),
+                           attention_mask=enc["attention_mask"].to(dev)).last_hidden_state
         mask = enc["attention_mask"][0].bool()
-        return h[0].float() * mask[:, None], mask  # padded positions zeroed
+        return h[0].float().cpu() * mask[:, None], mask  # padded positions zeroed

@@ -25,6 +25,7 @@ class TinyBackbone(Backbone):
         g = torch.Generator().manual_seed(seed)
         self.proj = torch.randn(2, 3, dim, generator=g)  # per camera: RGB -> D0
         self.pos = torch.randn(2, grid * grid, dim, generator=g) * 0.1
+        self._proj32, self._pos32 = self.proj, self.pos
 
     def layout(self, image_hw):
         H, W = image_hw
@@ -40,15 +41,19 @@ class TinyBackbone(Backbone):
         return TokenLayout(kinds=kinds, patch_centers=centers, patch_size=np.array([W / self.grid, H / self.grid]),
                            image_size=(int(H), int(W)), n_frame=2 * n)
 
+    def _move(self):  # from the float32 draws, so a round trip through bfloat16 loses nothing
+        self.proj = self._proj32.to(self.device, self.dtype)
+        self.pos = self._pos32.to(self.device, self.dtype)
+
     def _encode_frames(self, third_person, wrist, instruction):
         out = []
         for cam, img in enumerate((third_person, wrist)):
             x = img.permute(0, 3, 1, 2).float() / 255.0
             x = torch.nn.functional.adaptive_avg_pool2d(x, self.grid)  # (B, 3, g, g)
-            x = x.flatten(2).transpose(1, 2)  # (B, g*g, 3), row-major patches
+            x = x.flatten(2).transpose(1, 2).to(self.proj.dtype)  # (B, g*g, 3), row-major patches
             out.append(torch.tanh(x @ self.proj[cam] + self.pos[cam]))
         tokens = torch.cat(out, 1)  # (B, 2 g^2, D0)
-        return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool)
+        return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
 
     def _encode_task(self, instruction):
         words = instruction.lower().split()[: self.max_words]
@@ -57,4 +62,4 @@ class TinyBackbone(Backbone):
             s = int.from_bytes(hashlib.sha256(f"{self.seed}|{w}".encode()).digest()[:8], "little")
             tokens[i] = torch.randn(self.dim, generator=torch.Generator().manual_seed(s))
         mask = torch.arange(self.max_words) < len(words)
-        return tokens, mask
+        return tokens.to(self.dtype), mask  # the word table held in the backbone's dtype

@@ -16,6 +16,12 @@ candidate; the calibrated gain undoes the remaining shrinkage of its magnitude.
 Two documented refinements, off by default (the paper's recipe): `passes` > 1 re-centres the M
 candidates on the previous estimate, and `disk` scores only the rotation-invariant plane disk.
 Geometry conventions: `savla_cli.canon.geometry`. This module knows nothing of the simulator.
+
+Device and precision: `Canonicalizer.set_device(device, dtype)` (or `load(..., device=, dtype=)`,
+`train(..., device=, dtype=)`) puts the scorer on `device`; its weights stay float32 and a
+bfloat16 dtype autocasts the scorer's convolutions only (warps, softmax, circular mean and the
+loss stay float32). Inference (`theta_hat`, `estimate`) returns float64 numpy on any device. The
+default, CPU float32, is the code path of before, bit for bit.
 """
 
 from __future__ import annotations
@@ -91,7 +97,7 @@ def candidate_thetas(M: int) -> torch.Tensor:
 
 def circular_mean(p: torch.Tensor, thetas: torch.Tensor) -> torch.Tensor:
     """theta_hat = atan2(sum_k p_k sin theta_k, sum_k p_k cos theta_k); p (..., M), thetas (..., M) or (M,)."""
-    thetas = thetas.to(p.dtype)
+    thetas = thetas.to(device=p.device, dtype=p.dtype)
     return torch.atan2((p * torch.sin(thetas)).sum(-1), (p * torch.cos(thetas)).sum(-1))
 
 
@@ -127,7 +133,25 @@ class Canonicalizer(nn.Module):
         self.config = config or CanonConfig()
         self.scorer = Scorer(self.config.widths)
         self.gain = float(gain)
+        self.dtype = torch.float32  # the scorer's compute dtype (autocast); its weights stay float32
         self._cache: dict = {}
+
+    @property
+    def device(self) -> torch.device:
+        """Where the scorer's weights are (cpu unless `set_device` moved them)."""
+        return next(self.scorer.parameters()).device
+
+    def set_device(self, device=None, dtype=None) -> Canonicalizer:
+        """Move the scorer to `device` ("cpu", "cuda", "cuda:N", "auto", a torch.device) and score
+        in `dtype` ("float32", "bfloat16": autocast, weights stay float32); None keeps the current
+        one. Returns self."""
+        from savla_cli.device import as_device, resolve_dtype
+
+        if device is not None:
+            self.to(as_device(device))
+        if dtype is not None:
+            self.dtype = resolve_dtype(dtype)
+        return self
 
     # --- geometry at the scorer's resolution ------------------------------------------------
     def _small(self, camera: PlaneCamera) -> PlaneCamera:
@@ -135,7 +159,7 @@ class Canonicalizer(nn.Module):
         return camera.resized(s, s)
 
     def _masks(self, cameras: list[PlaneCamera]) -> torch.Tensor | None:
-        """(B, 1, s, s) plane-disk masks of the `disk` refinement (one per sample's camera), or None."""
+        """(B, 1, s, s) CPU plane-disk masks of the `disk` refinement (one per sample's camera), or None."""
         if self.config.disk <= 0:
             return None
         out = []
@@ -165,17 +189,24 @@ class Canonicalizer(nn.Module):
     def scores(self, x: torch.Tensor, H: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Scores (B, K) of the candidate views warp(x, H[:, k]) on the s x s grid; x (B, 3, H, W) at
         source resolution, H (B, K, 3, 3) grid -> source pixels, mask (B, 1, s, s) or None."""
+        from savla_cli.device import autocast
+
         B, K = H.shape[:2]
         s = self.config.image_size
+        H = H.to(x.device)
         views = warp_torch(x.repeat_interleave(K, 0), H.reshape(B * K, 3, 3), size=(s, s))  # (B*K, 3, s, s)
         if mask is not None:
-            views = views * mask.repeat_interleave(K, 0)
-        return self.scorer(views).reshape(B, K)
+            views = views * mask.to(x.device).repeat_interleave(K, 0)
+        with autocast(views.device, self.dtype):  # a no-op for float32
+            out = self.scorer(views)
+        return out.float().reshape(B, K)
 
     def raw_theta(self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None,
                   passes: int | None = None) -> torch.Tensor:
         """Ungained theta_hat (B,) of prepared images x (B, 3, H, W) in [0, 1] (Eq. canon-mean). `centre`
-        (B,) shifts the candidates to centre + theta_k; each extra pass re-centres on the estimate."""
+        (B,) shifts the candidates to centre + theta_k; each extra pass re-centres on the estimate.
+        x is moved to the scorer's device; the result stays there (float32, with its graph)."""
+        x = x.to(self.device)
         M = self.config.M
         thetas = candidate_thetas(M)
         centre = np.zeros(len(x)) if centre is None else np.asarray(centre, float)
@@ -183,28 +214,50 @@ class Canonicalizer(nn.Module):
         for _ in range(passes or self.config.passes):
             cand = centre[:, None] + thetas.numpy()[None]  # (B, M)
             p = F.softmax(self.scores(x, self.homographies(cameras, cand), mask), dim=-1)
-            est = circular_mean(p, thetas.to(p.dtype))  # relative to centre
-            theta = torch.from_numpy(centre).to(est.dtype) + est
-            centre = wrap(theta.detach().double().numpy())
+            est = circular_mean(p, thetas)  # relative to centre
+            theta = torch.from_numpy(centre).to(device=est.device, dtype=est.dtype) + est
+            centre = wrap(theta.detach().double().cpu().numpy())
         return wrap(theta)
 
     # --- inference API ------------------------------------------------------------------------
     @torch.no_grad()
-    def theta_hat(self, images: np.ndarray, camera: PlaneCamera) -> np.ndarray:
-        """Calibrated scene-rotation estimates (B,) radians for upright uint8 images (B, H, W, 3)
-        (or one (H, W, 3)) seen by the canonical `camera` (its size must be the images')."""
+    def theta_hat(self, images: np.ndarray, camera) -> np.ndarray:
+        """Calibrated scene-rotation estimates (B,) radians (float64) for upright uint8 images
+        (B, H, W, 3) (or one (H, W, 3): a float64 scalar) seen by the canonical `camera` (its size
+        must be the images'), or by cameras[i] per image (a list of B cameras). One batched pass
+        on the scorer's device."""
         images = np.asarray(images)
         single = images.ndim == 3
-        images = images[None] if single else images
-        if images.shape[1:3] != (camera.height, camera.width):
-            raise ValueError(f"images are {images.shape[2]}x{images.shape[1]} but the camera is "
-                             f"{camera.width}x{camera.height}; pass camera.resized(...)")
+        theta = self.estimate(images[None] if single else images, camera)
+        return theta[0] if single else theta
+
+    @torch.no_grad()
+    def estimate(self, images: np.ndarray, camera, *, passes: int | None = None, gained: bool = True,
+                 batch: int | None = None) -> np.ndarray:
+        """theta_hat (B,) float64 radians of upright uint8 images (B, H, W, 3): `camera` one
+        PlaneCamera for all or a list of B; passes: override config.passes; gained=False gives
+        the raw estimate (what calibration fits the gain on); batch: images per forward pass (None:
+        all B in one; on CPU a chunked run may differ from the one-pass one in the last bits)."""
+        images = np.asarray(images)
+        cameras = list(camera) if isinstance(camera, (list, tuple)) else [camera] * len(images)
+        if len(cameras) != len(images):
+            raise ValueError(f"{len(cameras)} cameras for {len(images)} images")
+        for cam in {id(c): c for c in cameras}.values():
+            if images.shape[1:3] != (cam.height, cam.width):
+                raise ValueError(f"images are {images.shape[2]}x{images.shape[1]} but the camera is "
+                                 f"{cam.width}x{cam.height}; pass camera.resized(...)")
         was = self.training
         self.eval()
-        x = to_tensor(prepare(images, self.config.image_size))
-        theta = wrap(self.gain * self.raw_theta(x, [camera] * len(x)).double().numpy())
-        self.train(was)
-        return theta[0] if single else theta
+        try:
+            step = batch or max(len(images), 1)
+            out = []
+            for lo in range(0, len(images), step):
+                x = to_tensor(prepare(images[lo:lo + step], self.config.image_size))
+                out.append(self.raw_theta(x, cameras[lo:lo + step], passes=passes).double().cpu().numpy())
+            raw = np.concatenate(out) if out else np.zeros(0)
+        finally:
+            self.train(was)
+        return wrap(self.gain * raw) if gained else raw
 
     @staticmethod
     def canonical_view(image: np.ndarray, theta_hat: float, camera: PlaneCamera) -> np.ndarray:
@@ -221,10 +274,10 @@ class Canonicalizer(nn.Module):
         Returns the loss and the per-batch mean abs errors of theta_hat_0 and of the offset (deg)."""
         if x_delta is None:
             HDinv = self.homographies(cameras, -np.asarray(delta), to_grid=False)  # H(D)^-1 = H(-D)
-            x_delta = warp_torch(x, HDinv)  # (B, 3, H, W): the frame at scene rotation D
+            x_delta = warp_torch(x, HDinv.to(x.device))  # (B, 3, H, W): the frame at scene rotation D
         th0 = self.raw_theta(x, cameras, passes=1)
         thD = self.raw_theta(x_delta, cameras, passes=1)
-        d = torch.as_tensor(delta, dtype=thD.dtype)
+        d = torch.as_tensor(delta, dtype=thD.dtype, device=thD.device)
         l0 = 1 - torch.cos(th0)
         l1 = 1 - torch.cos(thD - th0.detach() - d)
         loss = (l0 + self.config.lam * l1).mean()
@@ -259,7 +312,7 @@ def init_weights(model: Canonicalizer, seed: int) -> None:
 
 def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], camera_index: np.ndarray, *,
           seed: int = 0, on_step=None, pairs: dict | None = None, pair_frac: float = 0.5,
-          reinit: bool = True) -> list[float]:
+          reinit: bool = True, device=None, dtype=None) -> list[float]:
     """Self-supervised training on canonical frames (N, H, W, 3) uint8, already `prepare`d.
 
     camera_index (N,) picks each frame's camera. on_step(step, loss, stats) is called every step.
@@ -268,10 +321,19 @@ def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], 
     batch) samples of every batch are such pairs, the rest the paper's synthetic warps (whose
     Delta covers the full circle). reinit (default): the scorer starts from weights drawn from
     `seed` (`init_weights`), so the trained weights are a pure function of seed, data and config;
-    False continues from the model's current weights. Returns the loss per step."""
+    False continues from the model's current weights. device / dtype (`Canonicalizer.set_device`;
+    None: the model's own, cpu and float32 unless moved): where the steps run and the scorer's
+    autocast dtype (bfloat16 mixed precision keeps float32 weights, optimizer state and loss); the
+    initial weights are drawn on the CPU, so every device starts from the same ones. Returns the
+    loss per step."""
     cfg = model.config
+    from savla_cli.device import as_device
+
+    dev = model.device if device is None else as_device(device)
     if reinit:
+        model.to("cpu")  # the initial weights come from a CPU generator, the same on every device
         init_weights(model, seed)
+    model.set_device(dev, dtype)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -280,23 +342,23 @@ def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], 
     n_pair = int(round(pair_frac * cfg.batch)) if pairs is not None else 0
     for step in range(cfg.steps):
         idx = rng.integers(0, len(frames), cfg.batch - n_pair)
-        x = to_tensor(frames[idx])
+        x = to_tensor(frames[idx]).to(dev)
         delta = rng.uniform(-math.pi, math.pi, cfg.batch - n_pair)
         cams = [cameras[i] for i in camera_index[idx]]
         if n_pair:
             j = rng.integers(0, len(pairs["x0"]), n_pair)
             pc = [cameras[i] for i in pairs["camera"][j]]
-            parts = [to_tensor(pairs["xd"][j])]
+            parts = [to_tensor(pairs["xd"][j]).to(dev)]
             if len(idx):
-                parts.insert(0, warp_torch(x, model.homographies(cams, -delta, to_grid=False)))
+                parts.insert(0, warp_torch(x, model.homographies(cams, -delta, to_grid=False).to(dev)))
             x_delta = torch.cat(parts)
-            x = torch.cat([x, to_tensor(pairs["x0"][j])])
+            x = torch.cat([x, to_tensor(pairs["x0"][j]).to(dev)])
             delta, cams = np.concatenate([delta, pairs["delta"][j]]), cams + pc
             loss, stats = model.loss(x, cams, delta, x_delta=x_delta)
         else:
             loss, stats = model.loss(x, cams, delta)
         opt.zero_grad(set_to_none=True)
-        with one_thread():  # oneDNN's conv weight gradients sum in a thread-count-dependent order
+        with one_thread(dev.type):  # oneDNN's conv weight gradients sum in a thread-count-dependent order
             loss.backward()
         opt.step()
         losses.append(loss.item())
@@ -315,15 +377,18 @@ def save(model: Canonicalizer, folder, cameras: dict[str, PlaneCamera], gains: d
     from safetensors.torch import save_file
 
     folder = Path(folder)
-    save_file({k: v.contiguous() for k, v in model.scorer.state_dict().items()}, folder / "weights.safetensors")
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.scorer.state_dict().items()},
+              folder / "weights.safetensors")
     (folder / "canon.json").write_text(json.dumps(
         {"config": model.config.to_dict(), "gain": model.gain, "gains": gains or {str(model.config.passes): model.gain},
          "cameras": {k: c.to_dict() for k, c in cameras.items()}}, indent=2) + "\n")
 
 
-def load(folder, passes: int | None = None) -> tuple[Canonicalizer, dict[str, PlaneCamera]]:
+def load(folder, passes: int | None = None, *, device=None,
+         dtype=None) -> tuple[Canonicalizer, dict[str, PlaneCamera]]:
     """The trained Canonicalizer (eval mode) and its cameras by "suite/task_index", from a fit-canon
-    artifact folder. passes: override the artifact's pass count (1 = the paper's recipe) and its gain."""
+    artifact folder. passes: override the artifact's pass count (1 = the paper's recipe) and its gain.
+    device / dtype: `Canonicalizer.set_device` (None: cpu, float32)."""
     import json
     from pathlib import Path
 
@@ -339,6 +404,7 @@ def load(folder, passes: int | None = None) -> tuple[Canonicalizer, dict[str, Pl
         config.passes, gain = int(passes), meta["gains"][str(passes)]
     model = Canonicalizer(config, gain=gain)
     model.scorer.load_state_dict(load_file(folder / "weights.safetensors"))
+    model.set_device(device, dtype)
     model.eval()
     return model, {k: PlaneCamera.from_dict(c) for k, c in meta["cameras"].items()}
 

@@ -8,6 +8,7 @@ import typer
 
 from savla_cli.cli.app import (PIPELINE, DataDir, Force, Name, app, check_float, check_int, check_seed, check_threads,
                                get_store, out, report)
+from savla_cli.cli.features import DEVICE_HELP, DTYPE_HELP, check_device_dtype
 
 MAX_STEPS = 10_000_000
 MAX_BATCH = 4096
@@ -47,6 +48,12 @@ def fit_canon(
                                                 "$OMP_NUM_THREADS, else the cores the load average leaves free "
                                                 "less one: 1 on 2 cores).",
                                                 show_default=False)] = None,
+    device: Annotated[str, typer.Option("--device", help=f"Where the scorer trains and scores the calibration "
+                                        f"and report frames: {DEVICE_HELP}, or auto (cuda if available, else "
+                                        f"cpu). Not part of the artifact id.")] = "cpu",
+    dtype: Annotated[str, typer.Option("--dtype", help=f"The scorer's compute precision: {DTYPE_HELP}; bfloat16 "
+                                       f"autocasts its convolutions (weights stay float32) and changes the "
+                                       f"artifact id.")] = "float32",
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Fit the canonicalizer (paper Sec. IV-C) and report its angle error on held-out rendered frames."""
@@ -65,6 +72,7 @@ def fit_canon(
     check_seed(seed)
     check_float(rendered_frac, "--rendered-frac", 0, 1, lo_open=True, hint="a fraction of every batch")
     check_threads(threads)
+    check_device_dtype(device, dtype)
     from savla_cli.threads import set_threads
 
     set_threads(threads)
@@ -75,7 +83,10 @@ def fit_canon(
     store = get_store(data_dir)
     art_in = store.resolve(demos, kind="demos", flag="--demos")
     rendered_art = store.resolve(rendered, kind="rerender", flag="--rendered") if rendered else None
-    config = CanonConfig(image_size=image_size, steps=steps, batch=batch, lr=lr, lam=lam, passes=passes, disk=disk)
+    opts = stage.Options(config=CanonConfig(image_size=image_size, steps=steps, batch=batch, lr=lr, lam=lam,
+                                            passes=passes, disk=disk),
+                         max_frames=max_frames, n_cal=n_cal, cal_deg=cal_deg, n_eval=n_eval, eval_task=eval_task,
+                         seed=seed, rendered_frac=rendered_frac, device=device, dtype=dtype)
     with ui.progress("fit-canon") as bar:
         task = bar.add_task("train", total=steps, info="")
         run = {"avg": None}
@@ -85,9 +96,8 @@ def fit_canon(
             info = f"loss {run['avg']:.4f}  err0 {stats['err0_deg']:.1f} deg  errD {stats['errD_deg']:.1f} deg"
             bar.update(task, advance=1, info=info)
 
-        art = stage.run(store, art_in, config=config, max_frames=max_frames, n_cal=n_cal, cal_deg=cal_deg, n_eval=n_eval,
-                        eval_task=eval_task, seed=seed, rendered=rendered_art, rendered_frac=rendered_frac,
-                        name=name, force=force, on_step=on_step, log=ui.log)
+        art = stage.run(store, art_in, opts, rendered=rendered_art, name=name, force=force, on_step=on_step,
+                        log=ui.log)
     m = art.metrics
     out.print(f"scorer: {m['params']:,} parameters, {m['frames']} frames, {m['steps']} steps, "
               f"loss {m['loss_first']:.4f} -> {m['loss_last']:.4f}")

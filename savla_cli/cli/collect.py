@@ -47,9 +47,10 @@ def collect(
     check_seed(seed)
     check_int(image_size, "--image-size", 8, MAX_IMAGE_SIZE, "pixels per side; LIBERO: 128")
     check_int(workers, "--workers", 1, 64, "processes")
+    opts = stage.Options(suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed,
+                         image_size=image_size, workers=workers)
     store = get_store(data_dir)
-    art = stage.run(store, suite=suite, tasks=task_list, demos_per_task=demos_per_task,
-                    seed=seed, image_size=image_size, workers=workers, name=name, force=force)
+    art = stage.run(store, opts, name=name, force=force)
     m = art.metrics
     out.print(f"kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
               f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
@@ -80,8 +81,8 @@ def rerender(
     angles = parse_rotations(rotations)
     store = get_store(data_dir)
     parent = store.resolve(demos, kind="demos", flag="--demos")
-    art = stage.run(store, parent, rotations=angles, name=name, force=force,
-                    random_deg=random_deg, seed=seed)
+    opts = stage.Options(rotations=angles, random_deg=random_deg, seed=seed)
+    art = stage.run(store, parent, opts, name=name, force=force)
     m = art.metrics
     what = (f"one angle each from U(-{m['random_deg']:g}, {m['random_deg']:g}) deg" if m.get("random_deg")
             else f"{len(m['rotations'])} rotation(s)")

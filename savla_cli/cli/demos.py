@@ -47,8 +47,9 @@ def import_demos(
     flags = dict(image_key=image_key, wrist_key=wrist_key, state_key=state_key, action_key=action_key,
                  orientation=orientation, suite=suite)
     given = {k: v for k, v in flags.items() if v is not None}
+    opts = stage.Options(lerobot=stage.LeRobotOptions(**given) if given else None)
     store = get_store(data_dir)
-    art = stage.run(store, paths, name=name, force=force, lerobot=stage.LeRobotOptions(**given) if given else None)
+    art = stage.run(store, paths, opts, name=name, force=force)
     m = art.metrics
     source = f" from a LeRobot {m['format'].split()[-1]} dataset" if "format" in m else ""
     skipped = f" ({m['episodes_skipped']} episodes of other suites left out)" if m.get("episodes_skipped") else ""
@@ -71,7 +72,8 @@ def subset(
 
     store = get_store(data_dir)
     parent = store.resolve(demos, kind="demos", flag="--demos")
-    art = stage.run(store, parent, fraction=fraction, seed=seed, name=name, force=force)
+    opts = stage.Options(fraction=fraction, seed=seed)
+    art = stage.run(store, parent, opts, name=name, force=force)
     m = art.metrics
     out.print(f"kept {m['demos']} of {m['parent_demos']} demos over {m['tasks']} task(s)")
     report(art, store)

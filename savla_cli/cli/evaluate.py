@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+from savla_cli.cli.features import DEVICE_HELP, DTYPE_HELP, check_device_dtype
 
 
 def print_eval_table(metrics: dict, title: str) -> None:
@@ -99,35 +100,37 @@ def evaluate(
                                           "(sampling) and other, in seconds and shares. Always recorded in "
                                           "metrics.json (`profile`), so a cache hit prints it too; it changes "
                                           "neither the results nor the artifact id.")] = False,
+    device: Annotated[str, typer.Option("--device", help=f"Where the head, backbone and canonicalizer run: "
+                                        f"{DEVICE_HELP}, or auto (cuda if available, else cpu); one query per "
+                                        f"control step, so a GPU helps big heads and backbones only. Not part "
+                                        f"of the artifact id.")] = "cpu",
+    dtype: Annotated[str, typer.Option("--dtype", help=f"Precision of all three: {DTYPE_HELP}. The backbone is "
+                                       f"built in this dtype whatever the head's features used. bfloat16 changes "
+                                       f"the artifact id.")] = "float32",
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
     """Run closed-loop LIBERO episodes of a trained head under virtual scene rotations."""
     from savla_cli.canon import require_canonicalizer
-    from savla_cli.errors import UserError
     from savla_cli.sim.env import num_tasks
     from savla_cli.specs import parse_indices, parse_rotations
     from stages import evaluate as stage
 
+    check_device_dtype(device, dtype)  # before any artifact is read
     store = get_store(data_dir)
     head_art = store.resolve(head, kind="head", flag="--head")
     canon_art = require_canonicalizer(store.resolve(canon, flag="--canon")) if canon else None
-    if workers < 1:
-        raise UserError("--workers: must be at least 1")
-    if n_exec < 1:
-        raise UserError("--n-exec: must be at least 1")
-    if videos < 0:
-        raise UserError("--videos: must be 0 or more")
     inits = parse_indices(init_states, "--init-states", upper=stage.N_INIT_STATES, duplicates=False) \
         if init_states is not None else None
     n_tasks = num_tasks(suite)  # also checks the suite; the range is bounded by it before it is expanded
     task_list = parse_indices(tasks, "--tasks", upper=n_tasks,
                               upper_text=f"{suite} has {n_tasks} tasks (0-{n_tasks - 1})")
-    art = stage.run(store, head_art, suite=suite, tasks=task_list,
-                    rotations=parse_rotations(rotations), episodes_per_angle=episodes_per_angle,
-                    seeds=parse_indices(seeds, "--seeds", max_count=stage.MAX_SEEDS), canon_mode=canon_mode,
-                    canon=canon_art, n_exec=n_exec, max_steps=max_steps, videos=videos, workers=workers,
-                    shard_spec=shard, checkpoint=checkpoint, init_states=inits,
-                    allow_frontend_mismatch=allow_frontend_mismatch, name=name, force=force)
+    opts = stage.Options(suite=suite, tasks=task_list, rotations=parse_rotations(rotations),
+                         episodes_per_angle=episodes_per_angle,
+                         seeds=parse_indices(seeds, "--seeds", max_count=stage.MAX_SEEDS), canon_mode=canon_mode,
+                         n_exec=n_exec, max_steps=max_steps, videos=videos, workers=workers, shard_spec=shard,
+                         checkpoint=checkpoint, init_states=inits, allow_frontend_mismatch=allow_frontend_mismatch,
+                         device=device, dtype=dtype)
+    art = stage.run(store, head_art, opts, canon=canon_art, name=name, force=force)
     m = art.metrics
     fe = m.get("frontend")
     if fe:

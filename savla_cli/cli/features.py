@@ -12,6 +12,20 @@ from savla_cli.cli.app import (PIPELINE, DataDir, Force, Name, app, check_int, c
                                out, report)
 from savla_cli.errors import UserError
 
+# savla_cli.device's DEVICE_HELP and DTYPE_HELP, copied (a test checks): importing it here would
+# import torch for every `savla --help`. Shared by the CLI of every stage that runs a network.
+DEVICE_HELP = "cpu, cuda or cuda:<index>"
+DTYPE_HELP = "float32 (default) or bfloat16 (GPUs; breaks the SAVLA head's 1e-4 float32 equivariance bound)"
+
+
+def check_device_dtype(device: str | None, dtype: str | None, *, default_device: str = "cpu") -> None:
+    """--device and --dtype, checked before any artifact is read: an unknown name, or a CUDA device
+    this machine lacks, is the one-line error naming the flag (`savla_cli.device`)."""
+    from savla_cli.device import resolve_device, resolve_dtype
+
+    resolve_device(device, default=default_device)
+    resolve_dtype(dtype)
+
 DEFAULT_PATCH = 14  # the default backbone's ViT-S/14 patch
 DEFAULT_MAX_SIZE = 518  # DINOv2's training resolution (37 x 37 patches)
 MAX_AUGMENT = 1000  # warped copies per frame
@@ -70,7 +84,14 @@ def cache_features(
                                                         show_default=False)] = None,
     image_size: Annotated[Optional[int], typer.Option("--image-size", help="Backbone input size in pixels (default "
                                                       "backbone: a multiple of 14, default 126).", show_default=False)] = None,
-    dtype: Annotated[str, typer.Option("--dtype", help="Stored token precision: float16 or float32.")] = "float16",
+    token_dtype: Annotated[str, typer.Option("--token-dtype", help="Stored token precision: float16 or float32 "
+                                             "(the backbone's own precision is --dtype).")] = "float16",
+    device: Annotated[str, typer.Option("--device", help=f"Where the backbone runs: {DEVICE_HELP}, or auto (cuda "
+                                        f"if available, else cpu). Not part of the artifact id; the canonicalizer "
+                                        f"of --canon / --recipe consistent stays on the CPU.")] = "cpu",
+    dtype: Annotated[str, typer.Option("--dtype", help=f"The backbone's weights and compute: {DTYPE_HELP}. "
+                                       f"bfloat16 changes the features, so it changes the artifact id; float32 "
+                                       f"keeps today's ids.")] = "float32",
     batch_size: Annotated[int, typer.Option("--batch-size", help="Frames per backbone call.")] = 16,
     c_ws: Annotated[Optional[str], typer.Option("--c-ws", help="Workspace rotation centre X,Y,Z (m) for every task; "
                                                 "default: read from the simulator per task.", show_default=False)] = None,
@@ -107,6 +128,10 @@ def cache_features(
     check_image_size(backbone, image_size, eagle_path, eagle_config)
     check_threads(threads)
     check_int(batch_size, "--batch-size", 1, MAX_BATCH, "frames per backbone call")
+    if dtype == "float16":  # --dtype was the stored token precision before the backbone's took the name
+        raise UserError("--dtype: 'float16' is not a backbone precision (float32, bfloat16); the stored token "
+                        "precision is --token-dtype (default float16)")
+    check_device_dtype(device, dtype)
     check_int(augment_warped, "--augment-warped", 0, MAX_AUGMENT, "copies per frame")
     check_seed(augment_seed, "--augment-seed")
     c_ws_v = _floats(c_ws, "--c-ws", 3) if c_ws else None
@@ -125,12 +150,11 @@ def cache_features(
             options["eagle_config"] = eagle_config
     if image_size is not None:
         options["image_size"] = image_size
-    art = stage.run(store, art_demos, backbone=backbone, backbone_options=options, token_dtype=dtype,
-                    batch_size=batch_size, c_ws=c_ws_v,
-                    augment_warped=augment_warped, seed=augment_seed,
-                    canon=require_canonicalizer(store.resolve(canon, flag="--canon")) if canon else None,
-                    rerendered=art_rr, recipe=recipe, consistent_angle=consistent_angle,
-                    threads=threads, name=name, force=force)
+    art_canon = require_canonicalizer(store.resolve(canon, flag="--canon")) if canon else None
+    opts = stage.Options(backbone=backbone, backbone_options=options, token_dtype=token_dtype, batch_size=batch_size,
+                         c_ws=c_ws_v, augment_warped=augment_warped, seed=augment_seed, recipe=recipe,
+                         consistent_angle=consistent_angle, threads=threads, device=device, dtype=dtype)
+    art = stage.run(store, art_demos, opts, canon=art_canon, rerendered=art_rr, name=name, force=force)
     m = art.metrics
     fps = m.get("frames_per_s")
     rate = f", {fps:.1f} frames/s ({m.get('throughput_ratio', 0):.0%} of the backbone's raw rate)" if fps else ""

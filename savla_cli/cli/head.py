@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+from savla_cli.cli.features import DEVICE_HELP, DTYPE_HELP, check_device_dtype
 
 PRESETS = {
     "paper": {},  # HeadConfig defaults: L = 16, C0 = C1 = 256, 8 heads, T_p = 16 (Sec. V)
@@ -105,8 +106,12 @@ def fit_head(
                                              "state and actions as recorded or augmented) or canonical (rotate "
                                              "them by Rz(-theta_hat) first: the full canonicalization wrapper, for "
                                              "features whose front end was the canonicalizer).")] = "observed",
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda or cuda:<index>. Default: cuda if "
-                                                  "available.", show_default=False)] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help=f"{DEVICE_HELP}, or auto. Default: cuda if "
+                                                  f"available (auto). Not part of the artifact id.",
+                                                  show_default=False)] = None,
+    dtype: Annotated[str, typer.Option("--dtype", help=f"Training precision: {DTYPE_HELP}; bfloat16 autocasts the "
+                                       f"forward pass (weights and optimizer state stay float32) and changes the "
+                                       f"artifact id.")] = "float32",
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only print both heads' parameter counts at this "
                                           "config (and at the paper's), split into action trunk and condition "
                                           "encoder, and exit without training.")] = False,
@@ -125,15 +130,18 @@ def fit_head(
     scope = match_scope or overrides.pop("match_scope", "total")
     overrides.pop("match_scope", None)
     match = scope if match_budget else False
-    stage.check_run_args(head, state_frame, action_norm, match)
     tc = stage.TrainConfig(steps=steps, batch=batch, lr=lr, weight_decay=weight_decay, warmup=warmup, seed=seed,
                            checkpoints=_int_list(checkpoints, "--checkpoints"),
                            save_every=max(1, min(500, steps // 10 or 1)), val_frac=val_frac, val_every=val_every,
                            val_frames=val_frames, val_seed=val_seed)
-    stage.check_train_config(tc)
-    stage.head_config(0, overrides)  # the sizes, before anything is read
-    if not dry_run:
-        stage.resolve_device(device)
+    # checks every knob and the sizes before anything is read; "total" is the old boolean default:
+    # pass True so that runs made before scopes existed keep their ids
+    if not dry_run:  # --dry-run trains nothing, so it runs anywhere
+        check_device_dtype(device, dtype, default_device="auto")
+    opts = stage.Options(head=head, config=overrides, train_config=tc,
+                         match_budget=True if match == "total" else match, state_frame=state_frame,
+                         action_norm=action_norm, device=None if dry_run else device,
+                         dtype="float32" if dry_run else dtype)
     store = get_store(data_dir)
     feats = store.resolve(features, kind="features", flag="--features") if features else None
     if dry_run:
@@ -141,10 +149,7 @@ def fit_head(
         return
     if feats is None:
         raise UserError("--features: required (a features artifact from cache-features)")
-    # "total" is the old boolean default: pass True so that runs made before scopes existed keep their ids
-    art = stage.run(store, feats, head=head, config=overrides, train_config=tc,
-                    match_budget=True if match == "total" else match, state_frame=state_frame,
-                    action_norm=action_norm, device=device, name=name, force=force)
+    art = stage.run(store, feats, opts, name=name, force=force)
     if art is None:  # a non-zero torchrun rank: rank 0 reports
         return
     m = art.metrics

@@ -64,27 +64,26 @@ def quickstart(
         return time.time()
 
     t = step(f"1/6 collect {demos_per_task} scripted demos per task ({suite}, tasks {tasks})")
-    demos = collect.run(store, suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed,
+    demos = collect.run(store, collect.Options(suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed),
                         name="quickstart-demos")
     timings["collect"] = time.time() - t
 
     t = step(f"2/6 fit-canon ({canon_steps} steps)")
     with ui.progress("fit-canon") as bar:
         tid = bar.add_task("train", total=canon_steps, info="")
-        canon = fit_canon.run(store, demos, config=CanonConfig(steps=canon_steps), seed=seed, name="quickstart-canon",
-                              on_step=lambda k, loss, s: bar.update(tid, advance=1, info=f"loss {loss:.4f}"),
+        canon = fit_canon.run(store, demos, fit_canon.Options(config=CanonConfig(steps=canon_steps), seed=seed),
+                              name="quickstart-canon", on_step=lambda k, loss, s: bar.update(tid, advance=1, info=f"loss {loss:.4f}"),
                               log=ui.log)
     timings["fit-canon"] = time.time() - t
     cm = canon.metrics
     ui.log(f"canonicalizer: {canon.id[:12]}  {_canon_summary(cm)}")
 
     t = step(f"3/6 cache-features (default backbone at {image_size} px, canonical views)")
-    feats = {"savla": cache_features.run(store, demos, backbone="default", backbone_options={"image_size": image_size},
-                                         canon=canon, name="quickstart-features")}
+    feature_opts = cache_features.Options(backbone="default", backbone_options={"image_size": image_size})
+    feats = {"savla": cache_features.run(store, demos, feature_opts, canon=canon, name="quickstart-features")}
     timings["cache-features"] = time.time() - t
     t = step(f"3/6 cache-features (default backbone at {image_size} px, raw views: the baseline trains on them)")
-    feats["groot"] = cache_features.run(store, demos, backbone="default", backbone_options={"image_size": image_size},
-                                        name="quickstart-features-raw")
+    feats["groot"] = cache_features.run(store, demos, feature_opts, name="quickstart-features-raw")
     timings["cache-features raw"] = time.time() - t
 
     heads = {}
@@ -92,16 +91,17 @@ def quickstart(
         t = step(f"4/6 fit-head {kind} ({preset} preset, {steps} steps)")
         tc = fit_head.TrainConfig(steps=steps, seed=seed, checkpoints=[steps // 2] if steps >= 2 else [],
                                   save_every=max(1, min(500, steps // 10 or 1)))
-        heads[kind] = fit_head.run(store, feats[kind], head=kind, config=dict(PRESETS[preset]), train_config=tc,
+        heads[kind] = fit_head.run(store, feats[kind], fit_head.Options(head=kind, config=dict(PRESETS[preset]),
+                                                                        train_config=tc),
                                    name=f"quickstart-{kind}")
         timings[f"fit-head {kind}"] = time.time() - t
 
     evals = []
     for kind, mode in (("savla", "learned"), ("groot", "none"), ("groot", "learned")):
         t = step(f"5/6 eval {kind} head, canon {mode}, angles {rotations}, {episodes_per_angle} episodes each")
-        ev = evaluate.run(store, heads[kind], suite=suite, tasks=task_list, rotations=angles,
-                          episodes_per_angle=episodes_per_angle, seeds=[seed], canon_mode=mode,
-                          canon=canon if mode == "learned" else None, max_steps=max_steps, videos=1,
+        opts = evaluate.Options(suite=suite, tasks=task_list, rotations=angles, episodes_per_angle=episodes_per_angle,
+                                seeds=[seed], canon_mode=mode, max_steps=max_steps, videos=1)
+        ev = evaluate.run(store, heads[kind], opts, canon=canon if mode == "learned" else None,
                           name=f"quickstart-eval-{kind}-{mode}")
         timings[f"eval {kind} {mode}"] = time.time() - t
         evals.append(ev)

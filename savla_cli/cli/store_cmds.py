@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
+from savla_cli import provenance
 from savla_cli.cli.app import STORE, DataDir, app, get_store, out, warn
 from savla_cli.cli.store_view import describe
 from savla_cli.errors import UserError
@@ -41,7 +42,8 @@ def ls(
 
 @app.command("show", rich_help_panel=STORE)
 def show(ref: Ref, data_dir: DataDir = None) -> None:
-    """Print an artifact's manifest (what made it) and metrics (its headline numbers)."""
+    """Print an artifact's manifest (what made it, the software versions included) and metrics (its
+    headline numbers); warn when the installed versions differ from those it was made with."""
     store = get_store(data_dir)
     art = store.resolve(ref, flag="REF")
     manifest = dict(art.manifest)
@@ -50,6 +52,10 @@ def show(ref: Ref, data_dir: DataDir = None) -> None:
     manifest["names"] = store.names_of(art.id)
     manifest["path"] = str(art.path)
     out.print_json(json.dumps({"manifest": manifest, "metrics": art.metrics}, default=str))
+    changed = provenance.differences(manifest.get("software"))
+    if changed:
+        warn("made with " + ", ".join(f"{k} {was}" for k, (was, _) in changed.items()) + "; this environment has "
+             + ", ".join(f"{k} {now}" for k, (_, now) in changed.items()))
 
 
 @app.command("verify", rich_help_panel=STORE)
