@@ -14,7 +14,7 @@ import numpy as np
 
 def main() -> None:
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert
+    from savla_cli.sim.expert import ScriptedExpert
     from savla_cli.specs import parse_indices
     from stages.collect import demo_layout, episode_seed
 
@@ -23,7 +23,7 @@ def main() -> None:
     ap.add_argument("--attempts", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    expert = PickPlaceExpert()
+    expert = ScriptedExpert()
     rows = []
     for spec in args.specs:
         suite, tasks = spec.split(":")

@@ -6,7 +6,7 @@ state and render both 128 px cameras through the env's own renderer, storing ima
 as LIBERO does. Init layouts: LIBERO's placement sampler after a HARD reset (a soft reset
 misplaces objects that start on fixtures) plus a widened perturbation, never within 1 cm of one
 of LIBERO's 50 fixed init states, which savla keeps for evaluation (`demo_layout`,
-`savla_cli.sim.expert.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
+`savla_cli.sim.layouts.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
 at the first unfinished task (a task file half-written when it stopped is dropped and redone).
 """
 
@@ -41,7 +41,7 @@ def demo_layout(env, seed: int, *, radius: float = 0.03) -> float:
     placed on fixtures (a bowl on the stove or cabinet, in the drawer), which then land tens of
     cm from where they belong (~0.25-0.4 m from every fixed init state, measured on Spatial 4
     and 7). `perturb_layout` refuses such layouts."""
-    from savla_cli.sim.expert import perturb_layout
+    from savla_cli.sim.layouts import perturb_layout
 
     np.random.seed(seed % (2**32))  # LIBERO's placement sampler draws from the global np.random
     env.reset()
@@ -52,10 +52,10 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
                    radius: float, progress=None) -> tuple[list[dict], dict]:
     """Pass 1: successful expert episodes (states, actions, model XML), no renderer."""
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert
+    from savla_cli.sim.expert import ScriptedExpert
 
     env = make_env(suite, task_index, render=False, hard_reset=True)
-    expert = PickPlaceExpert()
+    expert = ScriptedExpert()
     kept, reasons, attempts = [], Counter(), 0
     t0 = time.time()
     try:

@@ -1,0 +1,2 @@
+"""stub"""
+def is_knob(env, name): return False

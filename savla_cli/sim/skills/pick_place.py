@@ -1,0 +1,289 @@
+"""Pick and place: grasp a movable object and put it in or on a target (an object, a fixture or
+a region site), for In/On sub-goals whose object the hand can grasp.
+
+Grasps: candidates (hand yaw, whole-object or rim grasp, open or pre-shaped fingers) are ranked
+by how much of the gripper's collision volume, swept down to the grasp, would enter other
+objects or fixtures (a bowl in an open drawer needs the fingers pre-closed to fit between the
+bowl and the drawer walls). A grasp counts when both fingers touch the object after closing and
+after a short lift that raised it; on a miss the hand opens, rises and tries the next candidate
+(`ExpertConfig.grasp_tries`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from savla_cli.geometry import rz
+from savla_cli.sim.env import LiberoEnv
+from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
+from savla_cli.sim.skills.drawer import Drawer, is_drawer
+from savla_cli.sim.skills.scene import Body, finger_geoms, obstacle_boxes, scene_bodies, touching
+
+OPENING = 0.066  # widest object (m) the 7.7 cm Panda opening grasps with margin
+RIM_OPENING = 0.045  # pad-to-pad opening (m) a rim grasp pre-shapes to, for tight spots
+RIM_MIN_HEIGHT = 0.035  # an object flatter than this (m) has no rim to pinch
+
+
+def _box_points(lo: np.ndarray, hi: np.ndarray, step: float = 0.012) -> np.ndarray:
+    """Points on the surface of the axis-aligned box [lo, hi], about `step` apart."""
+    axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / step)) + 1)) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    on_face = np.any(np.isclose(grid, lo) | np.isclose(grid, hi), -1)
+    return grid[on_face]
+
+
+class HandModel:
+    """The gripper's collision volume as points in the grip-site frame (fingers open), measured
+    from the sim: the hand box and the two finger boxes, the latter movable along the closing
+    axis (site x) for a pre-shaped opening."""
+
+    def __init__(self, env: LiberoEnv, R_site_home: np.ndarray):
+        m, d = env.sim.model._model, env.sim.data._data
+        robot = env.raw.env.robots[0]
+        site = robot.eef_site_id
+        p, Rs = d.site_xpos[site], d.site_xmat[site].reshape(3, 3)
+        self.R_site = R_site_home.copy()  # the grip-site frame of the hand pointing down
+        finger_ids = finger_geoms(env)
+        signs = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=float)
+        self.hand, self.fingers = [], [[], []]
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            name = m.body(body).name
+            if not name.startswith(robot.gripper.naming_prefix) or not (m.geom_contype[g] or m.geom_conaffinity[g]):
+                continue
+            R = d.geom_xmat[g].reshape(3, 3)
+            corners = (d.geom_xpos[g] + (m.geom_aabb[g][:3] + signs * m.geom_aabb[g][3:]) @ R.T - p) @ Rs
+            box = (corners.min(0), corners.max(0))
+            for k in (0, 1):
+                if g in finger_ids[k]:
+                    self.fingers[k].append(box)
+                    break
+            else:
+                self.hand.append(box)
+        q = env.robot_arrays()["gripper_qpos"]
+        self.opening = float(abs(q[0] - q[1]))  # pad-to-pad opening (m) when open
+
+    def points(self, opening: float | None, sweep: float) -> np.ndarray:
+        """Site-frame points of the hand and fingers (closed to `opening`, None = open), each box
+        swept up by `sweep` (m; site -z is world up) to cover the vertical descent."""
+        shift = 0.0 if opening is None else max(0.0, (self.opening - opening) / 2)
+        out = []
+        for boxes, sign in ((self.hand, 0.0), (self.fingers[0], None), (self.fingers[1], None)):
+            for lo, hi in boxes:
+                lo, hi = lo.copy(), hi.copy()
+                if sign is None:  # move the finger towards the centre along x
+                    dx = -shift if (lo[0] + hi[0]) > 0 else shift
+                    lo[0] += dx
+                    hi[0] += dx
+                lo[2] -= sweep
+                out.append(_box_points(lo, hi))
+        return np.concatenate(out)
+
+
+def _collisions(points_world: np.ndarray, boxes) -> int:
+    """Number of points inside any of the oriented boxes."""
+    c, R, h = boxes
+    centre, radius = points_world.mean(0), np.linalg.norm(np.ptp(points_world, 0)) / 2
+    near = np.linalg.norm(c - centre, axis=-1) <= radius + np.linalg.norm(h, axis=-1)
+    c, R, h = c[near], R[near], h[near]
+    if not len(c):
+        return 0
+    local = np.einsum("pbi,bij->pbj", points_world[:, None, :] - c[None], R)
+    return int(np.any(np.all(np.abs(local) <= h[None], -1), -1).sum())
+
+
+def graspable(obj: Body) -> bool:
+    """Whether some hand yaw fits the object in the opening, or it is tall enough to pinch
+    its rim; a wide, flat object (a plate) is pushed instead."""
+    pts = obj.corners()
+    lo, hi = obj.aabb()
+    scan = np.radians(np.arange(-90, 90, 5))
+    narrowest = min(np.ptp(pts[:, :2] @ rz(a)[:2, 1]) for a in scan)
+    return narrowest <= OPENING or hi[2] - lo[2] >= RIM_MIN_HEIGHT
+
+
+def _grasp_candidates(obj: Body, others: list[Body], eef: np.ndarray, hand: HandModel) -> list[tuple]:
+    """Grasp candidates (score, phi, grip-site point, rim?, opening) best first: the fingers
+    close along u = Rz(phi) y; an object that fits the opening is grasped across its middle,
+    otherwise by its rim on either side, open or pre-shaped to RIM_OPENING. The score counts
+    points of the hand's volume, swept 8 cm up from the grasp, inside other objects' and
+    fixtures' collision boxes, then prefers whole-object grasps, the open hand, small turns and
+    the rim side nearer the hand."""
+    lo, hi = obj.aabb()
+    size = hi - lo
+    centre = obj.pos.copy()
+    centre[:2] = (lo[:2] + hi[:2]) / 2
+    pts = obj.corners()
+    boxes = obstacle_boxes(others)
+    clouds = {o: hand.points(o, 0.08) for o in (None, RIM_OPENING)}
+    # the listed turns, plus the one that closes the fingers across the object's narrowest width
+    scan = np.radians(np.arange(-90, 90, 5))
+    narrow = scan[int(np.argmin([np.ptp(pts[:, :2] @ rz(a)[:2, 1]) for a in scan]))]
+    phis = np.radians([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75, 90])
+    if np.min(np.abs(np.angle(np.exp(2j * (phis - narrow))))) > np.radians(10):
+        phis = np.append(phis, narrow)
+    out = []
+    for phi in phis:
+        u = rz(phi)[:2, 1]
+        w = np.array([-u[1], u[0]])
+        width = np.ptp(pts[:, :2] @ u)
+        rim = width > OPENING
+        if rim and (np.ptp(pts[:, :2] @ w) <= OPENING or size[2] < RIM_MIN_HEIGHT):
+            continue  # turning the hand would fit it, or too flat to have a rim to pinch
+        R_site = rz(phi) @ hand.R_site  # the hand turns with R_hold = Rz(phi) R_start
+        for side in ((1.0, -1.0) if rim else (0.0,)):
+            for opening in ((None, RIM_OPENING) if rim else (None,)):
+                g = centre.copy()
+                if rim:
+                    g[:2] += side * (width / 2 - 0.012) * u
+                    g[2] = hi[2] - 0.02
+                else:
+                    g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+                hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
+                score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]))
+                out.append((score, phi, g, rim, opening))
+    if not out:  # nothing fits and nothing has a rim: pinch it across the narrowest width
+        g = centre.copy()
+        g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+        out.append(((0, False, False, 0.0, 0.0), narrow, g, False, None))
+    out.sort(key=lambda c: c[0])
+    return out
+
+
+def grasp(ctl: Controller, obj: Body) -> Outcome:
+    """Grasp `obj` and lift it 8 cm. The fingers close along u = Rz(phi) y; phi is chosen so the
+    object fits the opening (or, if nothing fits, its rim is pinched) and the 20 cm palm clears
+    its neighbours. A grasp is checked by finger contacts (both fingers touching the object)
+    after closing and after a short lift that must raise it; on a miss the hand opens, rises
+    and tries the next candidate, recomputed from the object's current pose. The hand turns
+    from ctl.R_home (pointing down) by phi and stays so, closed; info["grasp_tries"] traces
+    every attempt."""
+    env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
+    others = [b for b in scene_bodies(env) if b.name != obj.name]
+    fingers = finger_geoms(env)
+    hand = HandModel(env, ctl.R_site_home)
+    R_start = ctl.R_home
+    trace = []
+    for attempt in range(cfg.grasp_tries):
+        if ctl.out_of_steps:
+            break
+        eef = ctl.eef
+        lo, hi = obj.aabb()
+        cands = _grasp_candidates(obj, others, eef, hand)
+        score, phi, g, rim, opening = cands[min(attempt, len(cands) - 1)]
+        ctl.R_hold = rz(phi) @ R_start
+        g = g.copy()
+        g[:2] += rng.normal(0, cfg.jitter, 2)
+        clear = max(hi[2], eef[2] - 0.25) + 0.08
+        above = lambda: np.array([g[0], g[1], max(clear, g[2] + 0.10)])  # noqa: E731
+        grip = GRIP_OPEN
+        if attempt:
+            ctl.hold(grip, 6)
+        ctl.move(lambda: np.array([eef[0], eef[1], max(eef[2], above()[2])]), grip, max_steps=30)
+        ctl.move(above, grip, tol=0.008)
+        if opening is not None:  # pre-shape: close to the opening, then hold the fingers
+            for _ in range(8):
+                q = env.robot_arrays()["gripper_qpos"]
+                if abs(q[0] - q[1]) <= opening:
+                    break
+                ctl.act(above(), GRIP_CLOSE)
+            grip = 0.0
+        ctl.move(lambda: g, grip, tol=0.005, max_steps=60)
+        reached = ctl.eef
+        grip = GRIP_CLOSE
+        ctl.hold(grip, 12)
+        touch = touching(env, fingers, obj)
+        z0 = obj.aabb()[0][2]
+        lift = ctl.eef + np.array([0, 0, 0.08])
+        ctl.move(lambda: lift, grip, tol=0.01, max_steps=30)
+        rose = obj.aabb()[0][2] - z0
+        trace.append({"phi_deg": round(float(np.degrees(phi)), 1), "rim": bool(rim), "opening": opening,
+                      "hits": score[0],
+                      "grasp": np.round(g, 4).tolist(), "reached": np.round(reached, 4).tolist(),
+                      "touch": touch, "touch_lifted": touching(env, fingers, obj), "rose": round(float(rose), 4)})
+        if all(touch) and all(touching(env, fingers, obj)) and rose > 0.03:
+            return Outcome(True, "ok", {"grasp_tries": trace})
+        grip = GRIP_OPEN
+        ctl.hold(grip, 6)
+        up = ctl.eef + np.array([0, 0, 0.06])
+        ctl.move(lambda: up, grip, tol=0.01, max_steps=15)
+    return Outcome(False, "grasp missed", {"grasp_tries": trace})
+
+
+def place(ctl: Controller, obj: Body, pred: str, target_name: str, done) -> Outcome:
+    """Carry the held `obj` (its origin over the target, its bottom above the holder), lower it
+    and release. `done()` is the sub-goal's predicate ("in"/"on" `pred` of obj and target)."""
+    env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
+    raw = env.raw.env
+    site_target = target_name in raw.object_sites_dict
+    if site_target:
+        parent = getattr(raw.object_sites_dict[target_name], "parent_name", None)
+        holder = Body(env, parent) if parent in {**raw.objects_dict, **raw.fixtures_dict} else None
+    else:
+        holder = Body(env, target_name)
+
+    into_drawer = Drawer.of_region(env, target_name) if pred == "in" and is_drawer(env, target_name) else None
+
+    def target_xy() -> np.ndarray:
+        if into_drawer is not None:
+            return into_drawer.drop_point(target_name)[:2]
+        return env.site_pos(target_name)[:2] if site_target else holder.pos[:2]
+
+    grip = GRIP_CLOSE
+    t_lo, t_hi = holder.aabb() if holder is not None else (None, None)
+    target_top = t_hi[2] if holder is not None else env.site_pos(target_name)[2]
+    obj_lo, _ = obj.aabb()
+    eef_now = ctl.eef
+    grip_to_bottom = eef_now[2] - obj_lo[2]
+    offset = eef_now[:2] - obj.pos[:2]  # grip site relative to the object's origin
+    jit = rng.normal(0, cfg.jitter, 2)
+    carry_z = max(target_top, obj_lo[2]) + 0.04 + grip_to_bottom
+    carry_z = max(carry_z, eef_now[2])
+
+    def over_target(z):
+        return lambda: np.concatenate([target_xy() + offset + jit, [z]])
+
+    if into_drawer is not None:  # out from under the open drawer first, then up and over its front
+        d = into_drawer.opening
+        shift = max(0.0, into_drawer.reach_out() + 0.02 - float(np.min(obj.corners() @ d)))
+        eef_now = eef_now + shift * np.array([d[0], d[1], 0.0])
+        ctl.move(lambda: eef_now, grip, tol=0.01, max_steps=40)
+    ctl.move(lambda: np.array([eef_now[0], eef_now[1], carry_z]), grip, tol=0.01, max_steps=40)
+    ctl.move(over_target(carry_z), grip, tol=0.006, max_steps=100)
+    if into_drawer is not None:  # its region's centre lies 3 cm above the drawer's floor
+        release_bottom = into_drawer.drop_point(target_name)[2] + 0.015
+    elif pred == "in" and site_target:
+        release_bottom = max(env.site_pos(target_name)[2], (t_lo[2] if holder is not None else -1)) + 0.03
+    elif site_target:  # a region on a fixture (a stove plate, a rack's cradle): its own height
+        release_bottom = env.site_pos(target_name)[2] + 0.015
+    else:
+        release_bottom = target_top + 0.01
+    ctl.move(over_target(release_bottom + grip_to_bottom), grip, tol=0.006, max_steps=60)
+    grip = GRIP_OPEN
+    ctl.hold(grip, 8)
+    up = ctl.eef + np.array([0, 0, 0.08])
+    reached = False
+    for _ in range(30):
+        ctl.act(up, grip)
+        if done():
+            reached = True
+            break
+    if not reached:
+        ctl.hold(grip, 10)
+        reached = done()
+    if not reached:
+        return Outcome(False, "not placed")
+    ctl.hold(grip, cfg.settle_after_success)
+    if not done():
+        return Outcome(False, "undone after release")
+    return Outcome(True)
+
+
+def pick_place(ctl: Controller, obj_name: str, pred: str, target_name: str, done) -> Outcome:
+    """The whole skill: `grasp`, then `place`; info carries the grasp trace."""
+    obj = Body(ctl.env, obj_name)
+    got = grasp(ctl, obj)
+    if not got.ok:
+        return got
+    put = place(ctl, obj, pred, target_name, done)
+    return Outcome(put.ok, put.reason, got.info)
