@@ -1,0 +1,66 @@
+"""The scripted expert's skills in the real LIBERO scenes (slow: each runs the simulator).
+
+One scripted success per skill the LIBERO-Goal tasks added (drawer, drawer then pick-place,
+push, knob), each checked by LIBERO's own predicates, and the pick-and-place demos of the tasks
+covered before them pinned to the actions they had (same seed, same layout, same actions).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
+
+pytestmark = pytest.mark.slow
+
+
+def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: int | None = None):
+    """The expert on a fixed init state or on `collect`'s demo layout of episode `attempt` (seed 0)."""
+    from savla_cli.sim import make_env
+    from savla_cli.sim.expert import ScriptedExpert, plan
+    from stages.collect import demo_layout, episode_seed
+
+    env = make_env(suite, task, render=False, hard_reset=True, init_state=init_state)
+    try:
+        seed = 0
+        if attempt is not None:
+            seed = episode_seed(0, task, attempt)
+            demo_layout(env, seed)
+        stages = plan(env)
+        ep = ScriptedExpert().rollout(env, seed=seed)
+        return ep, stages, env.check_success()
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task,skills", [
+    (0, ["open_drawer"]),  # open the middle drawer of the cabinet
+    (3, ["open_drawer", "pick_place"]),  # open the top drawer and put the bowl inside
+    (5, ["push"]),  # push the plate to the front of the stove
+    (7, ["turn_on"]),  # turn on the stove
+])
+def test_goal_task_skill_succeeds_by_the_env_check(task, skills):
+    ep, stages, success = _rollout("libero_goal", task, init_state=0)
+    assert [s.skill for s in stages] == skills
+    assert ep.success and success, ep.reason
+    assert ep.actions.shape == (ep.steps, 7) and ep.states.shape[0] == ep.steps
+
+
+def test_every_goal_task_is_covered_and_libero_10_is_not_yet():
+    from savla_cli.sim.expert import covered
+
+    assert all(covered("libero_goal", t) for t in range(10))
+    assert not covered("libero_10", 0)
+
+
+@pytest.mark.parametrize("suite,task,steps,action_sum", [
+    # recorded with the single pick-and-place expert before the skills were split out
+    ("libero_object", 0, 119, [15.782197, 16.807634, -7.491261, 0.454018, 0.548269, -0.050691, 29.0]),
+    ("libero_spatial", 4, 311, [10.934824, 17.816334, -24.579383, -1.029863, -2.582019, 13.060893, 3.0]),
+])
+def test_pick_place_demos_are_unchanged(suite, task, steps, action_sum):
+    ep, stages, _ = _rollout(suite, task, attempt=0)
+    assert [s.skill for s in stages] == ["pick_place"]
+    assert ep.success and ep.steps == steps
+    np.testing.assert_allclose(ep.actions.sum(0), action_sum, atol=1e-5)
