@@ -171,9 +171,6 @@ def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_ste
             reason = "no free side to push from"
             break
         u, end, tilt = leg
-        import os
-        if os.environ.get("PUSHDBG"):
-            print("  leg", len(ctl.actions), "plate", obj.pos[:2].round(3), "u", u.round(2), "end", end.round(3), "tilt", tilt)
         legs += 1
         ctl.R_hold = _pusher_frame(ctl, u, tilt)
         behind = pusher.site(obj.pos[:2], u, tilt, back=SET_BACK)
@@ -181,14 +178,6 @@ def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_ste
         ctl.move(lambda: np.array([*behind[:2], pusher.z_clear]), GRIP_OPEN, tol=0.01)
         ctl.move(lambda: behind, GRIP_OPEN, tol=0.006, max_steps=40)
         moved = (len(ctl.actions), obj.pos[:2].copy())
-        if os.environ.get("PUSHDBG"):
-            print("   set down: goal", behind.round(3), "eef", ctl.eef.round(3), "turn err", round(ctl.turn_error(), 3))
-            m, d = ctl.env.sim.model._model, ctl.env.sim.data._data
-            print("     joints", ctl.env.robot_arrays()["joint_pos"].round(2), "limits", [tuple(m.jnt_range[j].round(2)) for j in range(7)])
-            for i in range(d.ncon):
-                c = d.contact[i]; b1 = m.body(m.geom_bodyid[c.geom1]).name; b2 = m.body(m.geom_bodyid[c.geom2]).name
-                if ("robot" in b1 or "gripper" in b1) != ("robot" in b2 or "gripper" in b2):
-                    print("     contact", b1, m.geom(c.geom1).name, "|", b2, m.geom(c.geom2).name, round(float(c.dist), 4))
         while len(ctl.actions) - start < max_steps and not ctl.out_of_steps:
             p = obj.pos[:2]
             e = end - p
