@@ -180,20 +180,20 @@ def run(store: Store, *, suite: str, tasks: list[int], demos_per_task: int, seed
     """`workers` processes collect whole tasks side by side (an execution knob: each task's demos
     are a function of (seed, task) alone, so the artifact is the same at any count)."""
     from savla_cli.sim.env import task_info
-    from savla_cli.sim.expert import covered
+    from savla_cli.sim.expert import covered, expert_tag
 
     infos = [task_info(suite, t) for t in tasks]
     missing = [t for t in tasks if not covered(suite, t)]
     if missing:
         raise UserError(f"--tasks: the scripted expert does not cover {suite} task(s) "
-                        f"{','.join(map(str, missing))} (not a single pick-and-place)")
+                        f"{','.join(map(str, missing))}")
     if demos_per_task < 1:
         raise UserError("--demos-per-task: must be at least 1")
     if workers < 1:
         raise UserError("--workers: must be at least 1")
     params = {"suite": suite, "tasks": list(tasks), "demos_per_task": demos_per_task, "seed": seed,
               "image_size": image_size, "layout_radius": radius, "max_attempts_per_demo": max_attempts_per_demo,
-              "expert": "pick-place-v2"}
+              "expert": expert_tag(suite, tasks)}
     max_attempts = int(np.ceil(max_attempts_per_demo * demos_per_task)) + 2
     kw = {"demos_per_task": demos_per_task, "seed": seed, "max_attempts": max_attempts, "radius": radius,
           "image_size": image_size}

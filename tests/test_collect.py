@@ -12,13 +12,26 @@ from savla_cli.errors import UserError  # noqa: E402
 from savla_cli.store import Store  # noqa: E402
 
 
-def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path):
+def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path, monkeypatch):
+    from savla_cli.sim import expert
     from stages import collect
 
+    monkeypatch.setitem(expert.COVERED, "libero_goal", (1, 2))
     with pytest.raises(UserError, match="does not cover libero_goal task"):
         collect.run(Store(tmp_path), suite="libero_goal", tasks=[0], demos_per_task=1)
     with pytest.raises(UserError, match="unknown suite"):
         collect.run(Store(tmp_path), suite="libero_nope", tasks=[0], demos_per_task=1)
+
+
+def test_the_expert_tag_keeps_the_pick_place_artifact_ids():
+    """Tasks the pick-and-place expert made before the skills keep collect's params (same demos,
+    bench/expert_equality.py); any other task gets the skills' tag."""
+    from savla_cli.sim.expert import covered, expert_tag
+
+    assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [3]) == "pick-place-v2"
+    assert expert_tag("libero_goal", [1, 2, 4, 6, 8, 9]) == "pick-place-v2"
+    assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v1"
+    assert all(covered(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in range(10))
 
 
 @pytest.mark.slow

@@ -25,15 +25,25 @@ from savla_cli.sim.skills.scene import Body
 
 # Tasks whose demos the expert has been measured to make (bench/collect.py; docs/facts.md).
 COVERED = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
-           "libero_goal": tuple(range(10))}
+           "libero_goal": tuple(range(10)), "libero_10": tuple(range(10))}
+# Tasks the single pick-and-place expert made before the skills: their demos are unchanged
+# (bench/expert_equality.py), so `collect` keeps their artifact ids (its "expert" tag).
+PICK_PLACE_V2 = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
+                 "libero_goal": (1, 2, 4, 6, 8, 9)}
 # Steps a skill may record past its stage's budget (its closing holds), kept clear of the horizon.
 HORIZON_SLACK = 60
 
-__all__ = ["COVERED", "Episode", "ExpertConfig", "ScriptedExpert", "Stage", "covered", "plan"]
+__all__ = ["COVERED", "Episode", "ExpertConfig", "ScriptedExpert", "Stage", "covered", "expert_tag", "plan"]
 
 
 def covered(suite: str, task_index: int) -> bool:
     return task_index in COVERED.get(suite, ())
+
+
+def expert_tag(suite: str, tasks) -> str:
+    """`collect`'s "expert" param: the old tag while every task is one the pick-and-place
+    expert made (same demos, same artifact ids), the skills' tag otherwise."""
+    return "pick-place-v2" if all(t in PICK_PLACE_V2.get(suite, ()) for t in tasks) else "skills-v1"
 
 
 @dataclass
@@ -69,11 +79,30 @@ class NotCovered(ValueError):
     """A goal atom no skill reaches."""
 
 
+def _container(name: str, env: LiberoEnv) -> str:
+    """The object or fixture a region belongs to (a region's parent), or the name itself."""
+    site = env.raw.env.object_sites_dict.get(name)
+    return getattr(site, "parent_name", None) or name
+
+
+def _ordered(atoms: list[tuple[str, ...]], env: LiberoEnv) -> list[tuple[str, ...]]:
+    """The goal atoms in BDDL order, except that closing something comes after every In/On
+    whose target it holds ("put the bowl in the drawer and close it": BDDL lists Close first);
+    a Close that holds nothing put in goes last."""
+    closes = [a for a in atoms if a[0] == "close" and len(a) == 2]
+    out = [a for a in atoms if a not in closes]
+    for c in closes:
+        into = [i for i, a in enumerate(out) if a[0] in ("in", "on") and len(a) == 3
+                and c[1] in (a[2], _container(a[2], env))]
+        out.insert(into[-1] + 1 if into else len(out), c)
+    return out
+
+
 def plan(env: LiberoEnv) -> list[Stage]:
     """The stages of the env's task, from its BDDL goal and the scene as it is now."""
     raw = env.raw.env
     stages: list[Stage] = []
-    for atom in env.goal_atoms():
+    for atom in _ordered(env.goal_atoms(), env):
         pred = atom[0]
         if pred in ("in", "on") and len(atom) == 3:
             if drawer.is_drawer(env, atom[2]) and not env.check_predicate(("open", atom[2])):
