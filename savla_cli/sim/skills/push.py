@@ -1,36 +1,28 @@
 """Pushing: slide a movable object over the table to a point, for On sub-goals of a table region
-whose object the hand cannot grasp (a plate: wider than the opening, too flat for a rim).
+whose object the hand cannot grasp (a plate: wider than the opening, too flat for a rim grasp).
 
-The open hand, pointing down, cups the object's back between its two fingertips, a few mm
-above the table (two contacts 8 cm apart: the object cannot slip out sideways), and walks
-it along a path of straight legs. A leg starts where the hand can set down behind the object
-without touching anything else (the hand may lean forward, palm over the object, to clear a
-cabinet behind it); the path keeps the object off the fixtures and shoves other objects as
-little as it can. Closed loop: every step the hand's goal is the cup's place behind the object
-for the leg's direction, a little ahead, so the object's drift is taken up as it goes.
+A plate is a thin base inside a raised rim (LIBERO's plate: a 6 cm base box in a ring of rim
+boxes, 1.9 cm tall, 11 g). Pushing it, from outside or from inside the rim, tips it (the
+fingers ride over the rim), so the hand pinches the rim instead, on the side nearest it, the
+fingers closing radially (one inside the rim, one outside) 9 mm above the plate's bottom, and
+slides the plate over the table, the pinched side raised 3 mm, its far side still resting.
+The path is straight to the region or through one waypoint of a 3 cm grid, whichever keeps
+the footprint off the fixtures and shoves other objects least.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.geometry import axis_angle_to_matrix, rz
+from savla_cli.geometry import rz
 from savla_cli.sim.env import LiberoEnv
-from savla_cli.sim.skills.control import GRIP_OPEN, Controller, Outcome
-from savla_cli.sim.skills.pick_place import _collisions
-from savla_cli.sim.skills.scene import Body, hand_volume, obstacle_boxes, scene_bodies
+from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
+from savla_cli.sim.skills.scene import Body, finger_geoms, scene_bodies, touching
 
 TIP_BELOW_SITE = 0.0092  # (m) the fingertips' lowest point below the grip site
-CUP = 0.08  # (m) pad-to-pad opening of the cupping hand (fully open)
-PUSH_HEIGHT = 0.007  # (m) fingertips above the object's bottom while pushing
-LEAD = 0.015  # (m) how far ahead of the cup's place the hand's goal lies
-SET_BACK = 0.012  # (m) the hand sets down this far behind its cup, then moves in
-OFF_CUP = 0.025  # (m) distance from the cup's place at which the hand sets down again
-SPEED = 0.5  # position action limit while pushing
-MAX_LEGS = 6
-TILTS_DEG = (0.0, 15.0, 30.0)  # leans of the hand tried, palm forward over the object
-MAX_PLANS = 40  # fixture-free paths whose set-downs a plan checks before it gives up
-STUCK_STEPS = 15  # pushing steps without the object moving 3 mm that end a leg
+RIM_PINCH = 0.004  # (m) fingertips above the object's bottom as they pinch its rim (plate rim: 1.9 cm)
+LIFT = 0.003  # (m) the pinched rim is raised this much while sliding (the far side still rests)
+SPEED = 0.4  # position action limit while sliding
 
 
 def pushable_to(env: LiberoEnv, target: str) -> bool:
@@ -43,33 +35,6 @@ def pushable_to(env: LiberoEnv, target: str) -> bool:
 def _footprint(obj: Body) -> float:
     """Radius (m) of the disc about the object's origin that holds its footprint."""
     return float(np.max(np.linalg.norm(obj.corners()[:, :2] - obj.pos[:2], axis=-1)))
-
-
-def _cup_back(obj: Body) -> float:
-    """How far (m) behind the object's origin the grip site sits when the fingertips, CUP
-    apart, touch its edge (a disc of the footprint's radius)."""
-    r = _footprint(obj)
-    return float(np.sqrt(max(r**2 - (CUP / 2) ** 2, 0.0)))
-
-
-def _pusher_frame(ctl: Controller, u: np.ndarray, tilt_deg: float = 0.0) -> np.ndarray:
-    """Hand orientation (R_hold): pointing down with the closing axis across u (of the two
-    turns the smaller), then leant forward by `tilt_deg` (palm over the object; the
-    fingertips stay where they push)."""
-    phi = (float(np.arctan2(u[1], u[0])) + np.pi / 2) % np.pi - np.pi / 2
-    R = rz(phi) @ ctl.R_home
-    if tilt_deg:
-        w = np.array([-u[1], u[0], 0.0])  # horizontal, across u
-        for sign in (1.0, -1.0):
-            R_t = axis_angle_to_matrix(sign * np.radians(tilt_deg) * w) @ R
-            if (R_t @ ctl.site_in_hand)[:2, 2] @ u < 0:  # fingers point back, palm leans forward
-                return R_t
-    return R
-
-
-def _swept(points: np.ndarray, rise: float, step: float = 0.01) -> np.ndarray:
-    """Site-frame points copied upwards (site -z) every `step` up to `rise` (m)."""
-    return np.concatenate([points - np.array([0.0, 0.0, h]) for h in np.arange(0.0, rise + step, step)])
 
 
 def _in_the_way(obj: Body, bodies: list[Body], start: np.ndarray, end: np.ndarray, margin: float = 0.01) -> float:
@@ -90,117 +55,116 @@ def _in_the_way(obj: Body, bodies: list[Body], start: np.ndarray, end: np.ndarra
     return depth
 
 
-class _Pusher:
-    """The cupping hand for one object: where it sets down and whether it fits there."""
-
-    def __init__(self, ctl: Controller, obj: Body):
-        self.ctl, self.obj = ctl, obj
-        lo, hi = obj.aabb()
-        self.z_push = lo[2] + PUSH_HEIGHT + TIP_BELOW_SITE  # grip-site height while pushing
-        self.z_clear = hi[2] + 0.05 + TIP_BELOW_SITE
-        others = [b for b in scene_bodies(ctl.env) if b.name != obj.name]
-        self.movable = [b for b in others if b.name in ctl.env.raw.env.objects_dict]
-        self.fixtures = [b for b in others if b.name not in ctl.env.raw.env.objects_dict]
-        self.boxes = obstacle_boxes(others)
-        self.cloud = _swept(hand_volume(ctl.env, opening=CUP, step=0.012), self.z_clear - self.z_push)
-
-    def site(self, at: np.ndarray, u: np.ndarray, tilt: float, back: float = 0.0) -> np.ndarray:
-        """Grip-site goal (3,) cupping the object (origin at `at`) to push along u, `back` m behind."""
-        tip = np.append(at - u * (_cup_back(self.obj) + back), self.z_push - TIP_BELOW_SITE)
-        return tip - (_pusher_frame(self.ctl, u, tilt) @ self.ctl.site_in_hand)[:, 2] * TIP_BELOW_SITE
-
-    def set_down_tilt(self, at: np.ndarray, u: np.ndarray) -> float | None:
-        """The smallest lean of TILTS_DEG at which the hand, set down SET_BACK behind its cup
-        and swept up to the clearance height, enters no other body; None if none."""
-        for tilt in TILTS_DEG:
-            R_site = _pusher_frame(self.ctl, u, tilt) @ self.ctl.site_in_hand
-            if not _collisions(self.site(at, u, tilt, back=SET_BACK) + self.cloud @ R_site.T, self.boxes):
-                return tilt
-        return None
-
-    def plan(self, goal_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """The next leg (direction u, its end, the hand's lean) of the best path to the goal:
-        straight, or through a waypoint of a 3 cm grid round the object and goal. A path keeps
-        the object's footprint off the fixtures and lets the hand set down behind it for each
-        leg; of those the one that shoves other objects least deep (5 mm steps), then the
-        shortest. None if none is found."""
-        obj = self.obj
-        p = obj.pos[:2]
-
-        def unit(v):
-            return v / max(np.linalg.norm(v), 1e-9)
-
-        lo, hi = np.minimum(p, goal_xy) - 0.12, np.maximum(p, goal_xy) + 0.12
-        grid = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.03), np.arange(lo[1], hi[1], 0.03), indexing="ij"),
-                        -1).reshape(-1, 2)
-        paths = []
-        if not _in_the_way(obj, self.fixtures, p, goal_xy):
-            paths.append((_in_the_way(obj, self.movable, p, goal_xy), float(np.linalg.norm(goal_xy - p)), None))
-        for via in grid:
-            if min(np.linalg.norm(via - p), np.linalg.norm(goal_xy - via)) < 0.03:
-                continue
-            if _in_the_way(obj, self.fixtures, p, via) or _in_the_way(obj, self.fixtures, via, goal_xy):
-                continue
-            shoved = _in_the_way(obj, self.movable, p, via) + _in_the_way(obj, self.movable, via, goal_xy)
-            paths.append((shoved, float(np.linalg.norm(via - p) + np.linalg.norm(goal_xy - via)), via))
-        paths.sort(key=lambda t: (round(t[0] / 0.005), t[1]))
-        for _, _, via in paths[:MAX_PLANS]:
-            first = goal_xy if via is None else via
-            tilt = self.set_down_tilt(p, unit(first - p))
-            if tilt is None:
-                continue
-            if via is not None and self.set_down_tilt(via, unit(goal_xy - via)) is None:
-                continue
-            return unit(first - p), first, tilt
-        return None
+def _path(env: LiberoEnv, obj: Body, goal_xy: np.ndarray) -> list[np.ndarray]:
+    """Waypoints (each (2,)) of the object's path to `goal_xy`: straight, or through one point of
+    a 3 cm grid round the object and the goal; of the paths that keep the footprint off the
+    fixtures, the one that shoves other objects least (5 mm steps), then the shortest."""
+    others = [b for b in scene_bodies(env) if b.name != obj.name]
+    movable = [b for b in others if b.name in env.raw.env.objects_dict]
+    fixtures = [b for b in others if b.name not in env.raw.env.objects_dict]
+    p = obj.pos[:2]
+    lo, hi = np.minimum(p, goal_xy) - 0.12, np.maximum(p, goal_xy) + 0.12
+    grid = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.03), np.arange(lo[1], hi[1], 0.03), indexing="ij"),
+                    -1).reshape(-1, 2)
+    paths = []
+    for via in [None, *grid]:
+        legs = [(p, goal_xy)] if via is None else [(p, via), (via, goal_xy)]
+        if via is not None and min(np.linalg.norm(via - p), np.linalg.norm(goal_xy - via)) < 0.03:
+            continue
+        blocked = sum(_in_the_way(obj, fixtures, a, b) for a, b in legs)
+        shoved = sum(_in_the_way(obj, movable, a, b) for a, b in legs)
+        length = sum(float(np.linalg.norm(b - a)) for a, b in legs)
+        paths.append((round(blocked / 0.005), round(shoved / 0.005), length, [b for _, b in legs]))
+    paths.sort(key=lambda t: t[:3])
+    return paths[0][3]
 
 
-def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_steps: int = 320) -> Outcome:
-    """Push `obj` until its origin lies within `tol` (m) of `goal_xy` (2,): plan a leg, set
-    down behind the object, push until it passes the leg's end (or stops moving, or leaves
-    the cup), lift, plan the next."""
-    pusher = _Pusher(ctl, obj)
-    legs, start, reason = 0, len(ctl.actions), "not pushed there"
-    while len(ctl.actions) - start < max_steps and not ctl.out_of_steps:
-        if np.linalg.norm(goal_xy - obj.pos[:2]) < tol:
+def _rim(obj: Body) -> tuple[float, float]:
+    """(radius, top height) of the object's rim: the collision boxes whose centres lie over
+    2 cm from its origin (LIBERO's plate: nine boxes in a ring about a base box)."""
+    d = obj.env.sim.data._data
+    c = obj.pos[:2]
+    r = [float(np.linalg.norm(d.geom_xpos[g][:2] - c)) for g in obj.geoms]
+    ring = [x for x in r if x > 0.02]
+    return (float(np.median(ring)) if ring else _footprint(obj)), float(obj.aabb()[1][2])
+
+
+def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_steps: int = 360) -> Outcome:
+    """Slide `obj` until its origin lies within `tol` (m) of `goal_xy` (2,): pinch its rim on
+    the side nearest the hand (closing radially, one finger inside the rim), slide it along
+    the path a few mm above the table, release and rise. A miss opens, rises and tries again."""
+    env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
+    fingers = finger_geoms(env)
+    start = len(ctl.actions)
+    trace = []
+
+    def unit(v):
+        return v / max(np.linalg.norm(v), 1e-9)
+
+    held = False
+    for attempt in range(cfg.grasp_tries):
+        if ctl.out_of_steps:
             break
-        if legs >= MAX_LEGS:
+        radius, top = _rim(obj)
+        lo = obj.aabb()[0]
+        side = unit(ctl.eef[:2] - obj.pos[:2]) if attempt == 0 else unit(rng.normal(size=2))
+        g = np.append(obj.pos[:2] + side * radius, lo[2] + RIM_PINCH + TIP_BELOW_SITE)
+        g[:2] += rng.normal(0, cfg.jitter / 2, 2) * 0.5
+        ctl.R_hold = rz((float(np.arctan2(side[1], side[0])) % np.pi) - np.pi / 2) @ ctl.R_home
+        above = np.append(g[:2], top + 0.06 + TIP_BELOW_SITE)
+        if attempt:
+            ctl.hold(GRIP_OPEN, 6)
+        ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], above[2])]), GRIP_OPEN, tol=0.01, max_steps=30)
+        ctl.move(lambda: above, GRIP_OPEN, tol=0.008)
+        for _ in range(30):
+            if ctl.turn_error() < 0.05:
+                break
+            ctl.act(above, GRIP_OPEN)
+        ctl.move(lambda: g, GRIP_OPEN, tol=0.004, max_steps=50)
+        ctl.hold(GRIP_CLOSE, 12)
+        touch = touching(env, fingers, obj)
+        trace.append({"grasp": np.round(g, 4).tolist(), "reached": np.round(ctl.eef, 4).tolist(), "touch": touch})
+        if all(touch):
+            held = True
             break
-        leg = pusher.plan(goal_xy)
-        if leg is None:
-            reason = "no free side to push from"
-            break
-        u, end, tilt = leg
-        legs += 1
-        ctl.R_hold = _pusher_frame(ctl, u, tilt)
-        behind = pusher.site(obj.pos[:2], u, tilt, back=SET_BACK)
-        ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], pusher.z_clear)]), GRIP_OPEN, tol=0.01, max_steps=30)
-        ctl.move(lambda: np.array([*behind[:2], pusher.z_clear]), GRIP_OPEN, tol=0.01)
-        ctl.move(lambda: behind, GRIP_OPEN, tol=0.006, max_steps=40)
-        moved = (len(ctl.actions), obj.pos[:2].copy())
+        ctl.hold(GRIP_OPEN, 6)
+        up = ctl.eef + np.array([0.0, 0.0, 0.06])
+        ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=15)
+    if not held:
+        return Outcome(False, "rim missed", {"rim_tries": trace})
+
+    waypoints = _path(env, obj, goal_xy)
+    z_slide = ctl.eef[2] + LIFT
+    for k, target in enumerate(waypoints):
+        last_leg = k == len(waypoints) - 1
+        stuck, last = 0, obj.pos[:2].copy()
         while len(ctl.actions) - start < max_steps and not ctl.out_of_steps:
             p = obj.pos[:2]
-            e = end - p
-            if np.linalg.norm(goal_xy - p) < tol or e @ u <= 0.005:
+            left = float(np.linalg.norm(target - p))
+            if np.linalg.norm(goal_xy - p) < tol * 0.5 or (not last_leg and left < 0.015):
                 break
-            w = e / np.linalg.norm(e)  # steer through the object's centre at the leg's end
-            cup = pusher.site(p, w, tilt)
-            if np.linalg.norm(p - moved[1]) > 0.003:
-                moved = (len(ctl.actions), p.copy())
-            if np.linalg.norm(ctl.eef - cup) > OFF_CUP + 0.02 or len(ctl.actions) - moved[0] > STUCK_STEPS:
+            # the hand moves the way the centre should (the plate may swivel about the pinch)
+            step = unit(target - p) * min(left, 0.03)
+            ctl.act(np.append(ctl.eef[:2] + step, z_slide), GRIP_CLOSE, speed=SPEED)
+            stuck = stuck + 1 if np.linalg.norm(obj.pos[:2] - last) < 2e-4 else 0
+            last = obj.pos[:2].copy()
+            if stuck > 30:
                 break
-            ctl.act(cup + np.append(w * LEAD, 0.0), GRIP_OPEN, speed=SPEED)
-        ctl.move(lambda: np.array([*ctl.eef[:2], pusher.z_clear]), GRIP_OPEN, tol=0.01, max_steps=30)
+    ctl.hold(GRIP_OPEN, 8)
+    up = ctl.eef + np.array([0.0, 0.0, 0.08])
+    ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
     dist = float(np.linalg.norm(goal_xy - obj.pos[:2]))
     ok = dist < tol
-    return Outcome(ok, "ok" if ok else reason, {"push_legs": legs, "push_left_m": round(dist, 4)})
+    return Outcome(ok, "ok" if ok else "not pushed there",
+                   {"rim_tries": trace, "push_path": [np.round(w, 3).tolist() for w in waypoints],
+                    "push_left_m": round(dist, 4)})
 
 
 def _aim(env: LiberoEnv, obj: Body, region: str) -> np.ndarray:
-    """The point of the region's inner part (80 % of its half sizes) where the object's
-    footprint keeps clearest of other movable objects (up to 2 cm), nearest the centre."""
+    """The point of the region's inner part (half its half sizes) where the object's footprint
+    keeps clearest of other movable objects (up to 2 cm), nearest the centre."""
     site = env.raw.env.object_sites_dict[region]
-    half = np.asarray(site.size, dtype=float)[:2] * 0.8
+    half = np.asarray(site.size, dtype=float)[:2] * 0.5
     c = env.site_pos(region)[:2]
     radius = _footprint(obj)
     boxes = [b.aabb() for b in scene_bodies(env) if b.name != obj.name and b.name in env.raw.env.objects_dict]
