@@ -6,7 +6,7 @@ whole goal. It must not look at images; it is only for making demonstrations.
 Stages: every goal atom in BDDL order, each preceded by what it needs that the goal does not
 say: putting something into a closed drawer first opens the drawer. Skills: pick-and-place for
 In/On of an object the hand can grasp, a push for one it cannot (a plate), a drawer pulled
-open by its handle (or pushed shut), a stove knob turned on.
+open by its handle (or pushed shut), a stove knob turned on, a hinged door pushed shut.
 
 Deterministic given (seed, init state): the only randomness is one seeded generator for the
 small Gaussian action noise and the waypoint jitter that make demonstrations diverse.
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from savla_cli.sim.env import LiberoEnv
-from savla_cli.sim.skills import drawer, knob, pick_place, push
+from savla_cli.sim.skills import door, drawer, knob, pick_place, push
 from savla_cli.sim.skills.control import GRIP_OPEN, Controller, ExpertConfig
 from savla_cli.sim.skills.scene import Body
 
@@ -72,6 +72,7 @@ SKILLS = {
     "open_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "open", done),
     "close_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "close", done),
     "turn_on": lambda ctl, atom, done: knob.turn_knob(ctl, atom[1], "on", done),
+    "close_door": lambda ctl, atom, done: door.close_door(ctl, atom[1], done),
 }
 
 
@@ -113,6 +114,8 @@ def plan(env: LiberoEnv) -> list[Stage]:
             stages.append(Stage(atom, skill))
         elif pred in ("open", "close") and len(atom) == 2 and drawer.is_drawer(env, atom[1]):
             stages.append(Stage(atom, f"{pred}_drawer"))
+        elif pred == "close" and len(atom) == 2 and door.is_door(env, atom[1]):
+            stages.append(Stage(atom, "close_door"))
         elif pred == "turnon" and len(atom) == 2 and knob.is_knob(env, atom[1]):
             stages.append(Stage(atom, "turn_on"))
         else:
