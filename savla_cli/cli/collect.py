@@ -29,9 +29,9 @@ def suite_tasks(spec: str, suite: str) -> list[int]:
 
 @app.command("collect", rich_help_panel=PIPELINE)
 def collect(
-    suite: Annotated[str, typer.Option("--suite", help="libero_object, libero_spatial or libero_goal.",
+    suite: Annotated[str, typer.Option("--suite", help="libero_object, libero_spatial, libero_goal or libero_10.",
                                        show_default=False)],
-    tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0-9 or 1,2,4 (Goal: 1,2,4,6,8,9).")] = "0-9",
+    tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0-9 or 1,2,4.")] = "0-9",
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Successful demos to keep per task.")] = 50,
     seed: Annotated[int, typer.Option("--seed", help="Seed of layouts and expert noise; same seed, same demos.")] = 0,
     image_size: Annotated[int, typer.Option("--image-size", help="Side of the square renders (LIBERO: 128).")] = 128,
@@ -39,7 +39,7 @@ def collect(
                                                            "each); the demos are the same at any count.")] = 1,
     data_dir: DataDir = None, name: Name = None, force: Force = False,
 ) -> None:
-    """Record scripted pick-and-place demos in the official LIBERO HDF5 layout (states first, then images)."""
+    """Record scripted demos (pick-and-place, drawers, knobs, pushes, doors) in the official LIBERO HDF5 layout."""
     from stages import collect as stage
 
     task_list = suite_tasks(tasks, suite)
