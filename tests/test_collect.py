@@ -154,6 +154,35 @@ def test_collect_flags_are_checked_before_any_work(tmp_path, capsys, monkeypatch
     assert not data.exists()
 
 
+def test_collect_suite_lists_and_ranges(tmp_path, monkeypatch):
+    """`--suite` takes a list, indices and ranges of them, or all; one collect per suite."""
+    from savla_cli.cli import main
+    from savla_cli.cli.collect import suite_list
+    from stages import collect
+
+    assert suite_list("libero_10,libero_goal") == ["libero_goal", "libero_10"]
+    assert suite_list("2-3") == ["libero_goal", "libero_10"]
+    assert suite_list("all") == suite_list("0-3") == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+    with pytest.raises(UserError, match="unknown suite 'libero_nope'"):
+        suite_list("libero_goal,libero_nope")
+    with pytest.raises(UserError, match="4 suites"):
+        suite_list("4")
+    calls = []
+    monkeypatch.setattr(collect, "run", lambda store, **kw: (calls.append((kw["suite"], kw["tasks"], kw["name"])),
+                                                             _fake_art(kw["suite"]))[1])
+    monkeypatch.setattr("savla_cli.cli.collect.report", lambda art, store: None)
+    main(["collect", "--suite", "libero_goal,libero_10", "--tasks", "0,7", "--name", "x",
+          "--data-dir", str(tmp_path / "data")])
+    assert calls == [("libero_goal", [0, 7], "x-libero_goal"), ("libero_10", [0, 7], "x-libero_10")]
+
+
+def _fake_art(suite):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(metrics={"demos": 1, "attempts": 1, "tasks": 2, "demos_per_hour_states_only": 1.0,
+                                    "demos_per_hour_with_rendering": 1.0})
+
+
 @pytest.mark.slow
 def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
     """`--workers` is an execution knob: two processes collecting one task each write the same

@@ -27,9 +27,31 @@ def suite_tasks(spec: str, suite: str) -> list[int]:
         raise
 
 
+def suite_list(spec: str) -> list[str]:
+    """Suites of `--suite`: names, indices into SUITES or ranges of them, comma separated
+    (`libero_goal,libero_10`, `2-3`), or `all`; in SUITES order, each once."""
+    from savla_cli.sim.env import SUITES
+    from savla_cli.specs import parse_indices
+
+    out: set[str] = set()
+    for part in (p.strip() for p in spec.split(",")):
+        if part == "all":
+            out.update(SUITES)
+        elif part in SUITES:
+            out.add(part)
+        elif part[:1].isdigit():
+            out.update(SUITES[i] for i in parse_indices(part, "--suite", upper=len(SUITES),
+                                                        upper_text=f"there are {len(SUITES)} suites (0-{len(SUITES) - 1})"))
+        else:
+            raise UserError(f"--suite: unknown suite '{part}'; choose from {', '.join(SUITES)}, their indices "
+                            f"0-{len(SUITES) - 1} (ranges too) or all")
+    return [s for s in SUITES if s in out]
+
+
 @app.command("collect", rich_help_panel=PIPELINE)
 def collect(
-    suite: Annotated[str, typer.Option("--suite", help="libero_object, libero_spatial, libero_goal or libero_10.",
+    suite: Annotated[str, typer.Option("--suite", help="libero_spatial, libero_object, libero_goal, libero_10 (indices 0-3), a list or range "
+                                            "of them (libero_goal,libero_10 or 2-3) or all; one artifact per suite.",
                                        show_default=False)],
     tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0-9 or 1,2,4.")] = "0-9",
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Successful demos to keep per task.")] = 50,
@@ -42,19 +64,22 @@ def collect(
     """Record scripted demos (pick-and-place, drawers, knobs, pushes, doors) in the official LIBERO HDF5 layout."""
     from stages import collect as stage
 
-    task_list = suite_tasks(tasks, suite)
+    suites = suite_list(suite)
+    task_lists = {s: suite_tasks(tasks, s) for s in suites}
     check_int(demos_per_task, "--demos-per-task", 1, MAX_DEMOS_PER_TASK)
     check_seed(seed)
     check_int(image_size, "--image-size", 8, MAX_IMAGE_SIZE, "pixels per side; LIBERO: 128")
     check_int(workers, "--workers", 1, 64, "processes")
     store = get_store(data_dir)
-    art = stage.run(store, suite=suite, tasks=task_list, demos_per_task=demos_per_task,
-                    seed=seed, image_size=image_size, workers=workers, name=name, force=force)
-    m = art.metrics
-    out.print(f"kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
-              f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
-              f"{m['demos_per_hour_with_rendering']:.0f} with")
-    report(art, store)
+    for s in suites:
+        art = stage.run(store, suite=s, tasks=task_lists[s], demos_per_task=demos_per_task, seed=seed,
+                        image_size=image_size, workers=workers, force=force,
+                        name=name if name is None or len(suites) == 1 else f"{name}-{s}")
+        m = art.metrics
+        out.print(f"{s}: kept {m['demos']} demos in {m['attempts']} attempts over {m['tasks']} task(s); "
+                  f"{m['demos_per_hour_states_only']:.0f} demos/h without rendering, "
+                  f"{m['demos_per_hour_with_rendering']:.0f} with")
+        report(art, store)
 
 
 @app.command("rerender", rich_help_panel=PIPELINE)
