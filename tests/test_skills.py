@@ -41,6 +41,7 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
     pytest.param("libero_goal", 5, 0, ["push"], marks=pytest.mark.xfail(
         reason="push the plate to the front of the stove: the plate slips out of the rim pinch", strict=False)),
     ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
+    ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
 ])
 def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
     ep, stages, success = _rollout(suite, task, attempt=attempt)

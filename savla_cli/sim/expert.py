@@ -67,7 +67,8 @@ class Stage:
 
 
 SKILLS = {
-    "pick_place": lambda ctl, atom, done: pick_place.pick_place(ctl, atom[1], atom[0], atom[2], done),
+    "pick_place": lambda ctl, atom, done, avoid=(): pick_place.pick_place(ctl, atom[1], atom[0], atom[2], done,
+                                                                          avoid),
     "push": lambda ctl, atom, done: push.push_to_region(ctl, atom[1], atom[2], done),
     "open_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "open", done),
     "close_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "close", done),
@@ -144,7 +145,12 @@ class ScriptedExpert:
         for i, stage in enumerate(stages):
             start = len(ctl.actions)
             ctl.limit = min(start + self.cfg.max_steps, cap)
-            out = SKILLS[stage.skill](ctl, stage.atom, lambda a=stage.atom: env.check_predicate(a))
+            done = lambda a=stage.atom: env.check_predicate(a)  # noqa: E731
+            if stage.skill == "pick_place":  # what earlier stages put in the same region stays clear
+                avoid = tuple(s.atom[1] for s in stages[:i] if s.skill == "pick_place" and s.atom[2] == stage.atom[2])
+                out = SKILLS[stage.skill](ctl, stage.atom, done, avoid)
+            else:
+                out = SKILLS[stage.skill](ctl, stage.atom, done)
             ok = out.ok and env.check_predicate(stage.atom)
             reason = out.reason if ok or not out.ok else "sub-goal undone"
             trace.append({"atom": list(stage.atom), "skill": stage.skill, "steps": len(ctl.actions) - start,

@@ -210,9 +210,29 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
     return Outcome(False, "grasp missed", {"grasp_tries": trace})
 
 
-def place(ctl: Controller, obj: Body, pred: str, target_name: str, done) -> Outcome:
+def _clear_point(env: LiberoEnv, region: str, avoid: list[Body], radius: float) -> np.ndarray:
+    """(2,) the point of region site `region` (within 60 % of its half sizes) farthest from the
+    `avoid` objects' origins (up to `radius` m), nearest the centre among equals."""
+    site = env.raw.env.object_sites_dict[region]
+    R = env.sim.data.site_xmat[env.sim.model.site_name2id(region)].reshape(3, 3)
+    half = (np.abs(R) @ np.asarray(site.size, dtype=float))[:2] * 0.6
+    c = env.site_pos(region)[:2]
+    best = None
+    for fx in np.linspace(-1, 1, 7):
+        for fy in np.linspace(-1, 1, 7):
+            q = c + half * np.array([fx, fy])
+            gap = min(min(float(np.linalg.norm(q - b.pos[:2])) for b in avoid), radius)
+            key = (-round(gap, 3), float(np.hypot(fx, fy)))
+            if best is None or key < best[0]:
+                best = (key, q)
+    return best[1]
+
+
+def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: tuple[str, ...] = ()) -> Outcome:
     """Carry the held `obj` (its origin over the target, its bottom above the holder), lower it
-    and release. `done()` is the sub-goal's predicate ("in"/"on" `pred` of obj and target)."""
+    and release. `done()` is the sub-goal's predicate ("in"/"on" `pred` of obj and target).
+    `avoid`: objects an earlier stage put in the same region site; the drop point is then the
+    region's point clearest of them instead of its centre."""
     env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
     raw = env.raw.env
     site_target = target_name in raw.object_sites_dict
@@ -224,9 +244,16 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done) -> Outc
 
     into_drawer = Drawer.of_region(env, target_name) if pred == "in" and is_drawer(env, target_name) else None
 
+    clear = None
+    if avoid and site_target and into_drawer is None:
+        lo, hi = obj.aabb()
+        clear = _clear_point(env, target_name, [Body(env, n) for n in avoid], float(np.max(hi[:2] - lo[:2])))
+
     def target_xy() -> np.ndarray:
         if into_drawer is not None:
             return into_drawer.drop_point(target_name)[:2]
+        if clear is not None:
+            return clear
         return env.site_pos(target_name)[:2] if site_target else holder.pos[:2]
 
     grip = GRIP_CLOSE
@@ -279,11 +306,12 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done) -> Outc
     return Outcome(True)
 
 
-def pick_place(ctl: Controller, obj_name: str, pred: str, target_name: str, done) -> Outcome:
+def pick_place(ctl: Controller, obj_name: str, pred: str, target_name: str, done,
+               avoid: tuple[str, ...] = ()) -> Outcome:
     """The whole skill: `grasp`, then `place`; info carries the grasp trace."""
     obj = Body(ctl.env, obj_name)
     got = grasp(ctl, obj)
     if not got.ok:
         return got
-    put = place(ctl, obj, pred, target_name, done)
+    put = place(ctl, obj, pred, target_name, done, avoid)
     return Outcome(put.ok, put.reason, got.info)
