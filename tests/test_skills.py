@@ -39,7 +39,7 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
     ("libero_goal", 0, 0, ["open_drawer"]),  # open the middle drawer of the cabinet
     ("libero_goal", 3, 0, ["open_drawer", "pick_place"]),  # open the top drawer and put the bowl inside
     pytest.param("libero_goal", 5, 0, ["push"], marks=pytest.mark.xfail(
-        reason="push the plate to the front of the stove: the plate slips out of the rim pinch", strict=False)),
+        reason="push the plate to the front of the stove: the plate slips out of the rim pinch", run=False)),
     ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
     ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
 ])

@@ -6,7 +6,8 @@ narrower than a finger, and the 20 cm palm would hit the cabinet face or the han
 the hand turns horizontal, points at the front (pitched 10 degrees down so the lower end of the
 palm clears low objects in front of the cabinet, like the plate), straddles the bar with the
 fingers above and below it, closes, and moves along the slide axis, the goal following the bar
-a little ahead of it, until the joint reaches its target; then it opens and backs off.
+a little ahead of it, until the joint reaches its target; then it opens and backs off. Shutting
+needs no grasp: the hand, pointing down, pushes the bar in (`push_shut`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from savla_cli.sim.skills.scene import Body, finger_geoms, touching
 PITCH_DEG = 10.0  # fingers pointing this much below horizontal, into the drawer front
 STANDOFF = 0.10  # (m) pre-grasp distance back along the approach axis
 LEAD = 0.012  # (m) how far ahead of the bar the hand's goal runs while it slides the drawer
+PUSH_OUT = 0.025  # (m) fingertips out from the bar's front as the hand sets down to push a drawer shut
+PUSH_LEAD = 0.03  # (m) how far past the bar the hand's goal runs while it pushes
 
 
 def _region_joint(env: LiberoEnv, name: str) -> int | None:
@@ -117,10 +120,48 @@ def _grasp_frame(ctl: Controller, out: np.ndarray, along: np.ndarray) -> np.ndar
     return max(frames, key=lambda R: np.trace(R.T @ now))
 
 
+def push_shut(ctl: Controller, dr: Drawer, done) -> Outcome:
+    """Shut an open drawer by pushing its front: the hand, pointing down with its fingers
+    closed, sets its fingertips down `PUSH_OUT` m out from the handle bar at the bar's height
+    and moves in along the slide axis, its goal `PUSH_LEAD` m past the bar, until the joint is
+    shut. No grasp: a low drawer's bar (the bottom one, 4.6 cm over the table) leaves no room
+    for the lower finger of a horizontal hand."""
+    q_goal = dr.q_shut
+    out = dr.opening
+    centre, half = dr.bar_box()
+    ctl.R_hold = ctl.R_home
+    z = centre[2] + 0.0092  # grip site over the fingertips
+    start = centre + out * (float(half @ np.abs(out)) + PUSH_OUT)
+    start[2] = z
+    above = start + np.array([0.0, 0.0, 0.10])
+    ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], above[2])]), GRIP_CLOSE, tol=0.01, max_steps=30)
+    ctl.move(lambda: above, GRIP_CLOSE, tol=0.008)
+    ctl.move(lambda: start, GRIP_CLOSE, tol=0.006, max_steps=60)
+    q0 = dr.q
+    for _ in range(150):
+        if ctl.out_of_steps or done():
+            break
+        goal = dr.bar_box()[0] - out * PUSH_LEAD
+        goal[2] = z
+        ctl.act(goal, GRIP_CLOSE, speed=0.5)
+    info = {"pushed_from_q": round(q0, 4), "q": round(dr.q, 4), "q_goal": round(q_goal, 4)}
+    back = ctl.eef + out * 0.05
+    ctl.move(lambda: back, GRIP_OPEN, tol=0.01, max_steps=20)
+    up = ctl.eef + np.array([0.0, 0.0, 0.08])
+    ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
+    if not done():
+        return Outcome(False, "drawer not shut", info)
+    ctl.hold(GRIP_OPEN, ctl.cfg.settle_after_success)
+    return Outcome(bool(done()), "ok" if done() else "drawer opened again", info)
+
+
 def move_drawer(ctl: Controller, region: str, to: str, done) -> Outcome:
-    """Open (`to="open"`) or shut (`to="close"`) the drawer of `region`; `done()` is the sub-goal."""
+    """Open (`to="open"`, by the handle) or shut (`to="close"`, `push_shut`) the drawer of
+    `region`; `done()` is the sub-goal."""
     env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
     dr = Drawer.of_region(env, region)
+    if to == "close":
+        return push_shut(ctl, dr, done)
     q_goal = dr.q_open if to == "open" else dr.q_shut
     fingers = finger_geoms(env)
     drawer_geoms = [g for g in range(env.sim.model._model.ngeom) if env.sim.model._model.geom_bodyid[g] == dr.body]
