@@ -23,7 +23,8 @@ from savla_cli.sim.skills import door, drawer, knob, pick_place, push
 from savla_cli.sim.skills.control import GRIP_OPEN, Controller, ExpertConfig
 from savla_cli.sim.skills.scene import Body
 
-# Tasks whose demos the expert has been measured to make (bench/collect.py; docs/facts.md).
+# Tasks `collect` accepts: every task of every suite has a plan; how often each succeeds is in
+# docs/expert_skills.md (several LIBERO-10 tasks do not succeed yet: collect then keeps no demo).
 COVERED = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
            "libero_goal": tuple(range(10)), "libero_10": tuple(range(10))}
 # Tasks the single pick-and-place expert made before the skills: their demos are unchanged
