@@ -6,7 +6,7 @@ state and render both 128 px cameras through the env's own renderer, storing ima
 as LIBERO does. Init layouts: LIBERO's placement sampler after a HARD reset (a soft reset
 misplaces objects that start on fixtures) plus a widened perturbation, never within 1 cm of one
 of LIBERO's 50 fixed init states, which savla keeps for evaluation (`demo_layout`,
-`savla_cli.sim.expert.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
+`savla_cli.sim.layouts.perturb_layout`). Tasks finish one at a time; an interrupted run resumes
 at the first unfinished task (a task file half-written when it stopped is dropped and redone).
 """
 
@@ -42,7 +42,7 @@ def demo_layout(env, seed: int, *, radius: float = 0.03) -> float:
     placed on fixtures (a bowl on the stove or cabinet, in the drawer), which then land tens of
     cm from where they belong (~0.25-0.4 m from every fixed init state, measured on Spatial 4
     and 7). `perturb_layout` refuses such layouts."""
-    from savla_cli.sim.expert import perturb_layout
+    from savla_cli.sim.layouts import perturb_layout
 
     np.random.seed(seed % (2**32))  # LIBERO's placement sampler draws from the global np.random
     env.reset()
@@ -53,10 +53,10 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
                    radius: float, progress=None) -> tuple[list[dict], dict]:
     """Pass 1: successful expert episodes (states, actions, model XML), no renderer."""
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert
+    from savla_cli.sim.expert import ScriptedExpert
 
     with make_env(suite, task_index, render=False, hard_reset=True) as env:
-        expert = PickPlaceExpert()
+        expert = ScriptedExpert()
         kept, reasons, attempts = [], Counter(), 0
         t0 = time.time()
         while len(kept) < n_demos and attempts < max_attempts:
@@ -169,9 +169,6 @@ def _task_worker(args: tuple) -> dict:
     return collect_task(suite, task_index, name, Path(tmp), **kw)
 
 
-EXPERT = "pick-place-v2"
-
-
 @dataclass(frozen=True)
 class Options:
     """collect's knobs, checked on construction: a bad value raises the one-line UserError naming
@@ -197,7 +194,7 @@ class Options:
         missing = [t for t in self.tasks if not covered(self.suite, t)]
         if missing:
             raise UserError(f"--tasks: the scripted expert does not cover {self.suite} task(s) "
-                            f"{','.join(map(str, missing))} (not a single pick-and-place)")
+                            f"{','.join(map(str, missing))}")
         if self.demos_per_task < 1:
             raise UserError("--demos-per-task: must be at least 1")
         if self.workers < 1:
@@ -208,10 +205,13 @@ class Options:
         return int(np.ceil(self.max_attempts_per_demo * self.demos_per_task)) + 2
 
     def params(self) -> dict:
-        """The artifact's hashed params."""
+        """The artifact's hashed params ("expert": pick-place-v2 where the old pick-and-place
+        expert made every task, so those ids stay as they were; skills-v1 otherwise)."""
+        from savla_cli.sim.expert import expert_tag
+
         return {"suite": self.suite, "tasks": list(self.tasks), "demos_per_task": self.demos_per_task,
                 "seed": self.seed, "image_size": self.image_size, "layout_radius": self.radius,
-                "max_attempts_per_demo": self.max_attempts_per_demo, "expert": EXPERT}
+                "max_attempts_per_demo": self.max_attempts_per_demo, "expert": expert_tag(self.suite, self.tasks)}
 
 
 def run(store: Store, options: Options | None = None, *, name: str | None = None, force: bool = False,

@@ -12,13 +12,26 @@ from savla_cli.errors import UserError  # noqa: E402
 from savla_cli.store import Store  # noqa: E402
 
 
-def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path):
+def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path, monkeypatch):
+    from savla_cli.sim import expert
     from stages import collect
 
+    monkeypatch.setitem(expert.COVERED, "libero_goal", (1, 2))
     with pytest.raises(UserError, match="does not cover libero_goal task"):
         collect.run(Store(tmp_path), suite="libero_goal", tasks=[0], demos_per_task=1)
     with pytest.raises(UserError, match="unknown suite"):
         collect.run(Store(tmp_path), suite="libero_nope", tasks=[0], demos_per_task=1)
+
+
+def test_the_expert_tag_keeps_the_pick_place_artifact_ids():
+    """Tasks the pick-and-place expert made before the skills keep collect's params (same demos,
+    bench/expert_equality.py); any other task gets the skills' tag."""
+    from savla_cli.sim.expert import covered, expert_tag
+
+    assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [3]) == "pick-place-v2"
+    assert expert_tag("libero_goal", [1, 2, 4, 6, 8, 9]) == "pick-place-v2"
+    assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v1"
+    assert all(covered(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in range(10))
 
 
 @pytest.mark.slow
@@ -139,6 +152,35 @@ def test_collect_flags_are_checked_before_any_work(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err and err.count("\n") == 1, err
     assert not data.exists()
+
+
+def test_collect_suite_lists_and_ranges(tmp_path, monkeypatch):
+    """`--suite` takes a list, indices and ranges of them, or all; one collect per suite."""
+    from savla_cli.cli import main
+    from savla_cli.cli.collect import suite_list
+    from stages import collect
+
+    assert suite_list("libero_10,libero_goal") == ["libero_goal", "libero_10"]
+    assert suite_list("2-3") == ["libero_goal", "libero_10"]
+    assert suite_list("all") == suite_list("0-3") == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+    with pytest.raises(UserError, match="unknown suite 'libero_nope'"):
+        suite_list("libero_goal,libero_nope")
+    with pytest.raises(UserError, match="4 suites"):
+        suite_list("4")
+    calls = []
+    monkeypatch.setattr(collect, "run", lambda store, opts, **kw: (calls.append((opts.suite, opts.tasks, kw["name"])),
+                                                                   _fake_art(opts.suite))[1])
+    monkeypatch.setattr("savla_cli.cli.collect.report", lambda art, store: None)
+    main(["collect", "--suite", "libero_goal,libero_10", "--tasks", "0,7", "--name", "x",
+          "--data-dir", str(tmp_path / "data")])
+    assert calls == [("libero_goal", [0, 7], "x-libero_goal"), ("libero_10", [0, 7], "x-libero_10")]
+
+
+def _fake_art(suite):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(metrics={"demos": 1, "attempts": 1, "tasks": 2, "demos_per_hour_states_only": 1.0,
+                                    "demos_per_hour_with_rendering": 1.0})
 
 
 @pytest.mark.slow

@@ -367,7 +367,7 @@ def test_options_or_knobs_not_both(kit):
 BAD = [
     (collect.Options, dict(suite="libero_object", tasks=[3], demos_per_task=0), "--demos-per-task"),
     (collect.Options, dict(suite="libero_object", tasks=[3], demos_per_task=1, workers=0), "--workers"),
-    (collect.Options, dict(suite="libero_goal", tasks=[0], demos_per_task=1), "--tasks: the scripted expert"),
+    (collect.Options, dict(suite="libero_goal", tasks=[12], demos_per_task=1), "--tasks: task index 12 is out of range"),
     (collect.Options, dict(suite="libero_nope", tasks=[0], demos_per_task=1), "--suite: unknown suite"),
     (rerender.Options, dict(rotations=[], random_deg=0.0), "--random-deg"),
     (subset.Options, dict(fraction=1.5), "--fraction"),
