@@ -170,15 +170,15 @@ def test_state_and_action_transforms_round_trip_and_commute_with_stepping(object
                                         ("libero_spatial", 4)])  # 4: the bowl in the open drawer
 def test_scripted_episode_succeeds_by_the_env_check(suite, task):
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import PickPlaceExpert
+    from savla_cli.sim.expert import ScriptedExpert
 
     with make_env(suite, task, init_state=0, render=False) as env:
-        ep = PickPlaceExpert().rollout(env, seed=0)
+        ep = ScriptedExpert().rollout(env, seed=0)
         assert ep.success and env.check_success(), ep.reason
         assert ep.actions.shape == (ep.steps, 7) and ep.states.shape[0] == ep.steps
         if suite == "libero_object":  # deterministic given seed and init state
             env.reset(0)
-            again = PickPlaceExpert().rollout(env, seed=0)
+            again = ScriptedExpert().rollout(env, seed=0)
             np.testing.assert_array_equal(again.actions, ep.actions)
 
 
@@ -187,7 +187,7 @@ def test_demo_layouts_stay_away_from_the_fixed_init_states():
     layouts lie 1-8 cm from the nearest fixed state; a soft reset misplaces the bowl by tens of
     cm and `perturb_layout` refuses it."""
     from savla_cli.sim import make_env
-    from savla_cli.sim.expert import layout_distance, perturb_layout
+    from savla_cli.sim.layouts import layout_distance, perturb_layout
     from stages.collect import demo_layout
 
     with make_env("libero_spatial", 7, render=False, hard_reset=True) as env:
