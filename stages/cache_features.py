@@ -40,6 +40,7 @@ from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_ac
 from savla_cli.rerendered import Rerendered
 from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.threads import default_threads
+from savla_cli.options import options_from
 
 STAGE = "cache-features"
 VERSION = 1
@@ -363,9 +364,7 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, canon:
     from savla_cli.canon import require_canonicalizer
     from savla_cli.device import resolve_device, resolve_dtype
 
-    if options is not None and knobs:
-        raise TypeError("give cache_features.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "cache_features.run")
     device, dtype = resolve_device(opts.device), resolve_dtype(opts.dtype)
     mode = opts.front_end_mode(canon=canon, rerendered=rerendered)
     torch.set_num_threads(opts.threads or default_threads(cap=THREADS_CAP))

@@ -25,6 +25,7 @@ from savla_cli import demos as D
 from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store, drop_temp_files, write_json_atomic
+from savla_cli.options import options_from
 
 STAGE = "collect"
 VERSION = 2  # 2: hard resets for demo layouts, grasp retries
@@ -220,9 +221,7 @@ def run(store: Store, options: Options | None = None, *, name: str | None = None
     arguments: run(store, suite="libero_object", tasks=[3], demos_per_task=1, workers=2))."""
     from savla_cli.sim.env import task_info
 
-    if options is not None and knobs:
-        raise TypeError("give collect.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "collect.run")
     suite, workers = opts.suite, opts.workers
     infos = [task_info(suite, t) for t in opts.tasks]
     params = opts.params()

@@ -71,6 +71,7 @@ from savla_cli.specs import check_angles
 from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.threads import default_threads
 from savla_cli.timing import PhaseTimer, breakdown
+from savla_cli.options import options_from
 
 STAGE = "eval"
 VERSION = 1
@@ -497,9 +498,7 @@ def prepare(store: Store, head: Artifact, options: Options | None = None, *, can
     """Check every argument against the head and work out the eval's params, inputs and episodes
     (no episode runs). The knobs are `Options` (given whole, or as keyword arguments); `canon` is a
     fit-canon artifact for canon_mode "learned" (default: the one the head's features were made with)."""
-    if options is not None and knobs:
-        raise TypeError("give evaluate.prepare either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "evaluate.prepare")
     canon_mode, n_exec = opts.canon_mode, opts.n_exec
     meta = json.loads((head_folder(head, opts.checkpoint) / "head.json").read_text())
     horizon = int(meta["config"]["horizon"])
@@ -525,9 +524,7 @@ def run(store: Store, head: Artifact, options: Options | None = None, *, canon: 
         name: str | None = None, force: bool = False, **knobs) -> Artifact:
     """Run (or find) an eval; see `Options` and `prepare` for the arguments and the module docstring
     for the rules."""
-    if options is not None and knobs:
-        raise TypeError("give evaluate.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "evaluate.run")
     p = prepare(store, head, opts, canon=canon)
     params, episodes, meta, canon = p.params, p.episodes, p.meta, p.canon
     canon_mode, suite, videos, workers = opts.canon_mode, opts.suite, opts.videos, opts.workers

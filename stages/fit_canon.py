@@ -26,6 +26,7 @@ from savla_cli.canon.scorer import CanonConfig, Canonicalizer, count_params, fit
 from savla_cli.errors import UserError
 from savla_cli.rerendered import Rerendered
 from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.options import options_from
 
 STAGE = "fit-canon"
 KIND = CANON_KIND  # the kind `savla_cli.canon.require_canonicalizer` checks
@@ -314,9 +315,7 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, render
     report progress. rendered (not the paper): a rerender artifact of these demos; rendered_frac of
     every batch are its (frame, real render at delta) pairs instead of synthetic warps (closing the
     warp-vs-render gap)."""
-    if options is not None and knobs:
-        raise TypeError("give fit_canon.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "fit_canon.run")
     config, max_frames, n_cal, n_eval, seed = opts.config, opts.max_frames, opts.n_cal, opts.n_eval, opts.seed
     cal_deg, rendered_frac, eval_task = opts.cal_deg, opts.rendered_frac, opts.eval_task
     tasks = D.load_demos(store, demos)

@@ -55,6 +55,7 @@ from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.threads import one_thread
+from savla_cli.options import options_from
 
 STAGE = "fit-head"
 VERSION = 1
@@ -587,9 +588,7 @@ def run(store: Store, features: Artifact, options: Options | None = None, *, nam
     reader is closed when it returns or raises."""
     from savla_cli.features import FeatureReader
 
-    if options is not None and knobs:
-        raise TypeError("give fit_head.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "fit_head.run")
     device = resolve_device(opts.device)
     if device == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:  # torchrun: one GPU per local rank
         device = resolve_device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")

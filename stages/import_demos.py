@@ -25,6 +25,7 @@ from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.sim.env import SUITES, task_index_of, task_info, tasks_with_language
 from savla_cli.store import Artifact, BuildContext, Store, sha256_file
+from savla_cli.options import options_from
 
 STAGE = "import-demos"
 VERSION = 2  # 2: task_index looked up from the BDDL file name
@@ -73,9 +74,7 @@ def run(store: Store, paths: list[Path], options: Options | None = None, *, name
         force: bool = False, **knobs) -> Artifact:
     """Register official LIBERO HDF5 files, or ONE LeRobot dataset folder, as a demos artifact; the
     knobs are `Options` (given whole, or as keyword arguments: run(store, [folder], lerobot=LeRobotOptions(...)))."""
-    if options is not None and knobs:
-        raise TypeError("give import_demos.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "import_demos.run")
     lerobot = opts.lerobot
     if not paths:
         raise UserError("import-demos: give at least one LIBERO .hdf5 file or one LeRobot dataset folder")

@@ -29,6 +29,7 @@ from savla_cli import stats
 from savla_cli.plots import plot_success
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.options import options_from
 
 STAGE = "report"
 VERSION = 4  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
@@ -312,9 +313,7 @@ def run(store: Store, evals: list[Artifact], options: Options | None = None, *,
         **knobs) -> Artifact:
     """Build (or find) the report of `evals` (each eval once, whatever the order), with checkpoint
     screening over `screening` (module docstring)."""
-    if options is not None and knobs:
-        raise TypeError("give report.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "report.run")
     if not evals:
         raise UserError("report: give at least one eval artifact")
     ids = sorted({e.id for e in evals})

@@ -33,6 +33,7 @@ from savla_cli import ui
 from savla_cli.errors import UserError
 from savla_cli.rerendered import KIND  # the reader of this format: savla_cli/rerendered.py
 from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
+from savla_cli.options import options_from
 
 STAGE = "rerender"
 VERSION = 1
@@ -128,9 +129,7 @@ def run(store: Store, parent: Artifact, options: Options | None = None, *, name:
         force: bool = False, **knobs) -> Artifact:
     """Build (or find) the rerender of the demos artifact `parent`; the knobs are `Options` (given
     whole, or as keyword arguments: run(store, demos, rotations=[0, 15], random_deg=None, seed=0))."""
-    if options is not None and knobs:
-        raise TypeError("give rerender.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "rerender.run")
     tasks = D.load_demos(store, parent)
     D.require_sim_states(tasks, "rerender")  # it replays each frame's MuJoCo state
     resolved = [td.libero_task() for td in tasks]

@@ -18,6 +18,7 @@ import numpy as np
 from savla_cli import demos as D
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.options import options_from
 
 STAGE = "subset"
 VERSION = 1
@@ -65,9 +66,7 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, name: 
         force: bool = False, **knobs) -> Artifact:
     """Build (or find) the subset of `demos`; the knobs are `Options` (given whole, or as keyword
     arguments: run(store, demos, fraction=0.1, seed=0))."""
-    if options is not None and knobs:
-        raise TypeError("give subset.run either an Options or keyword knobs, not both")
-    opts = options if options is not None else Options(**knobs)
+    opts = options_from(Options, options, knobs, "subset.run")
     tasks = D.load_demos(store, demos)
     chosen = choose(tasks, opts.fraction, opts.seed)
 

@@ -112,6 +112,27 @@ class Controller:
         for _ in range(n):
             self.act(self.eef, grip_cmd, gain=0.0)
 
+    def hover(self, above: np.ndarray, grip_cmd: float) -> None:
+        """Rise to `above`'s height first (never lower), then move over `above`: the approach
+        that clears what stands between the hand and its next target."""
+        self.move(lambda: np.array([*self.eef[:2], max(self.eef[2], above[2])]), grip_cmd, tol=0.01, max_steps=30)
+        self.move(lambda: above, grip_cmd, tol=0.008)
+
+    def turn_at(self, goal_pos: np.ndarray, grip_cmd: float, max_steps: int = 30, tol: float = 0.05) -> None:
+        """Stay at `goal_pos` until the hand has turned to the orientation it holds (within
+        `tol` rad) or `max_steps` spent."""
+        for _ in range(max_steps):
+            if self.turn_error() < tol:
+                break
+            self.act(goal_pos, grip_cmd)
+
+    def retreat(self, offset: np.ndarray) -> None:
+        """Open the hand while backing off by `offset` (m), then lift it 8 cm."""
+        back = self.eef + offset
+        self.move(lambda: back, GRIP_OPEN, tol=0.01, max_steps=20)
+        up = self.eef + np.array([0.0, 0.0, 0.08])
+        self.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
+
 
 @dataclass
 class Outcome:

@@ -79,8 +79,7 @@ def close_door(ctl: Controller, name: str, done) -> Outcome:
 
     ctl.R_hold = ctl.R_home
     above = contact0 + np.array([0.0, 0.0, hi[2] - z + 0.06])
-    ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], above[2])]), GRIP_CLOSE, tol=0.01, max_steps=30)
-    ctl.move(lambda: above, GRIP_CLOSE, tol=0.008)
+    ctl.hover(above, GRIP_CLOSE)
     ctl.move(lambda: contact0, GRIP_CLOSE, tol=0.006, max_steps=60)
     for _ in range(200):
         if ctl.out_of_steps or done():
@@ -88,10 +87,7 @@ def close_door(ctl: Controller, name: str, done) -> Outcome:
         turned = sign * (q() - q0)
         ctl.act(point(min(turned + LEAD, abs(q_goal - q0) + 0.1)), GRIP_CLOSE, speed=0.6)
     info = {"door_q0": round(q0, 3), "door_q": round(q(), 3)}
-    back = ctl.eef - tangent * 0.05
-    ctl.move(lambda: back, GRIP_OPEN, tol=0.01, max_steps=20)
-    up = ctl.eef + np.array([0.0, 0.0, 0.08])
-    ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
+    ctl.retreat(-tangent * 0.05)
     if not done():
         return Outcome(False, "door not shut", info)
     ctl.hold(GRIP_OPEN, ctl.cfg.settle_after_success)

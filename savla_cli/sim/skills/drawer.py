@@ -134,8 +134,7 @@ def push_shut(ctl: Controller, dr: Drawer, done) -> Outcome:
     start = centre + out * (float(half @ np.abs(out)) + PUSH_OUT)
     start[2] = z
     above = start + np.array([0.0, 0.0, 0.10])
-    ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], above[2])]), GRIP_CLOSE, tol=0.01, max_steps=30)
-    ctl.move(lambda: above, GRIP_CLOSE, tol=0.008)
+    ctl.hover(above, GRIP_CLOSE)
     ctl.move(lambda: start, GRIP_CLOSE, tol=0.006, max_steps=60)
     q0 = dr.q
     for _ in range(150):
@@ -145,10 +144,7 @@ def push_shut(ctl: Controller, dr: Drawer, done) -> Outcome:
         goal[2] = z
         ctl.act(goal, GRIP_CLOSE, speed=0.5)
     info = {"pushed_from_q": round(q0, 4), "q": round(dr.q, 4), "q_goal": round(q_goal, 4)}
-    back = ctl.eef + out * 0.05
-    ctl.move(lambda: back, GRIP_OPEN, tol=0.01, max_steps=20)
-    up = ctl.eef + np.array([0.0, 0.0, 0.08])
-    ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
+    ctl.retreat(out * 0.05)
     if not done():
         return Outcome(False, "drawer not shut", info)
     ctl.hold(GRIP_OPEN, ctl.cfg.settle_after_success)
@@ -182,10 +178,7 @@ def move_drawer(ctl: Controller, region: str, to: str, done) -> Outcome:
         if attempt:
             ctl.move(lambda: ctl.eef - a * 0.06, GRIP_OPEN, tol=0.01, max_steps=20)
         ctl.move(lambda: above, GRIP_OPEN, tol=0.01)
-        for _ in range(40):
-            if ctl.turn_error() < 0.05:
-                break
-            ctl.act(above, GRIP_OPEN)
+        ctl.turn_at(above, GRIP_OPEN, max_steps=40)
         ctl.move(lambda: pre, GRIP_OPEN, tol=0.006)
         ctl.move(lambda: g, GRIP_OPEN, tol=0.004, max_steps=60)
         reached = ctl.eef

@@ -114,12 +114,8 @@ def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_ste
         above = np.append(g[:2], top + 0.06 + TIP_BELOW_SITE)
         if attempt:
             ctl.hold(GRIP_OPEN, 6)
-        ctl.move(lambda: np.array([*ctl.eef[:2], max(ctl.eef[2], above[2])]), GRIP_OPEN, tol=0.01, max_steps=30)
-        ctl.move(lambda: above, GRIP_OPEN, tol=0.008)
-        for _ in range(30):
-            if ctl.turn_error() < 0.05:
-                break
-            ctl.act(above, GRIP_OPEN)
+        ctl.hover(above, GRIP_OPEN)
+        ctl.turn_at(above, GRIP_OPEN)
         ctl.move(lambda: g, GRIP_OPEN, tol=0.004, max_steps=50)
         ctl.hold(GRIP_CLOSE, 12)
         touch = touching(env, fingers, obj)
