@@ -25,6 +25,7 @@ quickstart: venv
 
 lint: venv
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: venv lint
 	$(PY) -m pytest -q

@@ -1,13 +1,13 @@
 """Benchmarks of the canonicalizer: inference latency, and a stand-in demos artifact for fit-canon.
 
-    python bench/canon.py speed [--canon REF]         theta_hat + canonical view latency on CPU
-    python bench/canon.py reeval --canon REF [REF ...] --M 8,16
-        re-runs fit-canon's calibration + held-out report on trained artifacts with M candidates at
-        inference (finer spacing than the M = 8 the scorer was trained with), 1 and 2 passes
-    python bench/canon.py frames --suite libero_object --tasks 0-4 --name canon-frames
-        renders canonical (theta = 0) agentview frames of seeded random layouts with a randomly
-        wandering arm, one subprocess per task (one GL context per process), and imports them as
-        a demos artifact: training frames for `savla fit-canon` when no collected demos exist.
+python bench/canon.py speed [--canon REF]         theta_hat + canonical view latency on CPU
+python bench/canon.py reeval --canon REF [REF ...] --M 8,16
+    re-runs fit-canon's calibration + held-out report on trained artifacts with M candidates at
+    inference (finer spacing than the M = 8 the scorer was trained with), 1 and 2 passes
+python bench/canon.py frames --suite libero_object --tasks 0-4 --name canon-frames
+    renders canonical (theta = 0) agentview frames of seeded random layouts with a randomly
+    wandering arm, one subprocess per task (one GL context per process), and imports them as
+    a demos artifact: training frames for `savla fit-canon` when no collected demos exist.
 """
 
 from __future__ import annotations
@@ -36,8 +36,14 @@ def render_task(suite: str, task: int, episodes: int, steps: int, every: int, ou
     env = make_env(suite, task, render=True)
     rng = np.random.default_rng(TRAIN_SEED + task)
     info = {"problem_name": env.info.name, "domain_name": "robosuite", "language_instruction": env.instruction}
-    with LiberoFileWriter(out, env_name="canon-frames", problem_info=info, bddl_file_name=env.info.bddl_file,
-                          bddl_file_content="", env_args={"source": "bench/canon.py frames"}) as w:
+    with LiberoFileWriter(
+        out,
+        env_name="canon-frames",
+        problem_info=info,
+        bddl_file_name=env.info.bddl_file,
+        bddl_file_content="",
+        env_args={"source": "bench/canon.py frames"},
+    ) as w:
         for e in range(episodes):
             np.random.seed(TRAIN_SEED + 100 * task + e)
             obs = env.reset()
@@ -74,8 +80,20 @@ def frames(args) -> None:
     for t in tasks:
         out = tmp / f"{args.suite}_task{t}_demo.hdf5"
         t0 = time.time()
-        subprocess.run([sys.executable, __file__, "_task", args.suite, str(t), str(args.episodes), str(args.steps),
-                        str(args.every), str(out)], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "_task",
+                args.suite,
+                str(t),
+                str(args.episodes),
+                str(args.steps),
+                str(args.every),
+                str(out),
+            ],
+            check=True,
+        )
         print(f"task {t}: {time.time() - t0:.0f} s", flush=True)
         paths.append(out)
     store = Store(args.data_dir)
@@ -105,7 +123,7 @@ def speed(args) -> None:
     for label, batch in (("batch 1", 1), (f"batch {args.n}", args.n)):
         t = time.perf_counter()
         for i in range(0, args.n, batch):
-            model.theta_hat(imgs[i:i + batch] if batch > 1 else imgs[i], cam)
+            model.theta_hat(imgs[i : i + batch] if batch > 1 else imgs[i], cam)
         ms = (time.perf_counter() - t) / args.n * 1e3
         print(f"theta_hat {label}: {ms:.2f} ms/image (passes={model.config.passes}, {model.config.image_size} px)")
     t = time.perf_counter()
@@ -144,14 +162,18 @@ def reeval(args) -> None:
             model, _ = load(art.path)
             model.config.M = M
             n_cal = args.n_cal or p["n_cal"]
-            rep = accuracy_report(model, views, n_cal=n_cal, n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2),
-                                  cal_deg=args.cal_deg)
+            rep = accuracy_report(
+                model, views, n_cal=n_cal, n_eval=p["n_eval"], seed=p["seed"] + 1, passes=(1, 2), cal_deg=args.cal_deg
+            )
             for n, r in rep["passes"].items():
                 s = r["summary"]
-                print(f"{art.id[:12]} M={M} n_cal={n_cal} cal_deg={args.cal_deg:g} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
-                      f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, -45..45 "
-                      f"{s['pm45']['cal']['mean_abs_deg']:.2f}, circle {s['circle']['cal']['mean_abs_deg']:.2f}; "
-                      f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}", flush=True)
+                print(
+                    f"{art.id[:12]} M={M} n_cal={n_cal} cal_deg={args.cal_deg:g} passes={n}: gain {r['gain']:.3f}; mean|max abs error after gain (deg) "
+                    f"-30..30 {s['pm30']['cal']['mean_abs_deg']:.2f}|{s['pm30']['cal']['max_abs_deg']:.2f}, -45..45 "
+                    f"{s['pm45']['cal']['mean_abs_deg']:.2f}, circle {s['circle']['cal']['mean_abs_deg']:.2f}; "
+                    f"before gain -30..30 {s['pm30']['raw']['mean_abs_deg']:.2f}",
+                    flush=True,
+                )
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Measure the scripted expert per task on demo layouts (success per attempt, seconds per episode).
 
-    python bench/collect.py --attempts 4 libero_object:0-9 libero_spatial:0-9 libero_goal:1,2,4,6,8,9
+python bench/collect.py --attempts 4 libero_object:0-9 libero_spatial:0-9 libero_goal:1,2,4,6,8,9
 """
 
 from __future__ import annotations
@@ -43,8 +43,14 @@ def main() -> None:
                 ok += success
                 outcomes[reason] = outcomes.get(reason, 0) + 1
             env.close()
-            row = {"suite": suite, "task": t, "successes": ok, "attempts": args.attempts,
-                   "sec_per_episode": round(float(np.mean(secs)), 2), "outcomes": outcomes}
+            row = {
+                "suite": suite,
+                "task": t,
+                "successes": ok,
+                "attempts": args.attempts,
+                "sec_per_episode": round(float(np.mean(secs)), 2),
+                "outcomes": outcomes,
+            }
             rows.append(row)
             print(json.dumps(row), flush=True)
 

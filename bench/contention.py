@@ -49,11 +49,18 @@ sys.path.insert(0, str(ROOT))
 N_TOKENS = 2 * 36 + 32  # default backbone at 84 px: 6 x 6 patches per camera + 32 word pieces
 BATCH = 16  # fit-head's and cache-features' batch (paper)
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-WORKLOADS = {"head-savla": "steps", "head-groot": "steps", "head-savla-toggle": "steps", "canon": "steps",
-             "backbone": "frames", "render": "renders"}
+WORKLOADS = {
+    "head-savla": "steps",
+    "head-groot": "steps",
+    "head-savla-toggle": "steps",
+    "canon": "steps",
+    "backbone": "frames",
+    "render": "renders",
+}
 
 
 # ---------------------------------------------------------------------------------- workloads (child side)
+
 
 def head_step(kind: str, toggle: bool = False):
     """fit-head's step (stages.fit_head.train) on one seeded batch of random inputs."""
@@ -145,9 +152,14 @@ def child(workload: str, threads: int, seconds: float, quick: bool, data_dir: st
     from savla_cli.threads import set_threads
 
     set_threads(threads)
-    make = {"head-savla": lambda: head_step("savla"), "head-groot": lambda: head_step("groot"),
-            "head-savla-toggle": lambda: head_step("savla", toggle=True),
-            "canon": canon_step, "backbone": lambda: backbone_forward(data_dir), "render": render_pair}[workload]
+    make = {
+        "head-savla": lambda: head_step("savla"),
+        "head-groot": lambda: head_step("groot"),
+        "head-savla-toggle": lambda: head_step("savla", toggle=True),
+        "canon": canon_step,
+        "backbone": lambda: backbone_forward(data_dir),
+        "render": render_pair,
+    }[workload]
     unit = make()
     t_warm = time.perf_counter() + (0.0 if quick else 1.0)  # warm-up: one unit, or at least 1 s
     while True:
@@ -161,18 +173,37 @@ def child(workload: str, threads: int, seconds: float, quick: bool, data_dir: st
         if wall >= seconds:
             break
     cpu = time.process_time() - c0
-    return {"units": n, "seconds": round(wall, 4), "per_s": n / wall, "cpu_per_wall": cpu / wall,
-            "lp_num_threads": os.environ.get("LP_NUM_THREADS")}
+    return {
+        "units": n,
+        "seconds": round(wall, 4),
+        "per_s": n / wall,
+        "cpu_per_wall": cpu / wall,
+        "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
+    }
 
 
 # ---------------------------------------------------------------------------------- the bench (parent side)
 
+
 def measure(workload: str, threads: int, busy: bool, args) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), LP_NUM_THREADS=str(threads),
-               PYTHONPATH=str(ROOT))
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS=str(threads),
+        MKL_NUM_THREADS=str(threads),
+        LP_NUM_THREADS=str(threads),
+        PYTHONPATH=str(ROOT),
+    )
     env.setdefault("HF_HUB_OFFLINE", "1")
-    cmd = [sys.executable, __file__, "_child", workload, str(threads), str(args.seconds), str(int(args.quick)),
-           str(args.data_dir)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "_child",
+        workload,
+        str(threads),
+        str(args.seconds),
+        str(int(args.quick)),
+        str(args.data_dir),
+    ]
     neighbour = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
     try:
         if neighbour is not None:
@@ -195,15 +226,23 @@ def main() -> None:
         print(json.dumps(child(workload, int(threads), float(seconds), quick == "1", data_dir)))
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=None,
-                    help="timed seconds per measurement (default 10; 3 with --quick)")
+    ap.add_argument(
+        "--seconds", type=float, default=None, help="timed seconds per measurement (default 10; 3 with --quick)"
+    )
     ap.add_argument("--only", default=",".join(WORKLOADS), help=f"comma list of workloads: {', '.join(WORKLOADS)}")
     ap.add_argument("--threads", default="1,2", help="thread counts to measure (default 1,2)")
-    ap.add_argument("--quick", action="store_true", help="3 s per measurement and a warm-up of one unit (a check "
-                    "that the bench works, not numbers to report)")
-    ap.add_argument("--data-dir", type=Path, default=Path(os.environ.get("SAVLA_DATA", "data")),
-                    help="store holding (or receiving, once) the default backbone's converted weights "
-                         "(default: $SAVLA_DATA or ./data, as savla)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="3 s per measurement and a warm-up of one unit (a check that the bench works, not numbers to report)",
+    )
+    ap.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path(os.environ.get("SAVLA_DATA", "data")),
+        help="store holding (or receiving, once) the default backbone's converted weights "
+        "(default: $SAVLA_DATA or ./data, as savla)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the results as JSON here")
     args = ap.parse_args()
     args.seconds = args.seconds or (3.0 if args.quick else 10.0)
@@ -214,8 +253,11 @@ def main() -> None:
     thread_counts = [int(x) for x in args.threads.split(",")]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     cpus = os.cpu_count() or 1
-    print(f"{cpus} CPUs, load average {load if load is None else round(load, 2)}, {args.seconds:g} s per "
-          f"measurement{', quick' if args.quick else ''}", flush=True)
+    print(
+        f"{cpus} CPUs, load average {load if load is None else round(load, 2)}, {args.seconds:g} s per "
+        f"measurement{', quick' if args.quick else ''}",
+        flush=True,
+    )
     if load is not None and load > 0.5:
         print(f"warning: the load average is {load:.2f}: other work is running and skews every number", flush=True)
     if "backbone" in workloads:  # convert the weights once, here, rather than inside a timed child
@@ -230,11 +272,22 @@ def main() -> None:
         for n in thread_counts:
             alone, busy = measure(w, n, False, args), measure(w, n, True, args)
             ratio = busy["per_s"] / alone["per_s"] if "per_s" in alone and "per_s" in busy else None
-            rows.append({"workload": w, "unit": WORKLOADS[w], "threads": n, "alone": alone, "busy": busy,
-                         "busy_over_alone": ratio})
+            rows.append(
+                {
+                    "workload": w,
+                    "unit": WORKLOADS[w],
+                    "threads": n,
+                    "alone": alone,
+                    "busy": busy,
+                    "busy_over_alone": ratio,
+                }
+            )
             cell = lambda m: f"{m['per_s']:>10.2f}" if "per_s" in m else f"{'error':>10}"  # noqa: E731
-            print(f"{w:<11} {WORKLOADS[w]:<8} {n:>7} {cell(alone)} {cell(busy)} "
-                  f"{'-' if ratio is None else f'{ratio:.3f}':>10}", flush=True)
+            print(
+                f"{w:<11} {WORKLOADS[w]:<8} {n:>7} {cell(alone)} {cell(busy)} "
+                f"{'-' if ratio is None else f'{ratio:.3f}':>10}",
+                flush=True,
+            )
             for m in (alone, busy):
                 if "error" in m:
                     print(f"  {w} at {n} thread(s): {m['error']}", flush=True)
@@ -242,9 +295,20 @@ def main() -> None:
         import torch
 
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"cpus": cpus, "load_average_at_start": load, "seconds": args.seconds,
-                                        "quick": args.quick, "torch": torch.__version__, "results": rows},
-                                       indent=2) + "\n")
+        args.out.write_text(
+            json.dumps(
+                {
+                    "cpus": cpus,
+                    "load_average_at_start": load,
+                    "seconds": args.seconds,
+                    "quick": args.quick,
+                    "torch": torch.__version__,
+                    "results": rows,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
         print(f"wrote {args.out}")
 
 

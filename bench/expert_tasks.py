@@ -40,7 +40,9 @@ def main() -> None:
             print("plan", [(st.atom, st.skill) for st in plan(env)], flush=True)
         ep = ScriptedExpert().rollout(env, seed=s)
         ok += ep.success
-        print(f"attempt {a}: success={ep.success} steps={ep.steps} reason={ep.reason} {time.time() - t0:.1f}s", flush=True)
+        print(
+            f"attempt {a}: success={ep.success} steps={ep.steps} reason={ep.reason} {time.time() - t0:.1f}s", flush=True
+        )
         if args.verbose or not ep.success:
             print("   ", json.dumps(ep.info, default=str)[:1500], flush=True)
     env.close()

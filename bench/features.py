@@ -37,22 +37,38 @@ def stand_in_demos(store, folder: Path, frames: int, size: int = 128):
     rng = np.random.default_rng(0)
     per_demo = max(1, frames // 4)
     files = []
-    for task, lang in enumerate(["pick up the alphabet soup and place it in the basket",
-                                 "pick up the ketchup and place it in the basket"]):
+    for task, lang in enumerate(
+        ["pick up the alphabet soup and place it in the basket", "pick up the ketchup and place it in the basket"]
+    ):
         info = {"problem_name": "bench", "language_instruction": lang}
         path = folder / f"task{task}_demo.hdf5"
-        with LiberoFileWriter(path, env_name="bench", problem_info=info, bddl_file_name=f"bench/task{task}.bddl",
-                              bddl_file_content="", env_args={}) as w:
+        with LiberoFileWriter(
+            path,
+            env_name="bench",
+            problem_info=info,
+            bddl_file_name=f"bench/task{task}.bddl",
+            bddl_file_content="",
+            env_args={},
+        ) as w:
             for d in range(2):
                 off = rng.integers(0, size, (per_demo, 2))
-                imgs = bottom_up(np.stack([photo[y:y + size, x:x + size] for y, x in off]))
+                imgs = bottom_up(np.stack([photo[y : y + size, x : x + size] for y, x in off]))
                 wrist = np.ascontiguousarray(imgs[:, :, ::-1])
-                obs = {"agentview_rgb": np.ascontiguousarray(imgs), "eye_in_hand_rgb": wrist,
-                       "ee_pos": rng.normal(size=(per_demo, 3)), "ee_ori": rng.normal(size=(per_demo, 3)),
-                       "ee_states": rng.normal(size=(per_demo, 6)), "gripper_states": rng.normal(size=(per_demo, 2)),
-                       "joint_states": rng.normal(size=(per_demo, 7))}
-                w.add_demo(f"demo_{d}", obs=obs, actions=rng.uniform(-1, 1, (per_demo, 7)),
-                           states=rng.normal(size=(per_demo, 10)))
+                obs = {
+                    "agentview_rgb": np.ascontiguousarray(imgs),
+                    "eye_in_hand_rgb": wrist,
+                    "ee_pos": rng.normal(size=(per_demo, 3)),
+                    "ee_ori": rng.normal(size=(per_demo, 3)),
+                    "ee_states": rng.normal(size=(per_demo, 6)),
+                    "gripper_states": rng.normal(size=(per_demo, 2)),
+                    "joint_states": rng.normal(size=(per_demo, 7)),
+                }
+                w.add_demo(
+                    f"demo_{d}",
+                    obs=obs,
+                    actions=rng.uniform(-1, 1, (per_demo, 7)),
+                    states=rng.normal(size=(per_demo, 10)),
+                )
         files.append(path)
     return import_demos.run(store, files)
 
@@ -75,16 +91,36 @@ def main() -> None:
         folder = Path(tmp) / "official"
         folder.mkdir()
         demos = stand_in_demos(store, folder, args.frames)
-        art = cache_features.run(store, demos, backbone=args.backbone, c_ws=[0, 0, 0.9], batch_size=args.batch_size,
-                                 threads=args.threads, bench_batches=args.bench_batches, force=True, progress=False)
+        art = cache_features.run(
+            store,
+            demos,
+            backbone=args.backbone,
+            c_ws=[0, 0, 0.9],
+            batch_size=args.batch_size,
+            threads=args.threads,
+            bench_batches=args.bench_batches,
+            force=True,
+            progress=False,
+        )
         m = art.metrics
-        keys = ("frames", "seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "raw_bench_frames_per_s",
-                "throughput_ratio_vs_bench",
-                "s_per_10k_frames", "batch_size", "threads", "tokens_per_frame", "dim", "token_dtype")
+        keys = (
+            "frames",
+            "seconds",
+            "frames_per_s",
+            "raw_frames_per_s",
+            "throughput_ratio",
+            "raw_bench_frames_per_s",
+            "throughput_ratio_vs_bench",
+            "s_per_10k_frames",
+            "batch_size",
+            "threads",
+            "tokens_per_frame",
+            "dim",
+            "token_dtype",
+        )
         print(json.dumps({k: m.get(k) for k in keys}, indent=2))
         size = sum(f["size"] for f in art.manifest["files"])
-        print(f"artifact {size / 1e6:.1f} MB for {m['frames']} frames "
-              f"({size / m['frames'] / 1e3:.0f} kB/frame)")
+        print(f"artifact {size / 1e6:.1f} MB for {m['frames']} frames ({size / m['frames'] / 1e3:.0f} kB/frame)")
 
 
 if __name__ == "__main__":

@@ -14,8 +14,7 @@ import ctypes
 import time
 
 import torch
-from torch.utils.flop_counter import (FlopCounterMode, sdpa_backward_flop_count,
-                                      sdpa_flop_count)
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from savla_cli.models import SMALL_CPU, GrootHead, HeadConfig, SavlaHead, param_count
 
@@ -40,8 +39,13 @@ def keep_freed_memory() -> bool:
 def inputs(cfg: HeadConfig, batch: int, n: int, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g)
-    conds = (r(batch, 4, 3), r(batch, 2), r(batch, n, cfg.cond_dim), r(batch, n, 3),
-             torch.ones(batch, n, dtype=torch.bool))  # s_vec, s_sca, c_sca, c_vec, c_mask
+    conds = (
+        r(batch, 4, 3),
+        r(batch, 2),
+        r(batch, n, cfg.cond_dim),
+        r(batch, n, 3),
+        torch.ones(batch, n, dtype=torch.bool),
+    )  # s_vec, s_sca, c_sca, c_vec, c_mask
     action = (r(batch, cfg.horizon, 2, 3), r(batch, cfg.horizon, 1))  # a_vec, a_sca
     return action, conds
 
@@ -70,8 +74,10 @@ def _cpu_sdpa_backward(grad_out, q, k, v, *args, out_shape=None, **kwargs):
 
 
 # torch counts the CUDA attention kernels but not the CPU flash kernel: count it the same way.
-CPU_ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
-                 torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward}
+CPU_ATTENTION = {
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward,
+}
 
 
 def flops(fn) -> float:
@@ -112,33 +118,45 @@ def bench_pair(cfg: HeadConfig, n: int, repeats: int) -> dict:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the small config only")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (default 1: stable on a shared 2-core CPU)")
-    ap.add_argument("--default-malloc", action="store_true",
-                    help="leave glibc's allocator as it is (see keep_freed_memory)")
-    ap.add_argument("--repeats", type=int, default=None,
-                    help="timed repeats per measurement (default: 3 at the paper config, 10 small)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: stable on a shared 2-core CPU)")
+    ap.add_argument(
+        "--default-malloc", action="store_true", help="leave glibc's allocator as it is (see keep_freed_memory)"
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed repeats per measurement (default: 3 at the paper config, 10 small)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     kept = not args.default_malloc and keep_freed_memory()
     malloc = "malloc keeps freed memory" if kept else "default malloc"
     configs = [("small", SMALL_CPU)] if args.quick else [("paper", HeadConfig()), ("small", SMALL_CPU)]
-    print(f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, best of repeats; "
-          f"train step = loss forward + backward at batch 16, sample = K = 4 Euler steps")
-    head = (f"{'config':<6} {'head':<6} {'params':>8} {'step ms':>9} {'step GF':>8} {'GF/s':>6} "
-            f"{'smp1 ms':>8} {'smp16 ms':>9} {'smp16 GF':>9}")
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s), {malloc}, best of repeats; "
+        f"train step = loss forward + backward at batch 16, sample = K = 4 Euler steps"
+    )
+    head = (
+        f"{'config':<6} {'head':<6} {'params':>8} {'step ms':>9} {'step GF':>8} {'GF/s':>6} "
+        f"{'smp1 ms':>8} {'smp16 ms':>9} {'smp16 GF':>9}"
+    )
     print(head + "\n" + "-" * len(head))
     for name, cfg in configs:
         rows = bench_pair(cfg, N_TOKENS[name], args.repeats or REPEATS[name])
         for label, r in rows.items():
-            print(f"{name:<6} {label:<6} {r['params'] / 1e6:>7.2f}M {r['step_ms']:>9.1f} "
-                  f"{r['step_flops'] / 1e9:>8.2f} {r['step_flops'] / r['step_ms'] / 1e6:>6.1f} "
-                  f"{r['sample1_ms']:>8.1f} {r['sample16_ms']:>9.1f} {r['sample16_flops'] / 1e9:>9.2f}",
-                  flush=True)
+            print(
+                f"{name:<6} {label:<6} {r['params'] / 1e6:>7.2f}M {r['step_ms']:>9.1f} "
+                f"{r['step_flops'] / 1e9:>8.2f} {r['step_flops'] / r['step_ms'] / 1e6:>6.1f} "
+                f"{r['sample1_ms']:>8.1f} {r['sample16_ms']:>9.1f} {r['sample16_flops'] / 1e9:>9.2f}",
+                flush=True,
+            )
         s, g = rows["savla"], rows["groot"]
         t_ratio, f_ratio = s["step_ms"] / g["step_ms"], s["step_flops"] / g["step_flops"]
-        print(f"{name:<6} SAVLA/GR00T step time {t_ratio:.3f} vs FLOP ratio {f_ratio:.3f}: "
-              f"{100 * (t_ratio / f_ratio - 1):+.1f} % (goal: within 15 %)")
+        print(
+            f"{name:<6} SAVLA/GR00T step time {t_ratio:.3f} vs FLOP ratio {f_ratio:.3f}: "
+            f"{100 * (t_ratio / f_ratio - 1):+.1f} % (goal: within 15 %)"
+        )
 
 
 if __name__ == "__main__":

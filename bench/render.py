@@ -76,8 +76,12 @@ def main() -> None:
     def run_eval():
         env.observe(images=True)
 
-    paths = {"bare": lambda s: run_bare(), "env": lambda s: run_env(), "collect": run_collect,
-             "eval": lambda s: run_eval()}
+    paths = {
+        "bare": lambda s: run_bare(),
+        "env": lambda s: run_env(),
+        "collect": run_collect,
+        "eval": lambda s: run_eval(),
+    }
     per_frame = {k: [] for k in paths}
     for fn in paths.values():  # warm-up
         fn(states[0])
@@ -90,18 +94,28 @@ def main() -> None:
             per_frame[k].append((time.perf_counter() - t0) / len(states))
     med = {k: statistics.median(v) for k, v in per_frame.items()}
     load = os.getloadavg()[0]
-    print(f"{args.suite} task {args.task}, {len(cams)} cameras at {args.size} px, {args.frames} frames x "
-          f"{args.repeats} repeats, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}, load {load:.2f}")
+    print(
+        f"{args.suite} task {args.task}, {len(cams)} cameras at {args.size} px, {args.frames} frames x "
+        f"{args.repeats} repeats, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS')}, load {load:.2f}"
+    )
     for k, v in med.items():
-        print(f"  {k:<8} {1e3 * v:7.2f} ms/frame   {v / med['bare']:5.2f}x bare   "
-              f"(min {1e3 * min(per_frame[k]):.2f}, max {1e3 * max(per_frame[k]):.2f})")
+        print(
+            f"  {k:<8} {1e3 * v:7.2f} ms/frame   {v / med['bare']:5.2f}x bare   "
+            f"(min {1e3 * min(per_frame[k]):.2f}, max {1e3 * max(per_frame[k]):.2f})"
+        )
     if args.json:
-        out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_1min": load},
-               "suite": args.suite, "task": args.task, "size": args.size, "cameras": cams,
-               "frames": args.frames, "repeats": args.repeats,
-               "ms_per_frame": {k: 1e3 * v for k, v in med.items()},
-               "ratio_to_bare": {k: v / med["bare"] for k, v in med.items()},
-               "all_ms": {k: [1e3 * x for x in v] for k, v in per_frame.items()}}
+        out = {
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_1min": load},
+            "suite": args.suite,
+            "task": args.task,
+            "size": args.size,
+            "cameras": cams,
+            "frames": args.frames,
+            "repeats": args.repeats,
+            "ms_per_frame": {k: 1e3 * v for k, v in med.items()},
+            "ratio_to_bare": {k: v / med["bare"] for k, v in med.items()},
+            "all_ms": {k: [1e3 * x for x in v] for k, v in per_frame.items()},
+        }
         tmp = args.json.with_name(f".{args.json.name}.tmp")
         tmp.write_text(json.dumps(out, indent=2) + "\n")
         tmp.replace(args.json)

@@ -36,24 +36,97 @@ from savla_cli.models import GrootHead, HeadConfig, SavlaHead, budget_matched, p
 
 # the long run's sizes: cli/head.py's "cpu-fair" preset, the default backbone (DINOv2-S, 384 wide,
 # 2 x 36 patch tokens at 84 px plus language and register tokens: 104 in the features)
-CPU = {"depth": 4, "c0": 128, "c1": 128, "heads": 4, "ffn_mult": 2.0, "groot_heads": 4, "groot_head_dim": 16,
-       "groot_mlp_hidden": 256}
+CPU = {
+    "depth": 4,
+    "c0": 128,
+    "c1": 128,
+    "heads": 4,
+    "ffn_mult": 2.0,
+    "groot_heads": 4,
+    "groot_head_dim": 16,
+    "groot_mlp_hidden": 256,
+}
 COND_DIM, N_TOKENS, BATCH = 384, 104, 16
 
 CATEGORIES = {
-    "gemm": ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_scaled_dot_product_flash",
-             "aten::linear", "aten::matmul", "aten::addbmm", "mkldnn"),
+    "gemm": (
+        "aten::mm",
+        "aten::addmm",
+        "aten::bmm",
+        "aten::baddbmm",
+        "aten::_scaled_dot_product_flash",
+        "aten::linear",
+        "aten::matmul",
+        "aten::addbmm",
+        "mkldnn",
+    ),
     "optimizer": ("aten::_foreach", "Optimizer", "adamw"),
-    "reduction": ("aten::sum", "aten::mean", "aten::norm", "aten::native_layer_norm", "aten::linalg_vector_norm",
-                  "aten::var", "aten::std", "aten::amax", "aten::_softmax", "aten::softmax", "aten::logsumexp"),
-    "memory": ("aten::copy_", "aten::clone", "aten::cat", "aten::stack", "aten::fill_", "aten::zero_", "aten::zeros",
-               "aten::empty", "aten::contiguous", "aten::_to_copy", "aten::to", "aten::new_", "aten::ones",
-               "aten::resize_", "aten::index", "aten::scatter", "aten::gather", "aten::expand", "aten::repeat"),
-    "elementwise": ("aten::add", "aten::sub", "aten::mul", "aten::div", "aten::gelu", "aten::silu", "aten::sigmoid",
-                    "aten::tanh", "aten::exp", "aten::sqrt", "aten::rsqrt", "aten::pow", "aten::neg", "aten::where",
-                    "aten::relu", "aten::threshold", "aten::clamp", "aten::sin", "aten::cos", "aten::mse",
-                    "aten::addcmul", "aten::addcdiv", "aten::lerp", "aten::dropout", "aten::native_dropout",
-                    "aten::bernoulli", "aten::reciprocal", "aten::abs", "aten::sign", "aten::maximum"),
+    "reduction": (
+        "aten::sum",
+        "aten::mean",
+        "aten::norm",
+        "aten::native_layer_norm",
+        "aten::linalg_vector_norm",
+        "aten::var",
+        "aten::std",
+        "aten::amax",
+        "aten::_softmax",
+        "aten::softmax",
+        "aten::logsumexp",
+    ),
+    "memory": (
+        "aten::copy_",
+        "aten::clone",
+        "aten::cat",
+        "aten::stack",
+        "aten::fill_",
+        "aten::zero_",
+        "aten::zeros",
+        "aten::empty",
+        "aten::contiguous",
+        "aten::_to_copy",
+        "aten::to",
+        "aten::new_",
+        "aten::ones",
+        "aten::resize_",
+        "aten::index",
+        "aten::scatter",
+        "aten::gather",
+        "aten::expand",
+        "aten::repeat",
+    ),
+    "elementwise": (
+        "aten::add",
+        "aten::sub",
+        "aten::mul",
+        "aten::div",
+        "aten::gelu",
+        "aten::silu",
+        "aten::sigmoid",
+        "aten::tanh",
+        "aten::exp",
+        "aten::sqrt",
+        "aten::rsqrt",
+        "aten::pow",
+        "aten::neg",
+        "aten::where",
+        "aten::relu",
+        "aten::threshold",
+        "aten::clamp",
+        "aten::sin",
+        "aten::cos",
+        "aten::mse",
+        "aten::addcmul",
+        "aten::addcdiv",
+        "aten::lerp",
+        "aten::dropout",
+        "aten::native_dropout",
+        "aten::bernoulli",
+        "aten::reciprocal",
+        "aten::abs",
+        "aten::sign",
+        "aten::maximum",
+    ),
 }
 
 
@@ -77,8 +150,13 @@ def configs() -> dict[str, HeadConfig]:
 def inputs(cfg: HeadConfig, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g)
-    conds = (r(BATCH, 4, 3), r(BATCH, 2), r(BATCH, N_TOKENS, cfg.cond_dim), r(BATCH, N_TOKENS, 3),
-             torch.ones(BATCH, N_TOKENS, dtype=torch.bool))
+    conds = (
+        r(BATCH, 4, 3),
+        r(BATCH, 2),
+        r(BATCH, N_TOKENS, cfg.cond_dim),
+        r(BATCH, N_TOKENS, 3),
+        torch.ones(BATCH, N_TOKENS, dtype=torch.bool),
+    )
     return (r(BATCH, cfg.horizon, 2, 3), r(BATCH, cfg.horizon, 1)), conds
 
 
@@ -87,7 +165,7 @@ def matmul_rate(n: int = 1024, repeats: int = 5) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(repeats))
-    return 2 * n ** 3 / best
+    return 2 * n**3 / best
 
 
 def _timed(fn) -> float:
@@ -131,13 +209,18 @@ def profile_head(label: str, cfg: HeadConfig, repeats: int) -> dict:
         top.append((us, e.key, e.count // repeats))
     total_us = sum(by_cat.values())
     top.sort(reverse=True)
-    return {"params": param_count(type(head), cfg), "step_ms": 1e3 * step_s, "fwd_bwd_ms": 1e3 * fb_s,
-            "optimizer_ms": 1e3 * (step_s - fb_s), "flops": n_flops,
-            "profiled_ms": total_us / 1e3,
-            "share": {k: v / total_us for k, v in sorted(by_cat.items(), key=lambda kv: -kv[1])},
-            "gemm_ms": by_cat["gemm"] / 1e3,
-            "ops_per_step": sum(c for _, _, c in top),
-            "top_ops": [{"op": k, "self_ms": us / 1e3, "calls": c} for us, k, c in top[:12]]}
+    return {
+        "params": param_count(type(head), cfg),
+        "step_ms": 1e3 * step_s,
+        "fwd_bwd_ms": 1e3 * fb_s,
+        "optimizer_ms": 1e3 * (step_s - fb_s),
+        "flops": n_flops,
+        "profiled_ms": total_us / 1e3,
+        "share": {k: v / total_us for k, v in sorted(by_cat.items(), key=lambda kv: -kv[1])},
+        "gemm_ms": by_cat["gemm"] / 1e3,
+        "ops_per_step": sum(c for _, _, c in top),
+        "top_ops": [{"op": k, "self_ms": us / 1e3, "calls": c} for us, k, c in top[:12]],
+    }
 
 
 def main():
@@ -149,25 +232,34 @@ def main():
     kept = keep_freed_memory()
     peak = matmul_rate()
     rows = {label: profile_head(label, cfg, args.repeats) for label, cfg in configs().items()}
-    print(f"torch {torch.__version__}, 1 thread, {'malloc keeps freed memory' if kept else 'default malloc'}; "
-          f"1024^3 matmul {peak / 1e9:.1f} GFLOP/s; batch {BATCH}, {N_TOKENS} tokens, cond_dim {COND_DIM}")
+    print(
+        f"torch {torch.__version__}, 1 thread, {'malloc keeps freed memory' if kept else 'default malloc'}; "
+        f"1024^3 matmul {peak / 1e9:.1f} GFLOP/s; batch {BATCH}, {N_TOKENS} tokens, cond_dim {COND_DIM}"
+    )
     for label, r in rows.items():
         r["gflops_per_s"] = r["flops"] / (r["step_ms"] / 1e3) / 1e9
         r["arithmetic_fraction"] = (r["flops"] / peak) / (r["step_ms"] / 1e3)
         r["gemm_gflops_per_s"] = r["flops"] / (r["gemm_ms"] / 1e3) / 1e9 if r["gemm_ms"] else None
         r["gemm_efficiency"] = r["gemm_gflops_per_s"] * 1e9 / peak if r["gemm_gflops_per_s"] else None
-        print(f"\n{label}: {r['params'] / 1e6:.2f} M params, step {r['step_ms']:.1f} ms (forward+backward "
-              f"{r['fwd_bwd_ms']:.1f}, AdamW {r['optimizer_ms']:.1f}), {r['flops'] / 1e9:.2f} GFLOP, "
-              f"{r['gflops_per_s']:.1f} GFLOP/s = {100 * r['arithmetic_fraction']:.0f} % of the matmul rate; "
-              f"inside gemm kernels {r['gemm_gflops_per_s']:.1f} GFLOP/s "
-              f"({100 * r['gemm_efficiency']:.0f} %); {r['ops_per_step']} ops a step")
+        print(
+            f"\n{label}: {r['params'] / 1e6:.2f} M params, step {r['step_ms']:.1f} ms (forward+backward "
+            f"{r['fwd_bwd_ms']:.1f}, AdamW {r['optimizer_ms']:.1f}), {r['flops'] / 1e9:.2f} GFLOP, "
+            f"{r['gflops_per_s']:.1f} GFLOP/s = {100 * r['arithmetic_fraction']:.0f} % of the matmul rate; "
+            f"inside gemm kernels {r['gemm_gflops_per_s']:.1f} GFLOP/s "
+            f"({100 * r['gemm_efficiency']:.0f} %); {r['ops_per_step']} ops a step"
+        )
         print("  share of profiled self time: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in r["share"].items()))
         for t in r["top_ops"][:8]:
             print(f"    {t['op']:<44} {t['self_ms']:8.2f} ms  {t['calls']:5d} calls")
     if args.json:
-        out = {"machine": {"platform": platform.platform(), "torch": torch.__version__},
-               "matmul_1024_gflops_per_s": peak / 1e9, "batch": BATCH, "tokens": N_TOKENS, "cond_dim": COND_DIM,
-               "heads": rows}
+        out = {
+            "machine": {"platform": platform.platform(), "torch": torch.__version__},
+            "matmul_1024_gflops_per_s": peak / 1e9,
+            "batch": BATCH,
+            "tokens": N_TOKENS,
+            "cond_dim": COND_DIM,
+            "heads": rows,
+        }
         tmp = args.json.with_name(f".{args.json.name}.tmp")
         tmp.write_text(json.dumps(out, indent=2) + "\n")
         tmp.replace(args.json)

@@ -126,14 +126,21 @@ def _check_array(path: Path, where: str, ds: Any, trailing: tuple | None, family
             raise _bad(path, f"{where} has dtype {dtype}, expected uint8")
     else:
         if trailing is not None and tuple(shape[1:]) != trailing:
-            raise _bad(path, f"{where} has shape {shape}, expected (T, {', '.join(map(str, trailing))})"
-                       if trailing else f"{where} has shape {shape}, expected (T,)")
+            raise _bad(
+                path,
+                f"{where} has shape {shape}, expected (T, {', '.join(map(str, trailing))})"
+                if trailing
+                else f"{where} has shape {shape}, expected (T,)",
+            )
         if trailing is None and len(shape) != 2:
             raise _bad(path, f"{where} has shape {shape}, expected (T, n)")
         if trailing is None and shape[1] == 0:
             raise _bad(path, f"{where} has zero width (shape {shape}), expected (T, n) with n >= 1")
-        ok = np.issubdtype(dtype, np.floating) if family == "float" else (
-            np.issubdtype(dtype, np.number) or dtype == np.bool_)
+        ok = (
+            np.issubdtype(dtype, np.floating)
+            if family == "float"
+            else (np.issubdtype(dtype, np.number) or dtype == np.bool_)
+        )
         if not ok:
             raise _bad(path, f"{where} has dtype {dtype}, expected {'float' if family == 'float' else 'numeric'}")
     if length is not None and shape[0] != length:
@@ -143,8 +150,11 @@ def _check_array(path: Path, where: str, ds: Any, trailing: tuple | None, family
         if bad.any():
             first = np.argwhere(bad)[0]
             demo = where.split("/")[1] if where.count("/") >= 1 else where
-            raise _bad(path, f"demo {demo}: {where} has {int(bad.sum())} NaN or inf value(s) (first at index "
-                       f"{tuple(int(i) for i in first)}); fix or drop that demo")
+            raise _bad(
+                path,
+                f"demo {demo}: {where} has {int(bad.sum())} NaN or inf value(s) (first at index "
+                f"{tuple(int(i) for i in first)}); fix or drop that demo",
+            )
 
 
 @dataclass
@@ -173,8 +183,11 @@ def validate_demo_file(path: Path | str, *, sim_states: bool = True) -> TaskFile
     path = Path(path)
     h5py = _h5py()
     if path.is_dir():
-        raise _bad(path, "is a folder; give the LIBERO demonstration files in it (e.g. folder/*_demo.hdf5), or a "
-                         "LeRobot dataset folder (it has meta/info.json)")
+        raise _bad(
+            path,
+            "is a folder; give the LIBERO demonstration files in it (e.g. folder/*_demo.hdf5), or a "
+            "LeRobot dataset folder (it has meta/info.json)",
+        )
     if not path.is_file():
         raise _bad(path, "no such file")
     if not h5py.is_hdf5(path):
@@ -228,9 +241,16 @@ def validate_demo_file(path: Path | str, *, sim_states: bool = True) -> TaskFile
                 raise _bad(path, f"data/{d}/obs/agentview_rgb is {img}, other demos are {size}")
             lengths[d] = n
         bddl = _str(data.attrs["bddl_file_name"])
-        return TaskFileInfo(path=path, language=str(language), problem_name=str(info.get("problem_name", "")),
-                            bddl_file_name=bddl, demos=demos, lengths=lengths,
-                            suite=suite_from_bddl(bddl), image_size=size)
+        return TaskFileInfo(
+            path=path,
+            language=str(language),
+            problem_name=str(info.get("problem_name", "")),
+            bddl_file_name=bddl,
+            demos=demos,
+            lengths=lengths,
+            suite=suite_from_bddl(bddl),
+            image_size=size,
+        )
 
 
 def _str(v: Any) -> str:
@@ -267,13 +287,26 @@ class LiberoFileWriter:
     Images go in as given: callers pass them bottom-up, as LIBERO stores them.
     """
 
-    def __init__(self, path: Path | str, *, env_name: str, problem_info: dict, bddl_file_name: str,
-                 bddl_file_content: str, env_args: dict, compression: str | None = "gzip"):
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        env_name: str,
+        problem_info: dict,
+        bddl_file_name: str,
+        bddl_file_content: str,
+        env_args: dict,
+        compression: str | None = "gzip",
+    ):
         self.path = Path(path)
         self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        self.attrs = dict(env_name=env_name, problem_info=json.dumps(problem_info),
-                          bddl_file_name=bddl_file_name, bddl_file_content=bddl_file_content,
-                          env_args=json.dumps(env_args))
+        self.attrs = dict(
+            env_name=env_name,
+            problem_info=json.dumps(problem_info),
+            bddl_file_name=bddl_file_name,
+            bddl_file_content=bddl_file_content,
+            env_args=json.dumps(env_args),
+        )
         self.compression = compression
         self.total = 0
         self.n = 0
@@ -287,10 +320,20 @@ class LiberoFileWriter:
             self.data.attrs[k] = v
         return self
 
-    def add_demo(self, key: str, *, obs: dict[str, np.ndarray], actions: np.ndarray, states: np.ndarray | None,
-                 robot_states: np.ndarray | None = None, rewards: np.ndarray | None = None,
-                 dones: np.ndarray | None = None, init_state: np.ndarray | None = None,
-                 model_file: str | None = None, attrs: dict | None = None) -> None:
+    def add_demo(
+        self,
+        key: str,
+        *,
+        obs: dict[str, np.ndarray],
+        actions: np.ndarray,
+        states: np.ndarray | None,
+        robot_states: np.ndarray | None = None,
+        rewards: np.ndarray | None = None,
+        dones: np.ndarray | None = None,
+        init_state: np.ndarray | None = None,
+        model_file: str | None = None,
+        attrs: dict | None = None,
+    ) -> None:
         """`states` None only for data that never had them (SIM_ONLY); `attrs` go on the demo's group."""
         g = self.data.create_group(key)
         og = g.create_group("obs")
@@ -326,14 +369,29 @@ class LiberoFileWriter:
             self.tmp.unlink(missing_ok=True)
 
 
-def task_entry(info: TaskFileInfo, file: str, artifact: str | None = None, *,
-               suite: str | None = None, task_index: int | None = None, sim_states: bool = True) -> dict:
+def task_entry(
+    info: TaskFileInfo,
+    file: str,
+    artifact: str | None = None,
+    *,
+    suite: str | None = None,
+    task_index: int | None = None,
+    sim_states: bool = True,
+) -> dict:
     """One task of a demos artifact's index (`artifact` None = the artifact that holds the index);
     `sim_states` False marks a file without MuJoCo states (SIM_ONLY)."""
-    entry = {"file": file, "artifact": artifact, "suite": suite or info.suite, "task_index": task_index,
-             "language": info.language, "problem_name": info.problem_name,
-             "bddl_file_name": info.bddl_file_name, "demos": list(info.demos),
-             "lengths": dict(info.lengths), "image_size": list(info.image_size)}
+    entry = {
+        "file": file,
+        "artifact": artifact,
+        "suite": suite or info.suite,
+        "task_index": task_index,
+        "language": info.language,
+        "problem_name": info.problem_name,
+        "bddl_file_name": info.bddl_file_name,
+        "demos": list(info.demos),
+        "lengths": dict(info.lengths),
+        "image_size": list(info.image_size),
+    }
     if not sim_states:
         entry["sim_states"] = False
     return entry
@@ -382,14 +440,17 @@ class TaskDemos:
         more = f"; {hint}" if hint else ""
         suite = self.suite or suite_from_bddl(self.bddl_file_name)
         if suite not in SUITES:
-            raise UserError(f"{self.file.name}: cannot tell its LIBERO suite from '{self.bddl_file_name}' "
-                            f"(savla simulates {', '.join(SUITES)}){more}")
+            raise UserError(
+                f"{self.file.name}: cannot tell its LIBERO suite from '{self.bddl_file_name}' "
+                f"(savla simulates {', '.join(SUITES)}){more}"
+            )
         if self.task_index is not None:
             return suite, int(self.task_index)
         i = task_index_of(suite, self.bddl_file_name)
         if i is None:
-            raise UserError(f"{self.file.name}: BDDL file '{os.path.basename(self.bddl_file_name)}' is not a task "
-                            f"of {suite}{more}")
+            raise UserError(
+                f"{self.file.name}: BDDL file '{os.path.basename(self.bddl_file_name)}' is not a task of {suite}{more}"
+            )
         return suite, i
 
 
@@ -397,8 +458,10 @@ def require_sim_states(tasks: list[TaskDemos], stage: str) -> None:
     """A one-line UserError when a task's file has no MuJoCo states to replay (imported from LeRobot)."""
     for t in tasks:
         if t.entry.get("sim_states") is False:
-            raise UserError(f"{stage}: {t.file.name} was imported from a LeRobot dataset, which records no MuJoCo "
-                            f"states to replay; {stage} needs demos from collect or LIBERO's HDF5 files")
+            raise UserError(
+                f"{stage}: {t.file.name} was imported from a LeRobot dataset, which records no MuJoCo "
+                f"states to replay; {stage} needs demos from collect or LIBERO's HDF5 files"
+            )
 
 
 def load_demos(store, art) -> list[TaskDemos]:
@@ -410,9 +473,18 @@ def load_demos(store, art) -> list[TaskDemos]:
     out = []
     for t in index["tasks"]:
         holder = store.get(t["artifact"]) if t.get("artifact") else art
-        out.append(TaskDemos(file=holder.path / t["file"], suite=t.get("suite"), task_index=t.get("task_index"),
-                             language=t["language"], problem_name=t.get("problem_name", ""),
-                             bddl_file_name=t.get("bddl_file_name", ""), demos=list(t["demos"]),
-                             lengths={k: int(v) for k, v in t.get("lengths", {}).items()}, holder=holder.id,
-                             entry=dict(t, artifact=holder.id)))
+        out.append(
+            TaskDemos(
+                file=holder.path / t["file"],
+                suite=t.get("suite"),
+                task_index=t.get("task_index"),
+                language=t["language"],
+                problem_name=t.get("problem_name", ""),
+                bddl_file_name=t.get("bddl_file_name", ""),
+                demos=list(t["demos"]),
+                lengths={k: int(v) for k, v in t.get("lengths", {}).items()},
+                holder=holder.id,
+                entry=dict(t, artifact=holder.id),
+            )
+        )
     return out

@@ -52,8 +52,9 @@ def resolve_device(spec: str | torch.device | None, flag: str = "--device", *, d
     return torch.device(s)
 
 
-def resolve_dtype(spec: str | torch.dtype | None, device: torch.device | str | None = None,
-                  flag: str = "--dtype") -> torch.dtype:
+def resolve_dtype(
+    spec: str | torch.dtype | None, device: torch.device | str | None = None, flag: str = "--dtype"
+) -> torch.dtype:
     """torch.float32 for None or "float32", torch.bfloat16 for "bfloat16" (on any device: on CPU it
     runs, slowly; "fp32" and "bf16" are accepted as aliases); anything else raises a one-line
     UserError naming `flag`. `device` is accepted so that a caller can pass it; every device
@@ -79,7 +80,7 @@ def as_device(device) -> torch.device:
 
 
 def dtype_name(dtype: torch.dtype) -> str:
-    """"float32" / "bfloat16": the flag value of a torch dtype (for params and manifests)."""
+    """ "float32" / "bfloat16": the flag value of a torch dtype (for params and manifests)."""
     for name, dt in _TORCH_DTYPES.items():
         if dt == dtype:
             return name
@@ -117,5 +118,15 @@ def sync(device) -> None:
         torch.cuda.synchronize(dev)
 
 
-__all__ = ["DEVICES", "DEVICE_HELP", "DTYPES", "DTYPE_HELP", "resolve_device", "resolve_dtype", "as_device",
-           "dtype_name", "autocast", "sync"]
+__all__ = [
+    "DEVICES",
+    "DEVICE_HELP",
+    "DTYPES",
+    "DTYPE_HELP",
+    "resolve_device",
+    "resolve_dtype",
+    "as_device",
+    "dtype_name",
+    "autocast",
+    "sync",
+]

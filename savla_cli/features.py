@@ -80,8 +80,9 @@ def part_name(k: int) -> str:
 # ------------------------------------------------------------------ writing
 
 
-def write_part(folder: Path, k: int, tokens: np.ndarray, mask: np.ndarray, theta_hat: np.ndarray,
-               dtype: str = "float16") -> None:
+def write_part(
+    folder: Path, k: int, tokens: np.ndarray, mask: np.ndarray, theta_hat: np.ndarray, dtype: str = "float16"
+) -> None:
     """Write token part k whole, under a temporary name first (a part file exists only complete)."""
     folder = Path(folder)
     path = folder / part_name(k)
@@ -89,8 +90,9 @@ def write_part(folder: Path, k: int, tokens: np.ndarray, mask: np.ndarray, theta
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with _h5py().File(tmp, "w") as f:
         n, nf, d = tokens.shape
-        f.create_dataset("tokens", data=tokens.astype(dtype), chunks=(1, nf, d), compression="gzip",
-                         compression_opts=1, shuffle=True)
+        f.create_dataset(
+            "tokens", data=tokens.astype(dtype), chunks=(1, nf, d), compression="gzip", compression_opts=1, shuffle=True
+        )
         f.create_dataset("mask", data=mask.astype(bool), chunks=(min(n, 1024), nf))
         f.create_dataset("theta_hat", data=np.asarray(theta_hat, np.float32))
     os.replace(tmp, path)
@@ -106,16 +108,21 @@ def row_stats(rows: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
     out = {}
     for k in _STAT_KEYS:
         x = np.asarray(rows[k], np.float64).reshape(len(rows[k]), -1)
-        out[k] = {"mean": x.mean(0), "std": x.std(0), "min": x.min(0), "max": x.max(0),
-                  "q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0)}
+        out[k] = {
+            "mean": x.mean(0),
+            "std": x.std(0),
+            "min": x.min(0),
+            "max": x.max(0),
+            "q01": np.quantile(x, 0.01, axis=0),
+            "q99": np.quantile(x, 0.99, axis=0),
+        }
     for k in ("state_vec", "action_vec"):
         v = np.asarray(rows[k], np.float64)  # (N, C, 3)
-        out[f"{k}_rms"] = np.sqrt((v ** 2).mean(axis=(0, 2)))
+        out[f"{k}_rms"] = np.sqrt((v**2).mean(axis=(0, 2)))
     return out
 
 
-def write_main(folder: Path, *, attrs: dict, layout, tasks: dict, episodes: dict, steps: dict,
-               rows: dict) -> None:
+def write_main(folder: Path, *, attrs: dict, layout, tasks: dict, episodes: dict, steps: dict, rows: dict) -> None:
     """Write features.h5 (after all parts exist: it gathers rows/theta_hat from them)."""
     h5py = _h5py()
     folder = Path(folder)
@@ -180,9 +187,13 @@ class FeatureReader:
                 raise ValueError(f"{self.folder / MAIN} is not a savla features file")
             self.attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
             g = f["layout"]
-            self.layout = TokenLayout(kinds=g["kinds"][()], patch_centers=g["patch_centers"][()],
-                                 patch_size=g["patch_size"][()], image_size=tuple(int(x) for x in g.attrs["image_size"]),
-                                 n_frame=int(g.attrs["n_frame"]))
+            self.layout = TokenLayout(
+                kinds=g["kinds"][()],
+                patch_centers=g["patch_centers"][()],
+                patch_size=g["patch_size"][()],
+                image_size=tuple(int(x) for x in g.attrs["image_size"]),
+                n_frame=int(g.attrs["n_frame"]),
+            )
             self.tasks = {k: _read(v) for k, v in f["tasks"].items()}
             self.episodes = {k: _read(v) for k, v in f["episodes"].items()}
             self.steps = {k: v[()] for k, v in f["steps"].items()}
@@ -285,12 +296,21 @@ class FeatureReader:
         rot = theta != 0
         a[rot] = rotate_raw_action(a[rot], rz(theta[rot])[:, None])
         a_vec, a_sca = typed_action(a)
-        return {"C0": C0, "C0_mask": np.concatenate([fmask, tm], 1), "task": task, "theta": theta,
-                "theta_hat": self.rows["theta_hat"][rows], "c_ws": self.c_ws[task],
-                "state_raw": self.rows["state_raw"][rows], "state_vec": self.rows["state_vec"][rows],
-                "state_sca": self.rows["state_sca"][rows], "action_raw": a,
-                "action_vec": a_vec.astype(np.float32), "action_sca": a_sca.astype(np.float32),
-                "action_mask": amask}
+        return {
+            "C0": C0,
+            "C0_mask": np.concatenate([fmask, tm], 1),
+            "task": task,
+            "theta": theta,
+            "theta_hat": self.rows["theta_hat"][rows],
+            "c_ws": self.c_ws[task],
+            "state_raw": self.rows["state_raw"][rows],
+            "state_vec": self.rows["state_vec"][rows],
+            "state_sca": self.rows["state_sca"][rows],
+            "action_raw": a,
+            "action_vec": a_vec.astype(np.float32),
+            "action_sca": a_sca.astype(np.float32),
+            "action_mask": amask,
+        }
 
     def close(self) -> None:
         for f in self._files.values():

@@ -35,8 +35,9 @@ def canonical_image(mode: str, image: np.ndarray, theta_hat: float, camera: Plan
     return warp(image, camera.homography(theta_hat))
 
 
-def front_end(image: np.ndarray, camera: PlaneCamera, *, mode: str, canonicalizer=None,
-              theta_true: float = 0.0) -> tuple[np.ndarray, float]:
+def front_end(
+    image: np.ndarray, camera: PlaneCamera, *, mode: str, canonicalizer=None, theta_true: float = 0.0
+) -> tuple[np.ndarray, float]:
     """(backbone view (H, W, 3), theta_hat) of one upright image: estimate, then warp."""
     if mode not in CANON_MODES:
         raise ValueError(f"canon mode must be one of {CANON_MODES}, not {mode!r}")
@@ -44,8 +45,9 @@ def front_end(image: np.ndarray, camera: PlaneCamera, *, mode: str, canonicalize
     return canonical_image(mode, image, theta_hat, camera), theta_hat
 
 
-def front_end_batch(images: np.ndarray, cameras, *, mode: str, canonicalizer=None,
-                    theta_true=0.0) -> tuple[np.ndarray, np.ndarray]:
+def front_end_batch(
+    images: np.ndarray, cameras, *, mode: str, canonicalizer=None, theta_true=0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(backbone views (B, H, W, 3) uint8, theta_hat (B,) float64) of B upright images: `front_end`
     per image, with the learned estimate in ONE batched canonicalizer pass. cameras: one
     PlaneCamera or B of them; theta_true: a scalar or (B,). A batch's estimates agree with
@@ -79,8 +81,9 @@ TRAIN_KINDS = ("raw", "canonical", "consistent")
 RELATIONS = ("matched", "ablation", "oracle", "wrapper", "mismatch")
 
 
-def relation(train_kind: str, train_canon: str | None, head_kind: str, mode: str,
-             eval_canon: str | None) -> tuple[str, str]:
+def relation(
+    train_kind: str, train_canon: str | None, head_kind: str, mode: str, eval_canon: str | None
+) -> tuple[str, str]:
     """(relation, why) of an eval front end (`mode`, canonicalizer `eval_canon`) to the training
     front end of a head of `head_kind`; relation is one of RELATIONS, "mismatch" the one `eval`
     refuses unless asked. Pure: ids in, words out."""

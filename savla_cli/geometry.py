@@ -31,9 +31,7 @@ def rz(theta) -> np.ndarray:
     theta = _f64(theta)
     c, s = np.cos(theta), np.sin(theta)
     o, i = np.zeros_like(theta), np.ones_like(theta)
-    return np.stack([np.stack([c, -s, o], -1),
-                     np.stack([s, c, o], -1),
-                     np.stack([o, o, i], -1)], -2)  # (..., 3, 3)
+    return np.stack([np.stack([c, -s, o], -1), np.stack([s, c, o], -1), np.stack([o, o, i], -1)], -2)  # (..., 3, 3)
 
 
 def random_rotation(generator, shape=()) -> np.ndarray:
@@ -58,9 +56,7 @@ def skew(v) -> np.ndarray:
     v = _f64(v)
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
     o = np.zeros_like(x)
-    return np.stack([np.stack([o, -z, y], -1),
-                     np.stack([z, o, -x], -1),
-                     np.stack([-y, x, o], -1)], -2)
+    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
 
 
 def axis_angle_to_matrix(aa) -> np.ndarray:
@@ -91,12 +87,15 @@ def matrix_to_quat_xyzw(R) -> np.ndarray:
     d21, d02, d10 = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
     s21, s02, s10 = R[..., 2, 1] + R[..., 1, 2], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 0] + R[..., 0, 1]
     # Rows: unnormalised (x, y, z, w) * 4 q_k for each choice of k.
-    opts = np.stack([
-        np.stack([d21, d02, d10, cand[..., 0]], -1),
-        np.stack([cand[..., 1], s10, s02, d21], -1),
-        np.stack([s10, cand[..., 2], s21, d02], -1),
-        np.stack([s02, s21, cand[..., 3], d10], -1),
-    ], -2)  # (..., 4, 4)
+    opts = np.stack(
+        [
+            np.stack([d21, d02, d10, cand[..., 0]], -1),
+            np.stack([cand[..., 1], s10, s02, d21], -1),
+            np.stack([s10, cand[..., 2], s21, d02], -1),
+            np.stack([s02, s21, cand[..., 3], d10], -1),
+        ],
+        -2,
+    )  # (..., 4, 4)
     q = np.take_along_axis(opts, k[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., 3:4] < 0, -q, q)
@@ -107,11 +106,14 @@ def quat_xyzw_to_matrix(q) -> np.ndarray:
     q = _f64(q)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def quat_xyzw_to_axis_angle(q) -> np.ndarray:

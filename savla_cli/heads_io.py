@@ -30,8 +30,9 @@ def config_from_dict(d: dict) -> HeadConfig:
     return HeadConfig(**{k: v for k, v in d.items() if k in names})
 
 
-def save_head(folder: Path, head: torch.nn.Module, kind: str, cfg: HeadConfig, normalizer: Normalizer,
-              meta: dict) -> None:
+def save_head(
+    folder: Path, head: torch.nn.Module, kind: str, cfg: HeadConfig, normalizer: Normalizer, meta: dict
+) -> None:
     """Write head.safetensors and head.json into `folder` (each to a temporary name, then renamed)."""
     from safetensors.torch import save_file
 

@@ -122,12 +122,14 @@ def _parquet(path: Path, columns: list[str] | None = None):
     try:
         return pq.read_table(path, columns=columns)
     except Exception as e:  # pyarrow raises its own error types for unreadable files and absent columns
-        raise _bad(path, f"cannot be read as parquet{' with columns ' + ', '.join(columns) if columns else ''} "
-                         f"({str(e).splitlines()[0]})") from None
+        raise _bad(
+            path,
+            f"cannot be read as parquet{' with columns ' + ', '.join(columns) if columns else ''} "
+            f"({str(e).splitlines()[0]})",
+        ) from None
 
 
-def _pick(features: dict, given: str | None, candidates: tuple, flag: str, what: str, kinds: tuple,
-          info: Path) -> str:
+def _pick(features: dict, given: str | None, candidates: tuple, flag: str, what: str, kinds: tuple, info: Path) -> str:
     if given is not None:
         if given not in features:
             raise UserError(f"{flag}: '{given}' is no feature of {info} (it has {', '.join(sorted(features))})")
@@ -136,12 +138,16 @@ def _pick(features: dict, given: str | None, candidates: tuple, flag: str, what:
         hits = [k for k in candidates if k in features]
         if not hits:
             have = sorted(k for k, f in features.items() if f.get("dtype") in kinds) or sorted(features)
-            raise UserError(f"{info}: no {what} feature among {', '.join(candidates)}; name it with {flag} "
-                            f"(features: {', '.join(have)})")
+            raise UserError(
+                f"{info}: no {what} feature among {', '.join(candidates)}; name it with {flag} "
+                f"(features: {', '.join(have)})"
+            )
         found = hits[0]
     if features[found].get("dtype") not in kinds:
-        raise UserError(f"{flag}: feature '{found}' of {info} has dtype {features[found].get('dtype')}, "
-                        f"expected {' or '.join(kinds)}")
+        raise UserError(
+            f"{flag}: feature '{found}' of {info} has dtype {features[found].get('dtype')}, "
+            f"expected {' or '.join(kinds)}"
+        )
     return found
 
 
@@ -151,8 +157,14 @@ def _width(features: dict, key: str, dim: int, flag: str, what: str, info: Path)
         raise UserError(f"{flag}: feature '{key}' of {info} has shape {shape}, expected [{dim}] ({what})")
 
 
-def open_dataset(root: Path | str, *, image_key: str | None = None, wrist_key: str | None = None,
-                 state_key: str | None = None, action_key: str | None = None) -> Dataset:
+def open_dataset(
+    root: Path | str,
+    *,
+    image_key: str | None = None,
+    wrist_key: str | None = None,
+    state_key: str | None = None,
+    action_key: str | None = None,
+) -> Dataset:
     """Read and check a dataset's meta data: version, features, episodes, tasks, and that every
     data and video file they name is there (frames are read by `read_episode`)."""
     root = Path(root)
@@ -171,13 +183,13 @@ def open_dataset(root: Path | str, *, image_key: str | None = None, wrist_key: s
         if not isinstance(info.get(k), str):
             raise _bad(info_path, f"has no '{k}' template")
     cams = ("video", "image")
-    keys = Keys(image=_pick(features, image_key, IMAGE_KEYS, "--image-key", "third-person camera", cams, info_path),
-                wrist=_pick(features, wrist_key, WRIST_KEYS, "--wrist-key", "wrist camera", cams, info_path),
-                state=_pick(features, state_key, STATE_KEYS, "--state-key", "state", ("float32", "float64"), info_path),
-                action=_pick(features, action_key, ACTION_KEYS, "--action-key", "action", ("float32", "float64"),
-                             info_path),
-                joints=next((k for k in JOINT_KEYS if list(features.get(k, {}).get("shape") or []) == [JOINT_DIM]),
-                            None))
+    keys = Keys(
+        image=_pick(features, image_key, IMAGE_KEYS, "--image-key", "third-person camera", cams, info_path),
+        wrist=_pick(features, wrist_key, WRIST_KEYS, "--wrist-key", "wrist camera", cams, info_path),
+        state=_pick(features, state_key, STATE_KEYS, "--state-key", "state", ("float32", "float64"), info_path),
+        action=_pick(features, action_key, ACTION_KEYS, "--action-key", "action", ("float32", "float64"), info_path),
+        joints=next((k for k in JOINT_KEYS if list(features.get(k, {}).get("shape") or []) == [JOINT_DIM]), None),
+    )
     if keys.image == keys.wrist:
         raise UserError(f"--wrist-key: '{keys.wrist}' is also the third-person camera; name two cameras")
     _width(features, keys.state, STATE_DIM, "--state-key", "eef pos, eef axis-angle, 2 gripper joints", info_path)
@@ -213,8 +225,9 @@ def _path(root: Path, info: dict, template: str, **fields) -> Path:
     try:
         return root / info[template].format(**fields)
     except (KeyError, IndexError, ValueError) as e:
-        raise _bad(root / INFO, f"{template} {info[template]!r} uses a field other than "
-                                f"{', '.join(fields)} ({e})") from None
+        raise _bad(
+            root / INFO, f"{template} {info[template]!r} uses a field other than {', '.join(fields)} ({e})"
+        ) from None
 
 
 def _episodes_v2(root: Path, info: dict, videos: list[str]) -> list[Episode]:
@@ -226,19 +239,28 @@ def _episodes_v2(root: Path, info: dict, videos: list[str]) -> list[Episode]:
         i = _int(row.get("episode_index"), path, "episode_index")
         n = _int(row.get("length"), path, f"episode {i}'s length")
         chunk = i // chunks
-        vids = {k: (_path(root, info, "video_path", episode_chunk=chunk, video_key=k, episode_index=i), 0.0, None)
-                for k in videos}
-        out.append(Episode(index=i, length=n, task=_task_of(row.get("tasks"), path, i),
-                           data_file=_path(root, info, "data_path", episode_chunk=chunk, episode_index=i),
-                           videos=vids))
+        vids = {
+            k: (_path(root, info, "video_path", episode_chunk=chunk, video_key=k, episode_index=i), 0.0, None)
+            for k in videos
+        }
+        out.append(
+            Episode(
+                index=i,
+                length=n,
+                task=_task_of(row.get("tasks"), path, i),
+                data_file=_path(root, info, "data_path", episode_chunk=chunk, episode_index=i),
+                videos=vids,
+            )
+        )
     return sorted(out, key=lambda e: e.index)
 
 
 def _episodes_v3(root: Path, info: dict, videos: list[str]) -> list[Episode]:
     files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
     if not files:
-        raise _bad(root / "meta" / "episodes", "has no chunk-*/file-*.parquet (a LeRobot v3 dataset lists its "
-                                                "episodes there)")
+        raise _bad(
+            root / "meta" / "episodes", "has no chunk-*/file-*.parquet (a LeRobot v3 dataset lists its episodes there)"
+        )
     _parquet(root / "meta" / "tasks.parquet")  # part of the layout; each episode row names its task itself
     cols = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index"]
     for k in videos:
@@ -249,15 +271,28 @@ def _episodes_v3(root: Path, info: dict, videos: list[str]) -> list[Episode]:
             i = _int(row["episode_index"], f, "episode_index")
             vids = {}
             for k in videos:
-                c, n = (_int(row[f"videos/{k}/{x}"], f, f"episode {i}'s videos/{k}/{x}") for x in ("chunk_index", "file_index"))
+                c, n = (
+                    _int(row[f"videos/{k}/{x}"], f, f"episode {i}'s videos/{k}/{x}")
+                    for x in ("chunk_index", "file_index")
+                )
                 t0, t1 = row[f"videos/{k}/from_timestamp"], row[f"videos/{k}/to_timestamp"]
                 if not (isinstance(t0, (int, float)) and isinstance(t1, (int, float)) and 0 <= t0 < t1):
                     raise _bad(f, f"episode {i}'s videos/{k} spans {t0!r} .. {t1!r} s, not an interval")
-                vids[k] = (_path(root, info, "video_path", video_key=k, chunk_index=c, file_index=n), float(t0), float(t1))
+                vids[k] = (
+                    _path(root, info, "video_path", video_key=k, chunk_index=c, file_index=n),
+                    float(t0),
+                    float(t1),
+                )
             dc, df = (_int(row[f"data/{x}"], f, f"episode {i}'s data/{x}") for x in ("chunk_index", "file_index"))
-            out.append(Episode(index=i, length=_int(row["length"], f, f"episode {i}'s length"),
-                               task=_task_of(row["tasks"], f, i),
-                               data_file=_path(root, info, "data_path", chunk_index=dc, file_index=df), videos=vids))
+            out.append(
+                Episode(
+                    index=i,
+                    length=_int(row["length"], f, f"episode {i}'s length"),
+                    task=_task_of(row["tasks"], f, i),
+                    data_file=_path(root, info, "data_path", chunk_index=dc, file_index=df),
+                    videos=vids,
+                )
+            )
     return sorted(out, key=lambda e: e.index)
 
 
@@ -333,9 +368,12 @@ class EpisodeReader:
         absent; float64}."""
         k = self.ds.keys
         rows = self._rows(e)
-        out = {"image": self._camera(e, k.image, rows), "wrist": self._camera(e, k.wrist, rows),
-               "state": _matrix(rows, k.state, STATE_DIM, e.data_file),
-               "action": _matrix(rows, k.action, ACTION_DIM, e.data_file)}
+        out = {
+            "image": self._camera(e, k.image, rows),
+            "wrist": self._camera(e, k.wrist, rows),
+            "state": _matrix(rows, k.state, STATE_DIM, e.data_file),
+            "action": _matrix(rows, k.action, ACTION_DIM, e.data_file),
+        }
         if k.joints:
             out["joints"] = _matrix(rows, k.joints, JOINT_DIM, e.data_file)
         return out
@@ -346,9 +384,14 @@ def libero_obs(arrays: dict[str, np.ndarray], orientation: str) -> dict[str, np.
     from savla_cli.demos import lerobot_to_bottom_up
 
     s = arrays["state"]
-    obs = {"agentview_rgb": np.ascontiguousarray(lerobot_to_bottom_up(arrays["image"], orientation)),
-           "eye_in_hand_rgb": np.ascontiguousarray(lerobot_to_bottom_up(arrays["wrist"], orientation)),
-           "ee_pos": s[:, :3], "ee_ori": s[:, 3:6], "ee_states": s[:, :6], "gripper_states": s[:, 6:8]}
+    obs = {
+        "agentview_rgb": np.ascontiguousarray(lerobot_to_bottom_up(arrays["image"], orientation)),
+        "eye_in_hand_rgb": np.ascontiguousarray(lerobot_to_bottom_up(arrays["wrist"], orientation)),
+        "ee_pos": s[:, :3],
+        "ee_ori": s[:, 3:6],
+        "ee_states": s[:, :6],
+        "gripper_states": s[:, 6:8],
+    }
     if "joints" in arrays:
         obs["joint_states"] = arrays["joints"]
     return obs

@@ -50,23 +50,32 @@ class Normalizer:
     TRACKS = ("s_vec", "s_sca", "a_vec", "a_sca")
 
     @classmethod
-    def fit(cls, kind: str, s_vec: np.ndarray, s_sca: np.ndarray, a_vec: np.ndarray, a_sca: np.ndarray,
-            action_norm: str | None = None) -> Normalizer:
+    def fit(
+        cls,
+        kind: str,
+        s_vec: np.ndarray,
+        s_sca: np.ndarray,
+        a_vec: np.ndarray,
+        a_sca: np.ndarray,
+        action_norm: str | None = None,
+    ) -> Normalizer:
         """Statistics over N frames: s_vec (N, 4, 3), s_sca (N, 2), a_vec (N, 2, 3), a_sca (N, 1).
         action_norm: "rms" or "minmax" for a_vec; None = the head's default (default_action_norm)."""
         action_norm = action_norm or default_action_norm(kind)
         if action_norm not in ACTION_NORMS:
             raise ValueError(f"action_norm must be one of {ACTION_NORMS}, not {action_norm!r}")
         if kind == "savla" and action_norm != "rms":
-            raise ValueError("the SAVLA head's action vectors take RMS scaling only (min-max per axis "
-                             "does not commute with rotations)")
+            raise ValueError(
+                "the SAVLA head's action vectors take RMS scaling only (min-max per axis "
+                "does not commute with rotations)"
+            )
         data = {"s_vec": s_vec, "s_sca": s_sca, "a_vec": a_vec, "a_sca": a_sca}
         shift, scale = {}, {}
         for k, x in data.items():
             x = np.asarray(x, np.float64)
             rms_rule = kind == "savla" if k == "s_vec" else (k == "a_vec" and action_norm == "rms")
             if rms_rule:
-                rms = np.sqrt((x ** 2).mean(axis=(0, 2)))  # (C,) RMS component per channel
+                rms = np.sqrt((x**2).mean(axis=(0, 2)))  # (C,) RMS component per channel
                 rms = np.where(rms < _EPS, 1.0, rms)
                 shift[k] = np.zeros(x.shape[1:])
                 scale[k] = np.repeat(rms[:, None], 3, axis=1)
@@ -87,15 +96,23 @@ class Normalizer:
     def _as(self, track: str, x):
         sh, sc = self.shift[track], self.scale[track]
         if isinstance(x, torch.Tensor):
-            return (torch.as_tensor(sh, dtype=x.dtype, device=x.device),
-                    torch.as_tensor(sc, dtype=x.dtype, device=x.device))
+            return (
+                torch.as_tensor(sh, dtype=x.dtype, device=x.device),
+                torch.as_tensor(sc, dtype=x.dtype, device=x.device),
+            )
         return sh, sc
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "shift": {k: v.tolist() for k, v in self.shift.items()},
-                "scale": {k: v.tolist() for k, v in self.scale.items()}}
+        return {
+            "kind": self.kind,
+            "shift": {k: v.tolist() for k, v in self.shift.items()},
+            "scale": {k: v.tolist() for k, v in self.scale.items()},
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> Normalizer:
-        return cls(d["kind"], {k: np.asarray(v) for k, v in d["shift"].items()},
-                   {k: np.asarray(v) for k, v in d["scale"].items()})
+        return cls(
+            d["kind"],
+            {k: np.asarray(v) for k, v in d["shift"].items()},
+            {k: np.asarray(v) for k, v in d["scale"].items()},
+        )

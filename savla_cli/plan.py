@@ -180,12 +180,21 @@ def placeholder_values(plan: Plan) -> dict[str, str]:
 
 # ------------------------------------------------------------------------------------ running
 
+
 class Runner:
     """Runs a plan's steps as `savla` subprocesses against one store (see the module docstring)."""
 
-    def __init__(self, plan: Plan, store: Store, *, jobs: int = 1, past_gate: bool = False,
-                 only: set[str] | None = None, log: Callable[[str], None] = print,
-                 program: list[str] | None = None):
+    def __init__(
+        self,
+        plan: Plan,
+        store: Store,
+        *,
+        jobs: int = 1,
+        past_gate: bool = False,
+        only: set[str] | None = None,
+        log: Callable[[str], None] = print,
+        program: list[str] | None = None,
+    ):
         if jobs < 1:
             raise UserError("--jobs: must be at least 1")
         self.plan, self.store, self.jobs, self.past_gate, self.log = plan, store, jobs, past_gate, log
@@ -212,12 +221,18 @@ class Runner:
         art = self.store.resolve(self.plan.artifact_name(step.id))
         self.values[step.id] = self.plan.artifact_name(step.id)
         if not cached:
-            self.state[step.id] = {"argv": argv, "artifact": art.id, "stage": art.stage,
-                                   "seconds": round(seconds, 1), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+            self.state[step.id] = {
+                "argv": argv,
+                "artifact": art.id,
+                "stage": art.stage,
+                "seconds": round(seconds, 1),
+                "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+            }
             write_json_atomic(self.state_path, self.state)
         rec = self.state.get(step.id, {})
-        self.summary.append({"step": step.id, "artifact": f"{art.stage}/{art.id}",
-                             "seconds": rec.get("seconds"), "skipped": cached})
+        self.summary.append(
+            {"step": step.id, "artifact": f"{art.stage}/{art.id}", "seconds": rec.get("seconds"), "skipped": cached}
+        )
 
     def _eval_metrics(self, step_id: str) -> tuple[dict, dict]:
         art = self.store.resolve(self.plan.artifact_name(step_id), kind="eval", flag=f"plan step {step_id}")
@@ -229,8 +244,10 @@ class Runner:
             m, p = self._eval_metrics(sid)
             ck = p.get("checkpoint")
             order = (m["success"]["rate"] or 0.0, float("inf") if ck is None else ck)
-            self.log(f"  screening {sid}: checkpoint {ck if ck is not None else 'final'}, success "
-                     f"{m['success']['successes']}/{m['success']['n']}")
+            self.log(
+                f"  screening {sid}: checkpoint {ck if ck is not None else 'final'}, success "
+                f"{m['success']['successes']}/{m['success']['n']}"
+            )
             if best is None or order > best[0]:
                 best = (order, ck, sid)
         _, ck, sid = best
@@ -245,14 +262,18 @@ class Runner:
             m, _ = self._eval_metrics(sid)
             s = m["success"]
             ok = (s["rate"] or 0.0) >= step.min_success
-            self.log(f"  gate {sid}: {s['successes']}/{s['n']} = {100 * (s['rate'] or 0):.1f} % "
-                     f"({'pass' if ok else 'below'} {100 * step.min_success:.0f} %)")
+            self.log(
+                f"  gate {sid}: {s['successes']}/{s['n']} = {100 * (s['rate'] or 0):.1f} % "
+                f"({'pass' if ok else 'below'} {100 * step.min_success:.0f} %)"
+            )
             if not ok:
                 failed.append(f"{sid} {100 * (s['rate'] or 0):.1f} %")
         self.summary.append({"step": step.id, "gate": "pass" if not failed else "fail", "failed": failed})
         if failed and not self.past_gate:
-            self.log(f"{step.id}: the competence gate is not passed ({'; '.join(failed)} < "
-                     f"{100 * step.min_success:.0f} %); later steps not run (--past-gate runs them anyway)")
+            self.log(
+                f"{step.id}: the competence gate is not passed ({'; '.join(failed)} < "
+                f"{100 * step.min_success:.0f} %); later steps not run (--past-gate runs them anyway)"
+            )
             return False
         return True
 
@@ -316,8 +337,10 @@ class Runner:
                         tail = _tail(self.folder / "logs" / f"{sid}.log")
                         stopped = True
                         self._wait(running)
-                        raise UserError(f"plan step {sid} failed (exit {proc.returncode}): {tail}; "
-                                        f"log: {self.folder / 'logs' / f'{sid}.log'}")
+                        raise UserError(
+                            f"plan step {sid} failed (exit {proc.returncode}): {tail}; "
+                            f"log: {self.folder / 'logs' / f'{sid}.log'}"
+                        )
                     self.log(f"{sid}: finished in {time.time() - t0:.0f} s")
                     self._finish_run(self.plan.step(sid), argv, time.time() - t0, cached=False)
                     finished.add(sid)
@@ -337,8 +360,10 @@ class Runner:
                     proc.kill()
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
-        write_json_atomic(self.folder / "summary.json", {"plan": str(self.plan.path), "scale": self.plan.scale,
-                                                         "knobs": self.plan.knobs, "steps": self.summary})
+        write_json_atomic(
+            self.folder / "summary.json",
+            {"plan": str(self.plan.path), "scale": self.plan.scale, "knobs": self.plan.knobs, "steps": self.summary},
+        )
         return not stopped and not pending
 
     def _wanted(self) -> set[str]:

@@ -82,8 +82,14 @@ def plot_train_val(path: Path, train: tuple[list[int], list[float]], val_curve: 
         ax1.plot(x, [p["mean_err"] for p in val_curve], linestyle=":", color="black", label="mean action")
     if all("val_err_xyz" in p for p in val_curve):  # translation alone: what the 7-number mean can hide
         ax1.plot(x, [p["val_err_xyz"] for p in val_curve], marker="s", color="tab:red", label="translation (xyz)")
-        ax1.plot(x, [p["zero_err_xyz"] for p in val_curve], linestyle="--", color="tab:red", alpha=0.5,
-                 label="translation, zero predictor")
+        ax1.plot(
+            x,
+            [p["zero_err_xyz"] for p in val_curve],
+            linestyle="--",
+            color="tab:red",
+            alpha=0.5,
+            label="translation, zero predictor",
+        )
     ax1.set_xlabel("step")
     ax1.set_ylabel("open-loop error (mean |a - a_demo|)")
     ax1.set_ylim(bottom=0)

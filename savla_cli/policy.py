@@ -73,9 +73,19 @@ class TaskBinding:
 class Policy:
     """A head with its backbone, canonicalizer and normalizer, acting in the rotated frame."""
 
-    def __init__(self, head: torch.nn.Module, head_kind: str, backbone: Backbone, normalizer: Normalizer, *,
-                 canonicalizer=None, canon_mode: str = "learned", steps: int | None = None, device=None,
-                 dtype=None):
+    def __init__(
+        self,
+        head: torch.nn.Module,
+        head_kind: str,
+        backbone: Backbone,
+        normalizer: Normalizer,
+        *,
+        canonicalizer=None,
+        canon_mode: str = "learned",
+        steps: int | None = None,
+        device=None,
+        dtype=None,
+    ):
         """device: "cpu", "cuda", "cuda:N", "auto" or a torch.device (None: cpu, or where the
         parts already are: nothing is moved); dtype: "float32" (None: the default) or "bfloat16"
         (module docstring: it breaks the float32 equivariance bound). The head, backbone and
@@ -116,8 +126,15 @@ class Policy:
         return frontend.canonical_image(self.canon_mode, image, theta_hat, self.task.camera)
 
     @torch.no_grad()
-    def act(self, third_person: np.ndarray, wrist: np.ndarray, state8: np.ndarray, theta_true: float = 0.0,
-            generator: torch.Generator | None = None, timer=None) -> tuple[np.ndarray, dict]:
+    def act(
+        self,
+        third_person: np.ndarray,
+        wrist: np.ndarray,
+        state8: np.ndarray,
+        theta_true: float = 0.0,
+        generator: torch.Generator | None = None,
+        timer=None,
+    ) -> tuple[np.ndarray, dict]:
         """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
         chunk (T_p, 7) in the rotated frame and {theta_hat}. timer: a `savla_cli.timing.PhaseTimer`
         to be told the phases "canonicalizer" (theta_hat and the warp), "backbone" and "head"
@@ -125,8 +142,9 @@ class Policy:
         phase = timer or untimed
         t = self.task
         with phase("canonicalizer"):
-            view, theta_hat = frontend.front_end(third_person, t.camera, mode=self.canon_mode,
-                                                 canonicalizer=self.canon, theta_true=theta_true)
+            view, theta_hat = frontend.front_end(
+                third_person, t.camera, mode=self.canon_mode, canonicalizer=self.canon, theta_true=theta_true
+            )
         with phase("backbone"):
             cond = self.backbone.encode(view, wrist, t.instruction)
             c_sca = cond.tokens().float()  # (1, N_c, D0)
@@ -146,12 +164,15 @@ class Policy:
             noise = None
             if dev.type != "cpu":  # the CPU draw sample() would make, so a seed means one noise everywhere
                 T = self.head.cfg.horizon
-                noise = (torch.randn(1, T, 2, 3, generator=generator).to(dev),
-                         torch.randn(1, T, 1, generator=generator).to(dev))
+                noise = (
+                    torch.randn(1, T, 2, 3, generator=generator).to(dev),
+                    torch.randn(1, T, 1, generator=generator).to(dev),
+                )
                 s_vec, s_sca, c_sca, c_vec, c_mask = (v.to(dev) for v in (s_vec, s_sca, c_sca, c_vec, c_mask))
             with autocast(dev, self.dtype):  # a no-op for float32
-                a_vec, a_sca = self.head.sample(s_vec, s_sca, c_sca, c_vec, c_mask, noise=noise, steps=self.steps,
-                                                generator=generator)
+                a_vec, a_sca = self.head.sample(
+                    s_vec, s_sca, c_sca, c_vec, c_mask, noise=noise, steps=self.steps, generator=generator
+                )
             a_vec, a_sca = a_vec.float().cpu(), a_sca.float().cpu()  # themselves on CPU float32
             a_vec = self.norm.invert("a_vec", a_vec)[0].double().numpy()  # (T_p, 2, 3)
             a_sca = self.norm.invert("a_sca", a_sca)[0].double().numpy()  # (T_p, 1)

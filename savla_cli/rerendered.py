@@ -27,8 +27,9 @@ class Rerendered:
         index_path = art.path / "index.json"
         index = json.loads(index_path.read_text()) if index_path.is_file() else {}
         if art.kind != KIND or index.get("kind") != KIND:
-            raise UserError(f"{flag}: {art.stage}/{art.id[:12]} is not a rerender artifact; "
-                            f"give the output of 'savla rerender'")
+            raise UserError(
+                f"{flag}: {art.stage}/{art.id[:12]} is not a rerender artifact; give the output of 'savla rerender'"
+            )
         self.art = art
         self.random_deg = float(index["random_deg"]) if index.get("mode") == "random" else None
         self.rotations_deg = [float(a) for a in index["rotations_deg"]]
@@ -42,12 +43,16 @@ class Rerendered:
             e = by_source.get(t.file.name)
             missing = [d for d in t.demos if e is None or d not in e["demos"]]
             if missing:
-                raise UserError(f"{flag}: {art.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
-                                f"rerender these demos (savla rerender --demos ...) or pass the demos it was made from")
+                raise UserError(
+                    f"{flag}: {art.id[:12]} has no renders of {t.file.name} {missing[:3]}; "
+                    f"rerender these demos (savla rerender --demos ...) or pass the demos it was made from"
+                )
             self.paths.append(art.path / e["file"])
         if not self.copies_deg and self.random_deg is None:
-            raise UserError(f"{flag}: {art.id[:12]} has only 0 degree renders (rotations {self.rotations_deg}); "
-                            f"rerender at non-zero angles")
+            raise UserError(
+                f"{flag}: {art.id[:12]} has only 0 degree renders (rotations {self.rotations_deg}); "
+                f"rerender at non-zero angles"
+            )
         self._files: dict[int, object] = {}
 
     def __enter__(self) -> Rerendered:

@@ -29,8 +29,9 @@ def _number(text: str, flag: str, spec: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise UserError(f"{flag}: '{spec}' is not a number list or start:stop:step range "
-                        f"(e.g. -30:30:5 or -45,-35,35,45)") from None
+        raise UserError(
+            f"{flag}: '{spec}' is not a number list or start:stop:step range (e.g. -30:30:5 or -45,-35,35,45)"
+        ) from None
     if not math.isfinite(value):
         raise UserError(f"{flag}: '{spec}' contains a non-finite number")
     return value
@@ -74,14 +75,23 @@ def check_angles(angles: list[float], flag: str = "--rotations", spec: str | Non
     for a in angles:
         k = angle_key(a)
         if k in seen:
-            raise UserError(f"{flag}: angle {a!r} in '{spec}' repeats {seen[k]!r} (angles closer than 1e-6 deg "
-                            f"are the same); give each angle once")
+            raise UserError(
+                f"{flag}: angle {a!r} in '{spec}' repeats {seen[k]!r} (angles closer than 1e-6 deg "
+                f"are the same); give each angle once"
+            )
         seen[k] = a
     return list(angles)
 
 
-def parse_indices(spec: str, flag: str = "--tasks", upper: int | None = None, *,
-                  duplicates: bool = True, max_count: int | None = None, upper_text: str | None = None) -> list[int]:
+def parse_indices(
+    spec: str,
+    flag: str = "--tasks",
+    upper: int | None = None,
+    *,
+    duplicates: bool = True,
+    max_count: int | None = None,
+    upper_text: str | None = None,
+) -> list[int]:
     """Integer indices from `0-9`, `0,3,5` or a mix (`0-2,7`); sorted, unique.
 
     duplicates=False rejects an index given twice (instead of keeping it once); `max_count`

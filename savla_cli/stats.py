@@ -67,8 +67,13 @@ def angle_mean(per_angle: dict, predicate=lambda a: True) -> dict | None:
         return None
     k = sum(c["successes"] for _, c in cells)
     n = sum(c["n"] for _, c in cells)
-    return {"mean": sum(c["rate"] for _, c in cells) / len(cells), "angles": [a for a, _ in cells],
-            "n": n, "successes": k, "ci95_pooled": list(wilson(k, n))}
+    return {
+        "mean": sum(c["rate"] for _, c in cells) / len(cells),
+        "angles": [a for a, _ in cells],
+        "n": n,
+        "successes": k,
+        "ci95_pooled": list(wilson(k, n)),
+    }
 
 
 def summarize(records: list[dict]) -> dict:

@@ -37,7 +37,8 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
+from collections.abc import Callable, Iterator
 
 from savla_cli import __version__, provenance
 from savla_cli.errors import UserError
@@ -49,8 +50,8 @@ METRICS = "metrics.json"
 REFS = "refs"
 _SKIP_DIRS = {REFS}
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
-_OLD_NAME = re.compile(r"^\.old-([0-9a-f]{%d})-\d+$" % ID_LEN)
-_ID = re.compile(r"^[0-9a-f]{%d}$" % ID_LEN)
+_OLD_NAME = re.compile(rf"^\.old-([0-9a-f]{{{ID_LEN}}})-\d+$")
+_ID = re.compile(rf"^[0-9a-f]{{{ID_LEN}}}$")
 
 
 def is_temp_name(name: str) -> bool:
@@ -95,8 +96,16 @@ def _check_manifest(m: Any) -> dict:
     if "files" not in m:
         raise _Corrupt("lists no files")
     for f in m["files"]:
-        if not (isinstance(f, dict) and isinstance(f.get("path"), str) and isinstance(f.get("size"), int)
-                and isinstance(f.get("sha256"), str)) or f["path"].startswith("/") or ".." in f["path"].split("/"):
+        if (
+            not (
+                isinstance(f, dict)
+                and isinstance(f.get("path"), str)
+                and isinstance(f.get("size"), int)
+                and isinstance(f.get("sha256"), str)
+            )
+            or f["path"].startswith("/")
+            or ".." in f["path"].split("/")
+        ):
             raise _Corrupt("has a malformed 'files' entry")
     if not all(isinstance(v, str) for v in m.get("inputs", {}).values()):
         raise _Corrupt("has an input id that is not a string")
@@ -128,8 +137,7 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str],
-                simulator: dict | None = None) -> str:
+def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str], simulator: dict | None = None) -> str:
     """The id of the artifact that `stage` at format `version` makes from these params and inputs,
     and, for a stage whose output depends on the simulator, from the simulator's versions
     (`savla_cli.provenance.simulator_versions`; left out of the payload when None, so the ids of
@@ -157,10 +165,16 @@ def git_commit() -> str | None:
     if "commit" not in _GIT:
         here = Path(__file__).resolve().parent
         try:
-            sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                                 text=True, timeout=5, check=True).stdout.strip()
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                   capture_output=True, text=True, timeout=5).stdout.strip()
+            sha = subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=True
+            ).stdout.strip()
+            dirty = subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=here,
+                capture_output=True,
+                text=True,
+                timeout=5,
+            ).stdout.strip()
             _GIT["commit"] = sha + ("+dirty" if dirty else "")
         except (OSError, subprocess.SubprocessError):
             _GIT["commit"] = None
@@ -199,8 +213,9 @@ class Artifact:
             if not isinstance(m, dict):
                 raise _Corrupt("is not a JSON object")
         except _Corrupt as e:
-            raise UserError(f"{p} {e}: the artifact is broken; run 'savla verify {self.id[:12]}', then rebuild "
-                            f"it with --force") from None
+            raise UserError(
+                f"{p} {e}: the artifact is broken; run 'savla verify {self.id[:12]}', then rebuild it with --force"
+            ) from None
         return m
 
     def file(self, rel: str) -> Path:
@@ -211,7 +226,7 @@ class Artifact:
 class BuildContext:
     """What a stage's work function gets besides its temporary folder."""
 
-    store: "Store"
+    store: Store
     stage: str
     id: str
     resumed: bool  # True when an interrupted build's folder was handed back
@@ -220,13 +235,19 @@ class BuildContext:
 class Store:
     """A folder of content-hashed artifacts; see the module docstring for the layout."""
 
-    def __init__(self, root: Path | str | None = None, log: Callable[[str], None] | None = None,
-                 warn: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        root: Path | str | None = None,
+        log: Callable[[str], None] | None = None,
+        warn: Callable[[str], None] | None = None,
+    ):
         root = root if root is not None else os.environ.get("SAVLA_DATA") or "data"
         self.root = Path(root).expanduser().resolve()
         if self.root.exists() and not self.root.is_dir():
-            raise UserError(f"--data-dir: {self.root} is a file, not a folder; point --data-dir (or SAVLA_DATA) "
-                            f"at the store's folder (a new one is made where none exists)")
+            raise UserError(
+                f"--data-dir: {self.root} is a file, not a folder; point --data-dir (or SAVLA_DATA) "
+                f"at the store's folder (a new one is made where none exists)"
+            )
         self.log = log or (lambda msg: None)
         self.warn = warn or self.log  # one line per broken entry, once per Store
         self._warned: set[Path] = set()
@@ -234,8 +255,10 @@ class Store:
     # ---------------------------------------------------------------- reading
 
     def _read_error(self, e: OSError, path: Path) -> UserError:
-        return UserError(f"--data-dir: cannot read {path} ({e.strerror or e}); check the store's permissions "
-                         f"or point --data-dir at another store")
+        return UserError(
+            f"--data-dir: cannot read {path} ({e.strerror or e}); check the store's permissions "
+            f"or point --data-dir at another store"
+        )
 
     def _listdir(self, d: Path) -> list[Path]:
         try:
@@ -319,13 +342,16 @@ class Store:
                 try:
                     return self._load(sd.name, d)
                 except _Corrupt as e:
-                    raise UserError(f"{d / MANIFEST} {e}: artifact {artifact_id_} is broken; rebuild it with "
-                                    f"--force or remove it with 'savla gc --broken'") from None
-        raise UserError(f"artifact {artifact_id_} is missing from the store {self.root}; "
-                        f"rebuild it or point --data-dir at the store that has it")
+                    raise UserError(
+                        f"{d / MANIFEST} {e}: artifact {artifact_id_} is broken; rebuild it with "
+                        f"--force or remove it with 'savla gc --broken'"
+                    ) from None
+        raise UserError(
+            f"artifact {artifact_id_} is missing from the store {self.root}; "
+            f"rebuild it or point --data-dir at the store that has it"
+        )
 
-    def resolve(self, ref: str, *, kind: str | tuple[str, ...] | None = None,
-                flag: str = "REF") -> Artifact:
+    def resolve(self, ref: str, *, kind: str | tuple[str, ...] | None = None, flag: str = "REF") -> Artifact:
         """An artifact by name, full id or unambiguous id prefix of at least `MIN_PREFIX` hex
         characters, checked to be of `kind`. A name is looked up first."""
         ref = (ref or "").strip()
@@ -334,27 +360,35 @@ class Store:
         refs, bad_refs = self._ref_scan()
         bad = next((b for b in bad_refs if b.path.name == ref), None)
         if bad is not None:
-            raise UserError(f"{flag}: the name '{ref}' cannot be used: {bad.path} {bad.reason.split(' ', 1)[1]}; "
-                            f"give the artifact's id, or set the name again with --name")
+            raise UserError(
+                f"{flag}: the name '{ref}' cannot be used: {bad.path} {bad.reason.split(' ', 1)[1]}; "
+                f"give the artifact's id, or set the name again with --name"
+            )
         if ref in refs:
             art = self.get(refs[ref])
         else:
             hexdigits = all(c in "0123456789abcdef" for c in ref.lower())
             if hexdigits and len(ref) < MIN_PREFIX:
-                raise UserError(f"{flag}: '{ref}' is not a name, and an id prefix needs at least {MIN_PREFIX} hex "
-                                f"characters (names resolve first); run 'savla ls' for names and ids")
+                raise UserError(
+                    f"{flag}: '{ref}' is not a name, and an id prefix needs at least {MIN_PREFIX} hex "
+                    f"characters (names resolve first); run 'savla ls' for names and ids"
+                )
             arts, broken = self._scan()
             matches = [a for a in arts if a.id.startswith(ref.lower())]
             broken_hits = [b for b in broken if b.path.name.startswith(ref.lower())]
             if broken_hits:
                 b = broken_hits[0]
-                raise UserError(f"{flag}: '{ref}' matches {b.what}, which is broken ({b.path}/{b.reason}); "
-                                f"rebuild it with --force or remove it with 'savla gc --broken'")
+                raise UserError(
+                    f"{flag}: '{ref}' matches {b.what}, which is broken ({b.path}/{b.reason}); "
+                    f"rebuild it with --force or remove it with 'savla gc --broken'"
+                )
             for b in broken:
                 self._warn_broken(b)
             if not matches:
-                raise UserError(f"{flag}: no artifact named or with id prefix '{ref}' in {self.root}; "
-                                f"run 'savla ls' to see what there is")
+                raise UserError(
+                    f"{flag}: no artifact named or with id prefix '{ref}' in {self.root}; "
+                    f"run 'savla ls' to see what there is"
+                )
             if len(matches) > 1:
                 cands = ", ".join(f"{a.stage}/{a.id[:12]}" for a in matches[:8])
                 more = f" and {len(matches) - 8} more" if len(matches) > 8 else ""
@@ -362,8 +396,10 @@ class Store:
             art = matches[0]
         kinds = (kind,) if isinstance(kind, str) else kind
         if kinds and art.kind not in kinds:
-            raise UserError(f"{flag}: '{ref}' is a {art.kind} artifact (stage {art.stage}), "
-                            f"but a {' or '.join(kinds)} artifact is needed")
+            raise UserError(
+                f"{flag}: '{ref}' is a {art.kind} artifact (stage {art.stage}), "
+                f"but a {' or '.join(kinds)} artifact is needed"
+            )
         return art
 
     # ---------------------------------------------------------------- writing
@@ -371,13 +407,16 @@ class Store:
     @staticmethod
     def check_name(name: str) -> None:
         if not name or "/" in name or name.startswith(".") or len(name) > 100 or name != name.strip():
-            raise UserError(f"--name: '{name}' is not a valid name (no '/', no leading '.' or spaces, "
-                            f"at most 100 characters)")
+            raise UserError(
+                f"--name: '{name}' is not a valid name (no '/', no leading '.' or spaces, at most 100 characters)"
+            )
 
     def _write_error(self, e: OSError) -> UserError:
         where = e.filename or self.root
-        return UserError(f"--data-dir: cannot write to the store {self.root} ({e.strerror or e}: {where}); "
-                         f"make it writable or point --data-dir (or SAVLA_DATA) at a writable folder")
+        return UserError(
+            f"--data-dir: cannot write to the store {self.root} ({e.strerror or e}: {where}); "
+            f"make it writable or point --data-dir (or SAVLA_DATA) at a writable folder"
+        )
 
     def set_ref(self, name: str, art: Artifact) -> None:
         self.check_name(name)
@@ -398,10 +437,20 @@ class Store:
             self.warn(f"{final / MANIFEST} {e}: the artifact is broken; rebuilding it")
             return None
 
-    def build(self, stage: str, *, version: int, kind: str, params: dict,
-              inputs: dict[str, Artifact], work: Callable[[Path, BuildContext], dict | None],
-              name: str | None = None, force: bool = False, resumable: bool = False,
-              simulator_dependent: bool = False) -> Artifact:
+    def build(
+        self,
+        stage: str,
+        *,
+        version: int,
+        kind: str,
+        params: dict,
+        inputs: dict[str, Artifact],
+        work: Callable[[Path, BuildContext], dict | None],
+        name: str | None = None,
+        force: bool = False,
+        resumable: bool = False,
+        simulator_dependent: bool = False,
+    ) -> Artifact:
         """Return the artifact for (stage, version, params, inputs), making it with `work` if needed.
         With `simulator_dependent` the id also hashes the simulator's versions, so an artifact made
         with another MuJoCo, robosuite or LIBERO package is a cache miss.
@@ -451,17 +500,25 @@ class Store:
             wall = time.time() - started
             dropped = drop_temp_files(tmp)
             if dropped:
-                self.log(f"{stage} {aid[:12]}: dropped {len(dropped)} temporary file(s) of an interrupted attempt "
-                         f"({', '.join(dropped[:3])}{', ...' if len(dropped) > 3 else ''})")
+                self.log(
+                    f"{stage} {aid[:12]}: dropped {len(dropped)} temporary file(s) of an interrupted attempt "
+                    f"({', '.join(dropped[:3])}{', ...' if len(dropped) > 3 else ''})"
+                )
             write_json_atomic(tmp / METRICS, metrics)
             manifest = {
-                "stage": stage, "kind": kind, "id": aid, "format_version": version,
-                "params": params, "inputs": input_ids,
-                "savla_version": __version__, "git_commit": git_commit(),
+                "stage": stage,
+                "kind": kind,
+                "id": aid,
+                "format_version": version,
+                "params": params,
+                "inputs": input_ids,
+                "savla_version": __version__,
+                "git_commit": git_commit(),
                 "software": provenance.software_versions(),
                 **({"simulator": simulator} if simulator is not None else {}),
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "wall_s": round(wall, 3), "resumed": resumed,
+                "wall_s": round(wall, 3),
+                "resumed": resumed,
                 "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
                 "files": self._file_list(tmp),
             }
@@ -485,8 +542,9 @@ class Store:
         files = []
         for p in sorted(folder.rglob("*")):
             if p.is_file() and p.name != MANIFEST:
-                files.append({"path": p.relative_to(folder).as_posix(), "size": p.stat().st_size,
-                              "sha256": sha256_file(p)})
+                files.append(
+                    {"path": p.relative_to(folder).as_posix(), "size": p.stat().st_size, "sha256": sha256_file(p)}
+                )
         return files
 
     # ---------------------------------------------------------------- upkeep

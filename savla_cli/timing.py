@@ -52,5 +52,9 @@ def breakdown(splits: list[dict[str, float] | None]) -> dict | None:
         for p, v in s.items():
             seconds[p] = seconds.get(p, 0.0) + float(v)
     total = sum(seconds.values())
-    return {"runs": len(splits), "total_s": round(total, 3), "seconds": {p: round(v, 3) for p, v in seconds.items()},
-            "fraction": {p: v / total if total > 0 else 0.0 for p, v in seconds.items()}}
+    return {
+        "runs": len(splits),
+        "total_s": round(total, 3),
+        "seconds": {p: round(v, 3) for p, v in seconds.items()},
+        "fraction": {p: v / total if total > 0 else 0.0 for p, v in seconds.items()},
+    }

@@ -9,8 +9,7 @@ from __future__ import annotations
 import time
 
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn)
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 console = Console(stderr=True)
 
@@ -50,13 +49,24 @@ class _Progress(Progress):
             self._logged[task_id] = (tenth, now)
             el = int(task.elapsed or 0)
             info = task.fields.get("info", "")
-            log(f"{self._label or task.description} {task.completed:g}/{task.total:g}  {info}  "
-                f"elapsed {el // 60}:{el % 60:02d}")
+            log(
+                f"{self._label or task.description} {task.completed:g}/{task.total:g}  {info}  "
+                f"elapsed {el // 60}:{el % 60:02d}"
+            )
 
 
 def progress(label: str = "") -> Progress:
     """A bar with count, elapsed and remaining time and a free `info` field (loss, rate, ...);
     in a log file, a plain line every tenth of the way and every minute."""
-    return _Progress(TextColumn(label or "{task.description}"), BarColumn(), MofNCompleteColumn(),
-                     TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TextColumn("eta"),
-                     TimeRemainingColumn(), console=console, transient=False, label=label)
+    return _Progress(
+        TextColumn(label or "{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+        label=label,
+    )

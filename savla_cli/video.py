@@ -57,8 +57,11 @@ def _check(frames) -> np.ndarray:
     return frames
 
 
-def read_video(path: Path | str, start_s: float | None = None, end_s: float | None = None,
-               ) -> tuple[np.ndarray, np.ndarray]:
+def read_video(
+    path: Path | str,
+    start_s: float | None = None,
+    end_s: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(frames (T, H, W, 3) uint8 RGB, timestamps (T,) seconds) of the first video stream, keeping
     the frames whose timestamp t has start_s <= t < end_s (None: no bound). With `start_s` the
     decoder seeks to the key frame before it, so a clip of a long file decodes only its own part."""

@@ -59,8 +59,10 @@ def sim_geometry(task: D.TaskDemos, size: int) -> dict:
     from savla_cli import sim
     from savla_cli.canon.geometry import PlaneCamera
 
-    suite, idx = task.libero_task(hint="its camera and c_ws cannot be read from the simulator; pass --c-ws X,Y,Z "
-                                       "(no warped augmentation or --canon then)")
+    suite, idx = task.libero_task(
+        hint="its camera and c_ws cannot be read from the simulator; pass --c-ws X,Y,Z "
+        "(no warped augmentation or --canon then)"
+    )
     env = sim.make_env(suite, idx, render=False, image_size=size)
     try:
         cam = PlaneCamera.from_geometry(env.camera_geometry(size=size))
@@ -75,13 +77,20 @@ def sim_geometry(task: D.TaskDemos, size: int) -> dict:
 def _theta(seed: int, step: int, copy: int, max_deg: float) -> float:
     """theta ~ U(-max, max) of one augmented copy, a pure function of (seed, step, copy)."""
     h = hashlib.sha256(f"{seed}|{step}|{copy}".encode()).digest()
-    u = int.from_bytes(h[:8], "little") / 2.0 ** 64
+    u = int.from_bytes(h[:8], "little") / 2.0**64
     return math.radians((2 * u - 1) * max_deg)
 
 
-def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warped: int = 0, augment_deg: float = 30.0,
-                 seed: int = 0, copies_deg: list[float] | None = None,
-                 frame_deg=None) -> tuple[dict, dict, dict]:
+def build_tables(
+    tasks: list[D.TaskDemos],
+    geometry: list[dict],
+    *,
+    augment_warped: int = 0,
+    augment_deg: float = 30.0,
+    seed: int = 0,
+    copies_deg: list[float] | None = None,
+    frame_deg=None,
+) -> tuple[dict, dict, dict]:
     """(episodes, steps, rows) arrays of the features file, computed from the demos alone.
     copies_deg: fixed angles (degrees) of the copies of every step instead of random warped ones;
     frame_deg(task index, demo) -> (T,) degrees: ONE copy per step at that frame's own angle
@@ -105,16 +114,21 @@ def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warp
                 st_ep.append(np.full(T, len(ep["demo"]) - 1))
                 st_t.append(np.arange(T))
                 n += T
-    steps = {"state_raw": np.concatenate(st_state), "action_raw": np.concatenate(st_action),
-             "episode": np.concatenate(st_ep).astype(np.int32), "t": np.concatenate(st_t).astype(np.int32)}
+    steps = {
+        "state_raw": np.concatenate(st_state),
+        "action_raw": np.concatenate(st_action),
+        "episode": np.concatenate(st_ep).astype(np.int32),
+        "t": np.concatenate(st_t).astype(np.int32),
+    }
     S, k = n, 1 + (augment_warped if copies_deg is None else len(copies_deg))
     if frame_deg is not None:
         k = 2
     step = np.repeat(np.arange(S), k)
     copy = np.tile(np.arange(k), S).astype(np.int16)
     if frame_deg is not None:  # math.radians, as RotatedScene converts rerender's angles
-        per_step = np.concatenate([[math.radians(a) for a in frame_deg(ti, d)]
-                                   for ti, d in zip(ep["task"], ep["demo"])])
+        per_step = np.concatenate(
+            [[math.radians(a) for a in frame_deg(ti, d)] for ti, d in zip(ep["task"], ep["demo"])]
+        )
         theta = np.where(copy == 1, per_step[step], 0.0)
     elif copies_deg is None:
         theta = np.array([_theta(seed, s, c, augment_deg) if c else 0.0 for s, c in zip(step, copy)])
@@ -129,9 +143,17 @@ def build_tables(tasks: list[D.TaskDemos], geometry: list[dict], *, augment_warp
     action[rot] = rotate_raw_action(action[rot], R)
     s_vec, s_sca = typed_state(state, cw)
     a_vec, a_sca = typed_action(action)
-    rows = {"step": step, "copy": copy, "theta": theta, "state_raw": state, "action_raw": action,
-            "state_vec": s_vec.astype(np.float32), "state_sca": s_sca.astype(np.float32),
-            "action_vec": a_vec.astype(np.float32), "action_sca": a_sca.astype(np.float32)}
+    rows = {
+        "step": step,
+        "copy": copy,
+        "theta": theta,
+        "state_raw": state,
+        "action_raw": action,
+        "state_vec": s_vec.astype(np.float32),
+        "state_sca": s_sca.astype(np.float32),
+        "action_vec": a_vec.astype(np.float32),
+        "action_sca": a_sca.astype(np.float32),
+    }
     return {k: np.asarray(v) if k != "demo" else v for k, v in ep.items()}, steps, rows
 
 
@@ -146,8 +168,10 @@ def apply_rerendered(src: Rerendered, episodes: dict, steps: dict, rows: dict, c
         g = src.file(int(ti))[f"data/{demo}"]
         s8, acts = g["states8"], g["actions"]
         if s8.shape[1] != T:
-            raise UserError(f"--rerendered: {demo} of {src.paths[ti].name} has {s8.shape[1]} frames, the demo {T}; "
-                            f"the rerender was made from other demos")
+            raise UserError(
+                f"--rerendered: {demo} of {src.paths[ti].name} has {s8.shape[1]} frames, the demo {T}; "
+                f"the rerender was made from other demos"
+            )
         s8, acts = s8[()], acts[()]
         in_ep = (step >= start) & (step < start + T)
         for k in range(1, len(src.rot_index)):
@@ -159,8 +183,10 @@ def apply_rerendered(src: Rerendered, episodes: dict, steps: dict, rows: dict, c
             state_dev = max(state_dev, *(float(np.abs(a - b).max()) for a, b in zip(want, got)))
             state[r] = s8[ri, t]
     if act_dev > _ACTION_TOL:
-        raise UserError(f"--rerendered: its actions differ from the demos' actions rotated by R_z(theta) by up to "
-                        f"{act_dev:.3g}; it was made from other demos or by another rotation convention")
+        raise UserError(
+            f"--rerendered: its actions differ from the demos' actions rotated by R_z(theta) by up to "
+            f"{act_dev:.3g}; it was made from other demos or by another rotation convention"
+        )
     cw = c_ws[episodes["task"][steps["episode"][step]]]
     s_vec, s_sca = typed_state(state, cw)
     rows.update(state_raw=state, state_vec=s_vec.astype(np.float32), state_sca=s_sca.astype(np.float32))
@@ -171,8 +197,18 @@ class _Frames:
     """Upright (third-person, wrist) images of rows, rotated and canonicalized as the row asks.
     mode: the front end's canon mode for every row (None: no front end)."""
 
-    def __init__(self, tasks, episodes, steps, rows, geometry, canon, *, mode: str | None = None,
-                 rerendered: Rerendered | None = None):
+    def __init__(
+        self,
+        tasks,
+        episodes,
+        steps,
+        rows,
+        geometry,
+        canon,
+        *,
+        mode: str | None = None,
+        rerendered: Rerendered | None = None,
+    ):
         self.tasks, self.episodes, self.steps, self.rows = tasks, episodes, steps, rows
         self.cams = [g.get("camera") for g in geometry]
         self.canon, self.mode, self.rerendered = canon, mode, rerendered
@@ -212,8 +248,7 @@ class _Frames:
                 if warped:
                     tp = warp(tp, cam.homography(-theta))  # H(theta)^-1 = H(-theta)
                 if self.mode is not None:  # eval's front end, the very function Policy calls
-                    tp, th[i] = frontend.front_end(tp, cam, mode=self.mode, canonicalizer=self.canon,
-                                                   theta_true=theta)
+                    tp, th[i] = frontend.front_end(tp, cam, mode=self.mode, canonicalizer=self.canon, theta_true=theta)
             tps.append(tp)
             wrs.append(wr)
         return np.ascontiguousarray(np.stack(tps)), np.ascontiguousarray(np.stack(wrs)), th
@@ -278,8 +313,10 @@ class Options:
         from savla_cli.device import resolve_device, resolve_dtype
 
         if self.token_dtype not in TOKEN_DTYPES:
-            raise UserError(f"--token-dtype: '{self.token_dtype}' must be one of {', '.join(TOKEN_DTYPES)} "
-                            f"(the stored token precision; --dtype is the backbone's)")
+            raise UserError(
+                f"--token-dtype: '{self.token_dtype}' must be one of {', '.join(TOKEN_DTYPES)} "
+                f"(the stored token precision; --dtype is the backbone's)"
+            )
         resolve_device(self.device)
         resolve_dtype(self.dtype)
         if self.batch_size < 1 or self.rows_per_part < 1:
@@ -289,8 +326,9 @@ class Options:
         if self.recipe not in RECIPES:
             raise UserError(f"--recipe: '{self.recipe}' must be one of {', '.join(RECIPES)}")
         if self.consistent_angle not in CONSISTENT_ANGLES:
-            raise UserError(f"--consistent-angle: '{self.consistent_angle}' must be one of "
-                            f"{', '.join(CONSISTENT_ANGLES)}")
+            raise UserError(
+                f"--consistent-angle: '{self.consistent_angle}' must be one of {', '.join(CONSISTENT_ANGLES)}"
+            )
 
     def front_end_mode(self, *, canon: Artifact | None, rerendered: Artifact | None) -> str | None:
         """The front-end canon mode every row goes through (None: none), after checking that the
@@ -299,8 +337,9 @@ class Options:
             raise UserError("--rerendered and --augment-warped both add rotated copies; pick one")
         if self.recipe == "paper":
             if rerendered is not None and canon is not None:
-                raise UserError("--rerendered with --canon is canonicalization-consistent training: "
-                                "say so with --recipe consistent")
+                raise UserError(
+                    "--rerendered with --canon is canonicalization-consistent training: say so with --recipe consistent"
+                )
             return "learned" if canon is not None else None
         if rerendered is None:
             raise UserError("--recipe consistent needs --rerendered REF (a rerender artifact of the demos)")
@@ -309,24 +348,33 @@ class Options:
                 raise UserError("--consistent-angle true warps with the true angle; drop --canon (or use estimated)")
             return "oracle-angle"
         if canon is None:
-            raise UserError("--recipe consistent needs --canon REF (whose theta_hat warps each view back), "
-                            "or --consistent-angle true")
+            raise UserError(
+                "--recipe consistent needs --canon REF (whose theta_hat warps each view back), "
+                "or --consistent-angle true"
+            )
         return "learned"
 
     def params(self, backbone_params: dict, geometry: list[dict]) -> dict:
         """The artifact's hashed params, given the backbone's own params and the resolved geometry.
         Keys that only some recipes have are left out otherwise, so existing ids stay as they were."""
-        p = {"backbone": self.backbone, "backbone_params": backbone_params, "token_dtype": self.token_dtype,
-             "geometry": geometry, "augment_warped": self.augment_warped,
-             "augment_deg": self.augment_deg if self.augment_warped else None,
-             "seed": self.seed if self.augment_warped else None, "rows_per_part": self.rows_per_part}
+        p = {
+            "backbone": self.backbone,
+            "backbone_params": backbone_params,
+            "token_dtype": self.token_dtype,
+            "geometry": geometry,
+            "augment_warped": self.augment_warped,
+            "augment_deg": self.augment_deg if self.augment_warped else None,
+            "seed": self.seed if self.augment_warped else None,
+            "rows_per_part": self.rows_per_part,
+        }
         if self.recipe != "paper":  # only non-default keys, so the paper recipe's artifact ids stay as they were
             p.update(recipe=self.recipe, consistent_angle=self.consistent_angle)
         return p
 
 
-def _geometry(opts: Options, tasks: list[D.TaskDemos], source: Rerendered | None, size: int,
-              need_camera: bool) -> list[dict]:
+def _geometry(
+    opts: Options, tasks: list[D.TaskDemos], source: Rerendered | None, size: int, need_camera: bool
+) -> list[dict]:
     """Per task {"c_ws", "camera"}: as given, from the rerender, from --c-ws, or from the simulator."""
     geometry, c_ws = opts.geometry, opts.c_ws
     if geometry is None:
@@ -341,19 +389,30 @@ def _geometry(opts: Options, tasks: list[D.TaskDemos], source: Rerendered | None
     if len(geometry) != len(tasks):
         raise ValueError(f"geometry has {len(geometry)} entries for {len(tasks)} tasks")
     if need_camera and any(g.get("camera") is None for g in geometry):
-        raise UserError("--augment-warped/--canon/--recipe consistent need each task's camera; it could not be "
-                        "determined")
+        raise UserError(
+            "--augment-warped/--canon/--recipe consistent need each task's camera; it could not be determined"
+        )
     if source is not None:
         for i, (t, g) in enumerate(zip(tasks, geometry)):
             if not np.allclose(g["c_ws"], source.c_ws(i), atol=1e-9, rtol=0):
-                raise UserError(f"--rerendered: {t.file.name} was re-rendered about c_ws {source.c_ws(i).tolist()}, "
-                                f"not {list(g['c_ws'])} (--c-ws); leave --c-ws out")
+                raise UserError(
+                    f"--rerendered: {t.file.name} was re-rendered about c_ws {source.c_ws(i).tolist()}, "
+                    f"not {list(g['c_ws'])} (--c-ws); leave --c-ws out"
+                )
     return geometry
 
 
-def run(store: Store, demos: Artifact, options: Options | None = None, *, canon: Artifact | None = None,
-        rerendered: Artifact | None = None, name: str | None = None, force: bool = False,
-        **knobs) -> Artifact:
+def run(
+    store: Store,
+    demos: Artifact,
+    options: Options | None = None,
+    *,
+    canon: Artifact | None = None,
+    rerendered: Artifact | None = None,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Build (or find) the features artifact. The knobs are `Options` (given whole, or as keyword
     arguments: run(store, demos, backbone="tiny", augment_warped=2, ...)); `canon` is a
     canonicalizer, `rerendered` a rerender artifact of these demos. Every file it opens is closed
@@ -391,25 +450,66 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, canon:
             inputs["rerendered"] = rerendered
 
         def work(tmp: Path, ctx: BuildContext) -> dict:
-            return _build(tmp, ctx, opts, bb, options_bb, tasks, geometry, size, demos, canon, canonicalizer, mode,
-                          rerendered, source)
+            return _build(
+                tmp,
+                ctx,
+                opts,
+                bb,
+                options_bb,
+                tasks,
+                geometry,
+                size,
+                demos,
+                canon,
+                canonicalizer,
+                mode,
+                rerendered,
+                source,
+            )
 
-        return store.build(STAGE, version=VERSION, kind=F.KIND, params=params, inputs=inputs, work=work,
-                           name=name, force=force, resumable=True)
+        return store.build(
+            STAGE,
+            version=VERSION,
+            kind=F.KIND,
+            params=params,
+            inputs=inputs,
+            work=work,
+            name=name,
+            force=force,
+            resumable=True,
+        )
 
 
-def _build(tmp: Path, ctx: BuildContext, opts: Options, bb, backbone_options: dict, tasks, geometry, size: int,
-           demos: Artifact, canon: Artifact | None, canonicalizer, mode: str | None, rerendered: Artifact | None,
-           source: Rerendered | None) -> dict:
+def _build(
+    tmp: Path,
+    ctx: BuildContext,
+    opts: Options,
+    bb,
+    backbone_options: dict,
+    tasks,
+    geometry,
+    size: int,
+    demos: Artifact,
+    canon: Artifact | None,
+    canonicalizer,
+    mode: str | None,
+    rerendered: Artifact | None,
+    source: Rerendered | None,
+) -> dict:
     """The build itself: tables, then the backbone over every missing part, then the main file."""
     import torch
 
     from savla_cli.device import dtype_name
 
     batch_size, rows_per_part, token_dtype = opts.batch_size, opts.rows_per_part, opts.token_dtype
-    episodes, steps, rows = build_tables(tasks, geometry, augment_warped=opts.augment_warped,
-                                         augment_deg=opts.augment_deg, seed=opts.seed,
-                                         **(source.tables_kwargs() if source else {}))
+    episodes, steps, rows = build_tables(
+        tasks,
+        geometry,
+        augment_warped=opts.augment_warped,
+        augment_deg=opts.augment_deg,
+        seed=opts.seed,
+        **(source.tables_kwargs() if source else {}),
+    )
     dev = apply_rerendered(source, episodes, steps, rows, np.array([g["c_ws"] for g in geometry])) if source else {}
     N = len(rows["step"])
     n_parts = math.ceil(N / rows_per_part)
@@ -438,33 +538,62 @@ def _build(tmp: Path, ctx: BuildContext, opts: Options, bb, backbone_options: di
         seconds = time.perf_counter() - t0
     recipe, consistent_angle = opts.recipe, opts.consistent_angle
     task_tok = [bb.task_tokens(t.language) for t in tasks]
-    tasks_arr = {"language": [t.language for t in tasks], "file": [t.file.name for t in tasks],
-                 "suite": [t.suite or "" for t in tasks],
-                 "tokens": np.stack([tt.numpy() for tt, _ in task_tok]).astype(np.float32),
-                 "mask": np.stack([tm.numpy() for _, tm in task_tok]),
-                 "c_ws": np.array([g["c_ws"] for g in geometry], np.float64),
-                 "camera": [_json(g.get("camera")) for g in geometry]}
-    attrs = {"backbone": opts.backbone, "backbone_options": backbone_options, "backbone_params": bb.params,
-             "dim": bb.dim, "token_dtype": token_dtype, "n_rows": N, "rows_per_part": rows_per_part,
-             "n_parts": n_parts, "demos": demos.id, "canon": canon.id if canon else "",
-             "augment": {"warped": opts.augment_warped, "deg": opts.augment_deg, "seed": opts.seed},
-             "recipe": recipe, "consistent_angle": consistent_angle if recipe == "consistent" else "",
-             "rerendered": rerendered.id if rerendered else "",
-             "rerendered_deg": source.copies_deg if source else [],
-             "rerendered_random_deg": source.random_deg if source and source.random_deg else 0.0}
+    tasks_arr = {
+        "language": [t.language for t in tasks],
+        "file": [t.file.name for t in tasks],
+        "suite": [t.suite or "" for t in tasks],
+        "tokens": np.stack([tt.numpy() for tt, _ in task_tok]).astype(np.float32),
+        "mask": np.stack([tm.numpy() for _, tm in task_tok]),
+        "c_ws": np.array([g["c_ws"] for g in geometry], np.float64),
+        "camera": [_json(g.get("camera")) for g in geometry],
+    }
+    attrs = {
+        "backbone": opts.backbone,
+        "backbone_options": backbone_options,
+        "backbone_params": bb.params,
+        "dim": bb.dim,
+        "token_dtype": token_dtype,
+        "n_rows": N,
+        "rows_per_part": rows_per_part,
+        "n_parts": n_parts,
+        "demos": demos.id,
+        "canon": canon.id if canon else "",
+        "augment": {"warped": opts.augment_warped, "deg": opts.augment_deg, "seed": opts.seed},
+        "recipe": recipe,
+        "consistent_angle": consistent_angle if recipe == "consistent" else "",
+        "rerendered": rerendered.id if rerendered else "",
+        "rerendered_deg": source.copies_deg if source else [],
+        "rerendered_random_deg": source.random_deg if source and source.random_deg else 0.0,
+    }
     F.write_main(tmp, attrs=attrs, layout=layout, tasks=tasks_arr, episodes=episodes, steps=steps, rows=rows)
     fps = n_done / seconds if n_done and seconds > 0 else None
-    m = {"frames": N, "steps": len(steps["t"]), "episodes": len(episodes["demo"]), "tasks": len(tasks),
-         "frames_this_run": n_done, "parts": n_parts, "resumed_parts": len(done),
-         "seconds": round(seconds, 3), "frames_per_s": fps, "forward_s": round(forward_s, 3),
-         "forward_fraction": forward_s / seconds if seconds > 0 else None,
-         # the backbone's own forward rate on the same batches in the same window: on a shared
-         # machine this is the fair "raw" rate; the separate bench below sees other load
-         "raw_frames_per_s": n_done / forward_s if forward_s > 0 else None,
-         "batch_size": batch_size, "threads": torch.get_num_threads(), "backbone": opts.backbone,
-         "device": str(bb.device), "dtype": dtype_name(bb.dtype),
-         "tokens_per_frame": layout.n_tokens, "dim": bb.dim, "token_dtype": token_dtype,
-         "recipe": recipe, "copies_per_step": N // max(len(steps["t"]), 1) - 1, **dev}
+    m = {
+        "frames": N,
+        "steps": len(steps["t"]),
+        "episodes": len(episodes["demo"]),
+        "tasks": len(tasks),
+        "frames_this_run": n_done,
+        "parts": n_parts,
+        "resumed_parts": len(done),
+        "seconds": round(seconds, 3),
+        "frames_per_s": fps,
+        "forward_s": round(forward_s, 3),
+        "forward_fraction": forward_s / seconds if seconds > 0 else None,
+        # the backbone's own forward rate on the same batches in the same window: on a shared
+        # machine this is the fair "raw" rate; the separate bench below sees other load
+        "raw_frames_per_s": n_done / forward_s if forward_s > 0 else None,
+        "batch_size": batch_size,
+        "threads": torch.get_num_threads(),
+        "backbone": opts.backbone,
+        "device": str(bb.device),
+        "dtype": dtype_name(bb.dtype),
+        "tokens_per_frame": layout.n_tokens,
+        "dim": bb.dim,
+        "token_dtype": token_dtype,
+        "recipe": recipe,
+        "copies_per_step": N // max(len(steps["t"]), 1) - 1,
+        **dev,
+    }
     if fps:
         m["throughput_ratio"] = fps / m["raw_frames_per_s"]
         m["s_per_10k_frames"] = 1e4 / fps
@@ -491,8 +620,11 @@ def _raw_throughput(bb, frames: _Frames, tasks, batch_size: int, n_batches: int)
     for _ in range(n_batches):
         bb.encode(tp, wr, lang)
     dt = time.perf_counter() - t0
-    return {"raw_bench_frames_per_s": n_batches * len(rr) / dt, "raw_bench_frames": n_batches * len(rr),
-            "raw_bench_s": round(dt, 3)}
+    return {
+        "raw_bench_frames_per_s": n_batches * len(rr) / dt,
+        "raw_bench_frames": n_batches * len(rr),
+        "raw_bench_s": round(dt, 3),
+    }
 
 
 class _progress:

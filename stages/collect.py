@@ -50,8 +50,9 @@ def demo_layout(env, seed: int, *, radius: float = 0.03) -> float:
     return perturb_layout(env, np.random.default_rng(seed), radius=radius)
 
 
-def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_attempts: int,
-                   radius: float, progress=None) -> tuple[list[dict], dict]:
+def collect_states(
+    suite: str, task_index: int, n_demos: int, seed: int, *, max_attempts: int, radius: float, progress=None
+) -> tuple[list[dict], dict]:
     """Pass 1: successful expert episodes (states, actions, model XML), no renderer."""
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import ScriptedExpert
@@ -71,14 +72,25 @@ def collect_states(suite: str, task_index: int, n_demos: int, seed: int, *, max_
             ep = expert.rollout(env, seed=s)
             reasons[ep.reason] += 1
             if ep.success:
-                kept.append({"states": ep.states, "actions": ep.actions, "model_file": env.model_xml(),
-                             "seed": s, "layout_distance": dist})
+                kept.append(
+                    {
+                        "states": ep.states,
+                        "actions": ep.actions,
+                        "model_file": env.model_xml(),
+                        "seed": s,
+                        "layout_distance": dist,
+                    }
+                )
                 if progress:
                     progress(len(kept))
     secs = time.time() - t0
-    return kept, {"attempts": attempts, "successes": len(kept), "outcomes": dict(reasons),
-                  "seconds_states": round(secs, 2),
-                  "seconds_per_demo_states": round(secs / max(1, len(kept)), 3)}
+    return kept, {
+        "attempts": attempts,
+        "successes": len(kept),
+        "outcomes": dict(reasons),
+        "seconds_states": round(secs, 2),
+        "seconds_per_demo_states": round(secs / max(1, len(kept)), 3),
+    }
 
 
 def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
@@ -86,8 +98,7 @@ def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
     from robosuite.utils import transform_utils as T
 
     env.reset_from_model_xml(demo["model_file"])
-    obs = {k: [] for k in (*CAMERA_KEYS.values(), "ee_pos", "ee_ori", "ee_states", "gripper_states",
-                           "joint_states")}
+    obs = {k: [] for k in (*CAMERA_KEYS.values(), "ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states")}
     robot_states = []
     for state in demo["states"]:
         env.set_state(state)
@@ -106,8 +117,7 @@ def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], image_size: int,
-                    progress=None) -> float:
+def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], image_size: int, progress=None) -> float:
     """Pass 2: render every kept demo and write the task's HDF5 file; returns seconds spent."""
     from savla_cli.sim import make_env
 
@@ -115,50 +125,105 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
         info = env.info
         raw = env.raw
         t0 = time.time()
-        env_args = {"type": 1, "env_name": raw.problem_name, "problem_info": {
-            "problem_name": raw.problem_name, "domain_name": raw.domain_name,
-            "language_instruction": raw.language_instruction},
-            "bddl_file": info.bddl_file, "env_kwargs": {
-                "robots": ["Panda"], "controller": "OSC_POSE", "camera_names": list(CAMERA_KEYS),
-                "camera_heights": image_size, "camera_widths": image_size, "control_freq": 20}}
-        with D.LiberoFileWriter(path, env_name=raw.problem_name, problem_info=env_args["problem_info"],
-                                bddl_file_name=info.bddl_file, bddl_file_content=Path(info.bddl_file).read_text(),
-                                env_args=env_args) as w:
+        env_args = {
+            "type": 1,
+            "env_name": raw.problem_name,
+            "problem_info": {
+                "problem_name": raw.problem_name,
+                "domain_name": raw.domain_name,
+                "language_instruction": raw.language_instruction,
+            },
+            "bddl_file": info.bddl_file,
+            "env_kwargs": {
+                "robots": ["Panda"],
+                "controller": "OSC_POSE",
+                "camera_names": list(CAMERA_KEYS),
+                "camera_heights": image_size,
+                "camera_widths": image_size,
+                "control_freq": 20,
+            },
+        }
+        with D.LiberoFileWriter(
+            path,
+            env_name=raw.problem_name,
+            problem_info=env_args["problem_info"],
+            bddl_file_name=info.bddl_file,
+            bddl_file_content=Path(info.bddl_file).read_text(),
+            env_args=env_args,
+        ) as w:
             for i, demo in enumerate(kept):
                 obs = render_demo(env, demo)
                 robot_states = obs.pop("robot_states")
                 n = len(demo["actions"])
                 dones = np.zeros(n, dtype=np.uint8)
                 dones[-1] = 1
-                w.add_demo(f"demo_{i}", obs=obs, actions=demo["actions"], states=demo["states"],
-                           robot_states=robot_states, rewards=dones.copy(), dones=dones,
-                           init_state=demo["states"][0], model_file=demo["model_file"])
+                w.add_demo(
+                    f"demo_{i}",
+                    obs=obs,
+                    actions=demo["actions"],
+                    states=demo["states"],
+                    robot_states=robot_states,
+                    rewards=dones.copy(),
+                    dones=dones,
+                    init_state=demo["states"][0],
+                    model_file=demo["model_file"],
+                )
                 if progress:
                     progress(i + 1)
     return time.time() - t0
 
 
-def collect_task(suite: str, task_index: int, name: str, tmp: Path, *, demos_per_task: int, seed: int,
-                 max_attempts: int, radius: float, image_size: int, bar=None) -> dict:
+def collect_task(
+    suite: str,
+    task_index: int,
+    name: str,
+    tmp: Path,
+    *,
+    demos_per_task: int,
+    seed: int,
+    max_attempts: int,
+    radius: float,
+    image_size: int,
+    bar=None,
+) -> dict:
     """One task, both passes, into `tmp/tasks/<name>_demo.hdf5`; its metrics go to
     `tmp/progress/<task>.json` last, so a marker means the task file is whole."""
     rel = f"tasks/{name}_demo.hdf5"
     label = f"{suite} {task_index}"
     b1 = bar.add_task(f"{label} rollouts", total=demos_per_task, info="") if bar else None
-    kept, m = collect_states(suite, task_index, demos_per_task, seed, max_attempts=max_attempts, radius=radius,
-                             progress=(lambda k: bar.update(b1, completed=k)) if bar else None)
+    kept, m = collect_states(
+        suite,
+        task_index,
+        demos_per_task,
+        seed,
+        max_attempts=max_attempts,
+        radius=radius,
+        progress=(lambda k: bar.update(b1, completed=k)) if bar else None,
+    )
     if not kept:
-        raise RuntimeError(f"{suite} task {task_index}: the expert kept no demo in "
-                           f"{m['attempts']} attempts ({m['outcomes']})")
+        raise RuntimeError(
+            f"{suite} task {task_index}: the expert kept no demo in {m['attempts']} attempts ({m['outcomes']})"
+        )
     b2 = bar.add_task(f"{label} rendering", total=len(kept), info="") if bar else None
-    secs = write_task_file(tmp / rel, suite, task_index, kept, image_size,
-                           progress=(lambda k: bar.update(b2, completed=k)) if bar else None)
+    secs = write_task_file(
+        tmp / rel,
+        suite,
+        task_index,
+        kept,
+        image_size,
+        progress=(lambda k: bar.update(b2, completed=k)) if bar else None,
+    )
     frames = int(sum(len(d["actions"]) for d in kept))
-    m.update({"seconds_render": round(secs, 2), "frames": frames,
-              "seconds_per_demo_render": round(secs / len(kept), 3),
-              "seconds_per_demo": round((m["seconds_states"] + secs) / len(kept), 3),
-              "attempts_per_demo": round(m["attempts"] / len(kept), 3),
-              "min_layout_distance_m": round(min(d["layout_distance"] for d in kept), 4)})
+    m.update(
+        {
+            "seconds_render": round(secs, 2),
+            "frames": frames,
+            "seconds_per_demo_render": round(secs / len(kept), 3),
+            "seconds_per_demo": round((m["seconds_states"] + secs) / len(kept), 3),
+            "attempts_per_demo": round(m["attempts"] / len(kept), 3),
+            "min_layout_distance_m": round(min(d["layout_distance"] for d in kept), 4),
+        }
+    )
     write_json_atomic(tmp / "progress" / f"{task_index}.json", m)
     return m
 
@@ -194,8 +259,9 @@ class Options:
             task_info(self.suite, t)  # the suite and the index exist
         missing = [t for t in self.tasks if not covered(self.suite, t)]
         if missing:
-            raise UserError(f"--tasks: the scripted expert does not cover {self.suite} task(s) "
-                            f"{','.join(map(str, missing))}")
+            raise UserError(
+                f"--tasks: the scripted expert does not cover {self.suite} task(s) {','.join(map(str, missing))}"
+            )
         if self.demos_per_task < 1:
             raise UserError("--demos-per-task: must be at least 1")
         if self.workers < 1:
@@ -210,13 +276,21 @@ class Options:
         expert made every task, so those ids stay as they were; skills-v1 otherwise)."""
         from savla_cli.sim.expert import expert_tag
 
-        return {"suite": self.suite, "tasks": list(self.tasks), "demos_per_task": self.demos_per_task,
-                "seed": self.seed, "image_size": self.image_size, "layout_radius": self.radius,
-                "max_attempts_per_demo": self.max_attempts_per_demo, "expert": expert_tag(self.suite, self.tasks)}
+        return {
+            "suite": self.suite,
+            "tasks": list(self.tasks),
+            "demos_per_task": self.demos_per_task,
+            "seed": self.seed,
+            "image_size": self.image_size,
+            "layout_radius": self.radius,
+            "max_attempts_per_demo": self.max_attempts_per_demo,
+            "expert": expert_tag(self.suite, self.tasks),
+        }
 
 
-def run(store: Store, options: Options | None = None, *, name: str | None = None, force: bool = False,
-        **knobs) -> Artifact:
+def run(
+    store: Store, options: Options | None = None, *, name: str | None = None, force: bool = False, **knobs
+) -> Artifact:
     """Build (or find) the demos artifact; the knobs are `Options` (given whole, or as keyword
     arguments: run(store, suite="libero_object", tasks=[3], demos_per_task=1, workers=2))."""
     from savla_cli.sim.env import task_info
@@ -225,8 +299,13 @@ def run(store: Store, options: Options | None = None, *, name: str | None = None
     suite, workers = opts.suite, opts.workers
     infos = [task_info(suite, t) for t in opts.tasks]
     params = opts.params()
-    kw = {"demos_per_task": opts.demos_per_task, "seed": opts.seed, "max_attempts": opts.max_attempts(),
-          "radius": opts.radius, "image_size": opts.image_size}
+    kw = {
+        "demos_per_task": opts.demos_per_task,
+        "seed": opts.seed,
+        "max_attempts": opts.max_attempts(),
+        "radius": opts.radius,
+        "image_size": opts.image_size,
+    }
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         if ctx.resumed:  # a task file half-written when the last attempt was killed: redone below
@@ -251,27 +330,50 @@ def run(store: Store, options: Options | None = None, *, name: str | None = None
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ui.progress() as bar, ProcessPoolExecutor(min(workers, len(todo)),
-                                                           mp_context=mp.get_context("spawn")) as ex:
-                tid = bar.add_task(f"{suite}: tasks ({workers} workers)", total=len(infos),
-                                   completed=len(per_task), info="")
+            with (
+                ui.progress() as bar,
+                ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn")) as ex,
+            ):
+                tid = bar.add_task(
+                    f"{suite}: tasks ({workers} workers)", total=len(infos), completed=len(per_task), info=""
+                )
                 futs = {ex.submit(_task_worker, (suite, i.task_index, i.name, str(tmp), kw)): i for i in todo}
                 for f in as_completed(futs):
                     per_task[futs[f].task_index] = m = f.result()
                     bar.update(tid, advance=1, info=f"task {futs[f].task_index}: {m['successes']} demos")
-        entries = [D.task_entry(D.validate_demo_file(tmp / f"tasks/{i.name}_demo.hdf5"), f"tasks/{i.name}_demo.hdf5",
-                                suite=suite, task_index=i.task_index) for i in infos]
+        entries = [
+            D.task_entry(
+                D.validate_demo_file(tmp / f"tasks/{i.name}_demo.hdf5"),
+                f"tasks/{i.name}_demo.hdf5",
+                suite=suite,
+                task_index=i.task_index,
+            )
+            for i in infos
+        ]
         D.write_demos_index(tmp, entries)
         demos = sum(m["successes"] for m in per_task.values())
         s_states = sum(m["seconds_states"] for m in per_task.values())
         s_render = sum(m["seconds_render"] for m in per_task.values())
-        return {"tasks": len(entries), "demos": demos, "workers": workers,
-                "frames": sum(m["frames"] for m in per_task.values()),
-                "attempts": sum(m["attempts"] for m in per_task.values()),
-                "demos_per_hour_states_only": round(3600 * demos / max(s_states, 1e-9), 1),
-                "demos_per_hour_with_rendering": round(3600 * demos / max(s_states + s_render, 1e-9), 1),
-                "per_task": {str(k): v for k, v in sorted(per_task.items())}}
+        return {
+            "tasks": len(entries),
+            "demos": demos,
+            "workers": workers,
+            "frames": sum(m["frames"] for m in per_task.values()),
+            "attempts": sum(m["attempts"] for m in per_task.values()),
+            "demos_per_hour_states_only": round(3600 * demos / max(s_states, 1e-9), 1),
+            "demos_per_hour_with_rendering": round(3600 * demos / max(s_states + s_render, 1e-9), 1),
+            "per_task": {str(k): v for k, v in sorted(per_task.items())},
+        }
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params=params, inputs={}, work=work, name=name,
-                       force=force, resumable=True,
-                       simulator_dependent=True)  # its output depends on the simulator's version
+    return store.build(
+        STAGE,
+        version=VERSION,
+        kind=D.KIND,
+        params=params,
+        inputs={},
+        work=work,
+        name=name,
+        force=force,
+        resumable=True,
+        simulator_dependent=True,
+    )  # its output depends on the simulator's version

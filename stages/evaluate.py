@@ -131,6 +131,7 @@ def shard(episodes: list[Episode], i: int, n: int) -> list[Episode]:
 
 # ---------------------------------------------------------------------------------- running
 
+
 def head_folder(head_art: Artifact, checkpoint: int | None) -> Path:
     """The folder of the head to run: the artifact's final head, or one of its checkpoints."""
     if checkpoint is None:
@@ -138,13 +139,22 @@ def head_folder(head_art: Artifact, checkpoint: int | None) -> Path:
     folder = head_art.path / "checkpoints" / f"step_{checkpoint:07d}"
     if not (folder / "head.json").is_file():
         have = sorted(int(p.name[5:]) for p in (head_art.path / "checkpoints").glob("step_*"))
-        raise UserError(f"--checkpoint: the head {head_art.id[:12]} has no checkpoint at step {checkpoint}; "
-                        f"it has {have}")
+        raise UserError(
+            f"--checkpoint: the head {head_art.id[:12]} has no checkpoint at step {checkpoint}; it has {have}"
+        )
     return folder
 
 
-def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: Artifact | None,
-                 checkpoint: int | None = None, *, device=None, dtype=None):
+def build_policy(
+    store: Store,
+    head_art: Artifact,
+    canon_mode: str,
+    canon_art: Artifact | None,
+    checkpoint: int | None = None,
+    *,
+    device=None,
+    dtype=None,
+):
     """The Policy of `savla_cli.policy` from a fit-head artifact (and a fit-canon artifact), with the
     head, backbone and canonicalizer on `device` in `dtype` (None: cpu, float32: today's path). The
     head's metadata does not record its features' backbone dtype: the backbone is built in `dtype`."""
@@ -160,12 +170,29 @@ def build_policy(store: Store, head_art: Artifact, canon_mode: str, canon_art: A
         from savla_cli.canon.scorer import load
 
         canonicalizer, _ = load(canon_art.path)
-    return Policy(head, meta["head"], backbone, norm, canonicalizer=canonicalizer, canon_mode=canon_mode,
-                  device=device, dtype=dtype), meta
+    return Policy(
+        head,
+        meta["head"],
+        backbone,
+        norm,
+        canonicalizer=canonicalizer,
+        canon_mode=canon_mode,
+        device=device,
+        dtype=dtype,
+    ), meta
 
 
-def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict, episodes: list[Episode],
-                 out_jsonl: Path, video_dir: Path | None, video_keys: set, progress=None) -> None:
+def run_episodes(
+    store: Store,
+    head_id: str,
+    canon_id: str | None,
+    params: dict,
+    episodes: list[Episode],
+    out_jsonl: Path,
+    video_dir: Path | None,
+    video_keys: set,
+    progress=None,
+) -> None:
     """Run `episodes` in order, appending one JSON line per finished episode to out_jsonl."""
     if not episodes:
         return
@@ -180,16 +207,24 @@ def run_episodes(store: Store, head_id: str, canon_id: str | None, params: dict,
     canon_art = store.get(canon_id) if canon_id else None
     device, dtype = params.get("device", "cpu"), params.get("dtype", "float32")
     default = device == "cpu" and dtype == "float32"  # today's path: nothing is moved or cast
-    policy, meta = build_policy(store, head_art, params["canon_mode"], canon_art, params.get("checkpoint"),
-                                device=None if default else device, dtype=None if default else dtype)
+    policy, meta = build_policy(
+        store,
+        head_art,
+        params["canon_mode"],
+        canon_art,
+        params.get("checkpoint"),
+        device=None if default else device,
+        dtype=None if default else dtype,
+    )
     size = int(meta["image_size"])
     for task, eps in itertools.groupby(episodes, key=lambda e: e.task):  # one env per run of one task's episodes
         with make_env(params["suite"], task, image_size=size, render=True) as env:
             camera = PlaneCamera.from_geometry(env.camera_geometry())  # canonical: before any orbit
             policy.bind_task(env.instruction, camera, env.c_ws)
             for ep in eps:
-                video = (video_dir / f"{_video_name(ep)}.mp4" if video_dir is not None and _key(ep) in video_keys
-                         else None)
+                video = (
+                    video_dir / f"{_video_name(ep)}.mp4" if video_dir is not None and _key(ep) in video_keys else None
+                )
                 rec = run_one(env, policy, ep, params, RotatedScene, video)
                 with open(out_jsonl, "a") as f:
                     f.write(json.dumps(rec) + "\n")
@@ -246,22 +281,38 @@ def run_one(env, policy, ep: Episode, params: dict, RotatedScene, video: Path | 
 
         write_mp4(video, frames, fps=20)  # LIBERO's control rate
     th = np.degrees(np.asarray(thetas)) if thetas else np.zeros(0)
-    return {**asdict(ep), "success": success, "steps": steps, "queries": len(thetas),
-            "theta_true_deg": ep.angle, "theta_hat_deg_first": float(th[0]) if len(th) else None,
-            "theta_hat_deg_mean": float(th.mean()) if len(th) else None,
-            "theta_abs_err_deg_mean": float(np.abs(th - ep.angle).mean()) if len(th) else None,
-            "actions_sha256": executed.hexdigest(), "wall_s": round(time.time() - t0, 3),
-            "phases_s": timer.split(PHASES)}
+    return {
+        **asdict(ep),
+        "success": success,
+        "steps": steps,
+        "queries": len(thetas),
+        "theta_true_deg": ep.angle,
+        "theta_hat_deg_first": float(th[0]) if len(th) else None,
+        "theta_hat_deg_mean": float(th.mean()) if len(th) else None,
+        "theta_abs_err_deg_mean": float(np.abs(th - ep.angle).mean()) if len(th) else None,
+        "actions_sha256": executed.hexdigest(),
+        "wall_s": round(time.time() - t0, 3),
+        "phases_s": timer.split(PHASES),
+    }
 
 
 def _worker(args) -> None:
     root, head_id, canon_id, params, episodes, out_jsonl, video_dir, video_keys = args
     os.environ["LP_NUM_THREADS"] = str(params["threads"])  # llvmpipe too, before this process renders
-    run_episodes(Store(root), head_id, canon_id, params, [Episode(**e) for e in episodes], Path(out_jsonl),
-                 Path(video_dir) if video_dir else None, set(video_keys))
+    run_episodes(
+        Store(root),
+        head_id,
+        canon_id,
+        params,
+        [Episode(**e) for e in episodes],
+        Path(out_jsonl),
+        Path(video_dir) if video_dir else None,
+        set(video_keys),
+    )
 
 
 # ---------------------------------------------------------------------------------- front ends
+
 
 def _canon_name(store: Store, canon_id: str) -> str:
     names = sorted(store.names_of(canon_id))
@@ -319,8 +370,9 @@ def describe_eval(store: Store, mode: str, canon_id: str | None) -> str:
     return "--canon-mode oracle-view feeds the true canonical render"
 
 
-def check_frontend(store: Store, head: Artifact, meta: dict, canon_mode: str, canon: Artifact | None,
-                   allow_mismatch: bool) -> dict:
+def check_frontend(
+    store: Store, head: Artifact, meta: dict, canon_mode: str, canon: Artifact | None, allow_mismatch: bool
+) -> dict:
     """The `frontend` record of metrics.json; a UserError for a mismatch that was not asked for
     (the table in the module docstring)."""
     fe = training_frontend(store, head, meta)
@@ -329,14 +381,21 @@ def check_frontend(store: Store, head: Artifact, meta: dict, canon_mode: str, ca
     train_text, eval_text = describe_training(store, fe), describe_eval(store, canon_mode, canon_id)
     if rel == "mismatch" and not allow_mismatch:
         flag = "--canon-mode none" if canon_mode == "none" else "--canon"
-        raise UserError(f"{flag}: the head was trained on {train_text}; {eval_text} ({why}); pass "
-                        f"--allow-frontend-mismatch to run this ablation")
-    return {"train": {**fe, "text": train_text}, "eval": {"canon_mode": canon_mode, "canon": canon_id,
-                                                          "text": eval_text},
-            "relation": rel, "why": why, "mismatch_allowed": rel == "mismatch"}
+        raise UserError(
+            f"{flag}: the head was trained on {train_text}; {eval_text} ({why}); pass "
+            f"--allow-frontend-mismatch to run this ablation"
+        )
+    return {
+        "train": {**fe, "text": train_text},
+        "eval": {"canon_mode": canon_mode, "canon": canon_id, "text": eval_text},
+        "relation": rel,
+        "why": why,
+        "mismatch_allowed": rel == "mismatch",
+    }
 
 
 # ---------------------------------------------------------------------------------- the stage
+
 
 def check_init_states(init_states, flag: str = "--init-states") -> list[int]:
     inits = [int(i) for i in init_states]
@@ -402,8 +461,9 @@ class Options:
             raise UserError("--tasks: give at least one task")
         bad = [t for t in tasks if not 0 <= t < n]
         if bad:
-            raise UserError(f"--tasks: {bad[:10]}{' ...' if len(bad) > 10 else ''} out of range: {suite} has {n} "
-                            f"tasks (0-{n - 1})")
+            raise UserError(
+                f"--tasks: {bad[:10]}{' ...' if len(bad) > 10 else ''} out of range: {suite} has {n} tasks (0-{n - 1})"
+            )
         if len(set(tasks)) != len(tasks):
             raise UserError(f"--tasks: {list(tasks)} repeats a task; give each once")
         check_angles([float(a) for a in self.rotations], "--rotations")
@@ -414,14 +474,20 @@ class Options:
         if self.init_states is not None:
             inits = check_init_states(self.init_states)
             if epa is not None and epa != len(inits):
-                raise UserError(f"--episodes-per-angle: {epa} disagrees with --init-states, which gives "
-                                f"{len(inits)}; drop --episodes-per-angle (the init states define the episodes)")
+                raise UserError(
+                    f"--episodes-per-angle: {epa} disagrees with --init-states, which gives "
+                    f"{len(inits)}; drop --episodes-per-angle (the init states define the episodes)"
+                )
         elif not 1 <= (10 if epa is None else int(epa)) <= N_INIT_STATES:
-            raise UserError(f"--episodes-per-angle: must be in 1-{N_INIT_STATES} (LIBERO has {N_INIT_STATES} fixed "
-                            f"init states per task)")
+            raise UserError(
+                f"--episodes-per-angle: must be in 1-{N_INIT_STATES} (LIBERO has {N_INIT_STATES} fixed "
+                f"init states per task)"
+            )
         if self.max_steps is not None and not 1 <= int(self.max_steps) <= MAX_STEPS_LIMIT:
-            raise UserError(f"--max-steps: {self.max_steps} must be in 1-{MAX_STEPS_LIMIT} (steps per episode; leave "
-                            f"it out for the suite's limit, {MAX_STEPS[suite]} for {suite})")
+            raise UserError(
+                f"--max-steps: {self.max_steps} must be in 1-{MAX_STEPS_LIMIT} (steps per episode; leave "
+                f"it out for the suite's limit, {MAX_STEPS[suite]} for {suite})"
+            )
         if self.wait_steps < 0:
             raise UserError(f"wait_steps: {self.wait_steps} must be >= 0")
         if self.n_exec < 1:
@@ -449,10 +515,19 @@ class Options:
         default, so the ids of final-head evals on init states 0..n-1 stay as they were."""
         inits = self.inits()
         steps = MAX_STEPS[self.suite] if self.max_steps is None else int(self.max_steps)
-        p = {"suite": self.suite, "tasks": list(self.tasks), "rotations": [float(a) for a in self.rotations],
-             "episodes_per_angle": len(inits), "seeds": self.seed_list(), "canon_mode": self.canon_mode,
-             "n_exec": self.n_exec, "max_steps": steps, "wait_steps": self.wait_steps, "videos": self.videos,
-             "shard": list(self.shard())}
+        p = {
+            "suite": self.suite,
+            "tasks": list(self.tasks),
+            "rotations": [float(a) for a in self.rotations],
+            "episodes_per_angle": len(inits),
+            "seeds": self.seed_list(),
+            "canon_mode": self.canon_mode,
+            "n_exec": self.n_exec,
+            "max_steps": steps,
+            "wait_steps": self.wait_steps,
+            "videos": self.videos,
+            "shard": list(self.shard()),
+        }
         if self.checkpoint is not None:
             p["checkpoint"] = int(self.checkpoint)
         if inits != list(range(len(inits))):
@@ -475,8 +550,9 @@ class Options:
 
     def episodes(self) -> list[Episode]:
         """This shard's episodes, in plan order."""
-        return shard(plan(list(self.tasks), [float(a) for a in self.rotations], self.seed_list(), self.inits()),
-                     *self.shard())
+        return shard(
+            plan(list(self.tasks), [float(a) for a in self.rotations], self.seed_list(), self.inits()), *self.shard()
+        )
 
 
 @dataclass
@@ -493,8 +569,9 @@ class Prepared:
     options: Options | None = None
 
 
-def prepare(store: Store, head: Artifact, options: Options | None = None, *, canon: Artifact | None = None,
-            **knobs) -> Prepared:
+def prepare(
+    store: Store, head: Artifact, options: Options | None = None, *, canon: Artifact | None = None, **knobs
+) -> Prepared:
     """Check every argument against the head and work out the eval's params, inputs and episodes
     (no episode runs). The knobs are `Options` (given whole, or as keyword arguments); `canon` is a
     fit-canon artifact for canon_mode "learned" (default: the one the head's features were made with)."""
@@ -507,8 +584,10 @@ def prepare(store: Store, head: Artifact, options: Options | None = None, *, can
     if canon_mode == "learned" and canon is None and meta.get("canon"):
         canon = store.get(meta["canon"])
     if canon_mode == "learned" and canon is None:
-        raise UserError("--canon-mode learned needs a canonicalizer: pass --canon REF (a fit-canon artifact), "
-                        "or use --canon-mode none / oracle-angle / oracle-view")
+        raise UserError(
+            "--canon-mode learned needs a canonicalizer: pass --canon REF (a fit-canon artifact), "
+            "or use --canon-mode none / oracle-angle / oracle-view"
+        )
     if canon_mode != "learned":
         canon = None
     if canon is not None:
@@ -520,8 +599,16 @@ def prepare(store: Store, head: Artifact, options: Options | None = None, *, can
     return Prepared(opts.params(), inputs, opts.episodes(), meta, canon, fe, opts)
 
 
-def run(store: Store, head: Artifact, options: Options | None = None, *, canon: Artifact | None = None,
-        name: str | None = None, force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    head: Artifact,
+    options: Options | None = None,
+    *,
+    canon: Artifact | None = None,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Run (or find) an eval; see `Options` and `prepare` for the arguments and the module docstring
     for the rules."""
     opts = options_from(Options, options, knobs, "evaluate.run")
@@ -542,8 +629,19 @@ def run(store: Store, head: Artifact, options: Options | None = None, *, canon: 
         if done:
             ui.log(f"resuming: {len(done)} of {len(episodes)} episodes already done")
         started = time.time()
-        _run_all(store, head, canon, run_params, todo, out, tmp / "videos" if videos else None, video_keys, workers,
-                 len(done), len(episodes))
+        _run_all(
+            store,
+            head,
+            canon,
+            run_params,
+            todo,
+            out,
+            tmp / "videos" if videos else None,
+            video_keys,
+            workers,
+            len(done),
+            len(episodes),
+        )
         wall = time.time() - started
         records = fold_parts(tmp, order)
         missing = len(episodes) - len(records)
@@ -551,21 +649,37 @@ def run(store: Store, head: Artifact, options: Options | None = None, *, canon: 
             raise RuntimeError(f"eval: {missing} planned episodes have no record; rerun to resume")
         metrics = stats.summarize(records)
         errs = [r["theta_abs_err_deg_mean"] for r in records if r["theta_abs_err_deg_mean"] is not None]
-        metrics.update({
-            "head": meta["head"], "canon_mode": canon_mode, "suite": suite,
-            "init_states": eval_init_states(params), "frontend": p.frontend,
-            "theta_abs_err_deg_mean": float(np.mean(errs)) if errs else None,
-            "wall_s_this_run": round(wall, 2), "episodes_this_run": len(todo),
-            "episodes_per_hour": round(3600 * len(todo) / wall, 1) if todo and wall > 0 else None,
-            "mean_steps": float(np.mean([r["steps"] for r in records])) if records else None,
-            "profile": profile(records), **placement,
-        })
+        metrics.update(
+            {
+                "head": meta["head"],
+                "canon_mode": canon_mode,
+                "suite": suite,
+                "init_states": eval_init_states(params),
+                "frontend": p.frontend,
+                "theta_abs_err_deg_mean": float(np.mean(errs)) if errs else None,
+                "wall_s_this_run": round(wall, 2),
+                "episodes_this_run": len(todo),
+                "episodes_per_hour": round(3600 * len(todo) / wall, 1) if todo and wall > 0 else None,
+                "mean_steps": float(np.mean([r["steps"] for r in records])) if records else None,
+                "profile": profile(records),
+                **placement,
+            }
+        )
         plot_success(tmp / "success_vs_angle.png", {f"{meta['head']} ({canon_mode})": metrics})
         return metrics
 
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=p.inputs, work=work, name=name,
-                       force=force, resumable=True,
-                       simulator_dependent=True)  # its output depends on the simulator's version
+    return store.build(
+        STAGE,
+        version=VERSION,
+        kind=KIND,
+        params=params,
+        inputs=p.inputs,
+        work=work,
+        name=name,
+        force=force,
+        resumable=True,
+        simulator_dependent=True,
+    )  # its output depends on the simulator's version
 
 
 def profile(records: list[dict]) -> dict | None:
@@ -613,8 +727,10 @@ def episode_problems(art: Artifact) -> list[str]:
     if not dup:
         return []
     first = next(iter(dup))
-    return [f"duplicate episodes: {sum(dup.values()) - len(dup)} record(s) of episodes.jsonl repeat an earlier "
-            f"episode key (first: task|angle|seed|init = {first})"]
+    return [
+        f"duplicate episodes: {sum(dup.values()) - len(dup)} record(s) of episodes.jsonl repeat an earlier "
+        f"episode key (first: task|angle|seed|init = {first})"
+    ]
 
 
 def _run_all(store, head, canon, params, todo, out, video_dir, video_keys, workers, n_done, n_total) -> None:
@@ -628,8 +744,9 @@ def _run_all(store, head, canon, params, todo, out, video_dir, video_keys, worke
             bar.update(tid, advance=1, info=f"success {counts['ok']}/{counts['n']}")
 
         if workers <= 1 or len(todo) <= 1:
-            run_episodes(store, head.id, canon.id if canon else None, params, todo, out, video_dir, video_keys,
-                         progress)
+            run_episodes(
+                store, head.id, canon.id if canon else None, params, todo, out, video_dir, video_keys, progress
+            )
             return
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -641,10 +758,23 @@ def _run_all(store, head, canon, params, todo, out, video_dir, video_keys, worke
         if stale:  # fold_parts ran first, so a part here is not this run's: never append to it
             raise RuntimeError(f"eval: stale worker part files {[p.name for p in stale]}")
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(_worker, (str(store.root), head.id, canon.id if canon else None,
-                                        dict(params, threads=threads), [asdict(e) for e in c], str(p),
-                                        str(video_dir) if video_dir else None, sorted(video_keys)))
-                    for c, p in zip(chunks, parts) if c]
+            futs = [
+                ex.submit(
+                    _worker,
+                    (
+                        str(store.root),
+                        head.id,
+                        canon.id if canon else None,
+                        dict(params, threads=threads),
+                        [asdict(e) for e in c],
+                        str(p),
+                        str(video_dir) if video_dir else None,
+                        sorted(video_keys),
+                    ),
+                )
+                for c, p in zip(chunks, parts)
+                if c
+            ]
             for f in as_completed(futs):
                 f.result()
         for p in parts:  # the caller folds them into `out` (fold_parts)

@@ -156,8 +156,17 @@ def _summary(true_deg: np.ndarray, est_deg: np.ndarray, lo: float | None = None,
     return {"mean_abs_deg": round(float(err[sel].mean()), 3), "max_abs_deg": round(float(err[sel].max()), 3)}
 
 
-def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: int, seed: int,
-                    log: Callable[[str], None] = lambda m: None, passes=PASSES, cal_deg: float = CAL_DEG) -> dict:
+def accuracy_report(
+    model: Canonicalizer,
+    views: Views,
+    *,
+    n_cal: int,
+    n_eval: int,
+    seed: int,
+    log: Callable[[str], None] = lambda m: None,
+    passes=PASSES,
+    cal_deg: float = CAL_DEG,
+) -> dict:
     """Calibrate a gain per pass count on n_cal frames at angles ~ U(-cal_deg, cal_deg), then measure
     the held-out sweep and circle."""
     camera = views.eval_camera()
@@ -175,8 +184,16 @@ def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: i
     ev_true, ev_imgs = np.asarray(ev_true), np.stack(ev_imgs)
     log(f"rendered {len(ev_imgs)} held-out frames ({n_eval} init states x {len(angles)} angles)")
 
-    report = {"calibration": {"frames": n_cal, "layouts": cal_layouts, "range_deg": [-cal_deg, cal_deg], "angles_deg": np.round(cal_theta, 3).tolist()},
-              "heldout": {"init_states": list(range(n_eval)), "angles_deg": angles}, "passes": {}}
+    report = {
+        "calibration": {
+            "frames": n_cal,
+            "layouts": cal_layouts,
+            "range_deg": [-cal_deg, cal_deg],
+            "angles_deg": np.round(cal_theta, 3).tolist(),
+        },
+        "heldout": {"init_states": list(range(n_eval)), "angles_deg": angles},
+        "passes": {},
+    }
     for n_pass in passes:
         gain = fit_gain(_estimate(model, cal_imgs, camera, n_pass), np.radians(cal_theta))
         raw = np.degrees(_estimate(model, ev_imgs, camera, n_pass))
@@ -184,13 +201,22 @@ def accuracy_report(model: Canonicalizer, views: Views, *, n_cal: int, n_eval: i
         per_angle = []
         for a in angles:
             s = ev_true == a
-            per_angle.append({"true_deg": a, "raw_deg": np.round(raw[s], 3).tolist(), "cal_deg": np.round(cal[s], 3).tolist(),
-                              "abs_err_raw_deg": round(float(np.abs(np.degrees(wrap(np.radians(raw[s] - a)))).mean()), 3),
-                              "abs_err_cal_deg": round(float(np.abs(np.degrees(wrap(np.radians(cal[s] - a)))).mean()), 3)})
+            per_angle.append(
+                {
+                    "true_deg": a,
+                    "raw_deg": np.round(raw[s], 3).tolist(),
+                    "cal_deg": np.round(cal[s], 3).tolist(),
+                    "abs_err_raw_deg": round(float(np.abs(np.degrees(wrap(np.radians(raw[s] - a)))).mean()), 3),
+                    "abs_err_cal_deg": round(float(np.abs(np.degrees(wrap(np.radians(cal[s] - a)))).mean()), 3),
+                }
+            )
         summ = {}
         for name, lo, hi in (("pm30", -30, 30), ("pm45", -45, 45), ("circle", None, None)):
             pick = np.isin(ev_true, CIRCLE_DEG) if name == "circle" else np.ones_like(ev_true, bool)
-            summ[name] = {"raw": _summary(ev_true[pick], raw[pick], lo, hi), "cal": _summary(ev_true[pick], cal[pick], lo, hi)}
+            summ[name] = {
+                "raw": _summary(ev_true[pick], raw[pick], lo, hi),
+                "cal": _summary(ev_true[pick], cal[pick], lo, hi),
+            }
         report["passes"][str(n_pass)] = {"gain": round(gain, 6), "summary": summ, "per_angle": per_angle}
     return report
 
@@ -247,8 +273,12 @@ def rendered_pairs(tasks: list[D.TaskDemos], rendered: Artifact, max_pairs: int,
             xd.append(prepare(np.stack([rr.frames_upright(ti, d, c, i) for c, i in zip(copies, pick)]), size))
             delta.append(np.radians(deg))
             owner += [ti] * len(pick)
-    return {"x0": np.concatenate(x0)[:max_pairs], "xd": np.concatenate(xd)[:max_pairs],
-            "delta": np.concatenate(delta)[:max_pairs], "camera": np.asarray(owner[:max_pairs])}
+    return {
+        "x0": np.concatenate(x0)[:max_pairs],
+        "xd": np.concatenate(xd)[:max_pairs],
+        "delta": np.concatenate(delta)[:max_pairs],
+        "camera": np.asarray(owner[:max_pairs]),
+    }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -289,8 +319,15 @@ class Options:
     def params(self, eval_task: tuple[str, int], rendered: bool) -> dict:
         """The artifact's hashed params, given the rendering task's (suite, task index) and whether a
         rendered input is given (rendered_frac only then, so the paper recipe's ids stay as they were)."""
-        p = {"config": self.config.to_dict(), "max_frames": self.max_frames, "n_cal": self.n_cal,
-             "n_eval": self.n_eval, "cal_deg": float(self.cal_deg), "eval_task": list(eval_task), "seed": self.seed}
+        p = {
+            "config": self.config.to_dict(),
+            "max_frames": self.max_frames,
+            "n_cal": self.n_cal,
+            "n_eval": self.n_eval,
+            "cal_deg": float(self.cal_deg),
+            "eval_task": list(eval_task),
+            "seed": self.seed,
+        }
         if rendered:
             p["rendered_frac"] = float(self.rendered_frac)
         dtype = _dtype_name(self.dtype)
@@ -306,9 +343,19 @@ def _dtype_name(spec: str) -> str:
     return dtype_name(resolve_dtype(spec))
 
 
-def run(store: Store, demos: Artifact, options: Options | None = None, *, rendered: Artifact | None = None,
-        views: Views | None = None, on_step=None, log: Callable[[str], None] = lambda m: None,
-        name: str | None = None, force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    demos: Artifact,
+    options: Options | None = None,
+    *,
+    rendered: Artifact | None = None,
+    views: Views | None = None,
+    on_step=None,
+    log: Callable[[str], None] = lambda m: None,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Train, calibrate and report. The knobs are `Options` (given whole, or as keyword arguments:
     run(store, demos, config=CanonConfig(steps=300), n_cal=6)); `views` is where renders come from
     (default `SimViews` of the rendering task), `on_step(step, loss, stats)` and `log(message)`
@@ -341,18 +388,40 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, render
                 stack.callback(v.close)
             cameras = v.cameras(tasks)
             frames, owner = _frames(tasks, max_frames, config.image_size)
-            log(f"{len(frames)} canonical frames from {len(tasks)} task(s); scorer "
-                f"{count_params(Canonicalizer(config).scorer)} parameters")
+            log(
+                f"{len(frames)} canonical frames from {len(tasks)} task(s); scorer "
+                f"{count_params(Canonicalizer(config).scorer)} parameters"
+            )
             model = Canonicalizer(config)
             pairs = None
             if rendered is not None:
                 pairs = rendered_pairs(tasks, rendered, max_frames, config.image_size)
-                log(f"{len(pairs['x0'])} rendered pairs (|delta| up to "
-                    f"{np.degrees(np.abs(pairs['delta'])).max():.0f} deg), {rendered_frac:.0%} of every batch")
-            losses = train(model, frames, cameras, owner, seed=seed, on_step=on_step, pairs=pairs,
-                           pair_frac=rendered_frac, device=device, dtype=opts.dtype)  # leaves the model there
-            report = accuracy_report(model, v, n_cal=n_cal, n_eval=n_eval, seed=seed + 1, log=log,
-                                     passes=sorted({*PASSES, config.passes}), cal_deg=cal_deg)
+                log(
+                    f"{len(pairs['x0'])} rendered pairs (|delta| up to "
+                    f"{np.degrees(np.abs(pairs['delta'])).max():.0f} deg), {rendered_frac:.0%} of every batch"
+                )
+            losses = train(
+                model,
+                frames,
+                cameras,
+                owner,
+                seed=seed,
+                on_step=on_step,
+                pairs=pairs,
+                pair_frac=rendered_frac,
+                device=device,
+                dtype=opts.dtype,
+            )  # leaves the model there
+            report = accuracy_report(
+                model,
+                v,
+                n_cal=n_cal,
+                n_eval=n_eval,
+                seed=seed + 1,
+                log=log,
+                passes=sorted({*PASSES, config.passes}),
+                cal_deg=cal_deg,
+            )
         gains = {p: r["gain"] for p, r in report["passes"].items()}
         model.gain = gains[str(config.passes)]
         by_task = {f"{t.suite}/{t.task_index}": c for t, c in zip(tasks, cameras)}
@@ -360,13 +429,22 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, render
         plot(tmp / "accuracy.png", report)
         k = max(1, len(losses) // 20)
         head = report["passes"]
-        return {"params": count_params(model.scorer), "frames": len(frames), "steps": config.steps,
-                "rendered_pairs": 0 if pairs is None else len(pairs["x0"]),
-                "loss_first": round(float(np.mean(losses[:k])), 5), "loss_last": round(float(np.mean(losses[-k:])), 5),
-                "gain": model.gain, "passes_default": config.passes, "threads": torch.get_num_threads(),
-                "device": str(device), "dtype": _dtype_name(opts.dtype),
-                "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
-                "report": report}
+        return {
+            "params": count_params(model.scorer),
+            "frames": len(frames),
+            "steps": config.steps,
+            "rendered_pairs": 0 if pairs is None else len(pairs["x0"]),
+            "loss_first": round(float(np.mean(losses[:k])), 5),
+            "loss_last": round(float(np.mean(losses[-k:])), 5),
+            "gain": model.gain,
+            "passes_default": config.passes,
+            "threads": torch.get_num_threads(),
+            "device": str(device),
+            "dtype": _dtype_name(opts.dtype),
+            "pm30_mean_abs_deg": {p: head[p]["summary"]["pm30"]["cal"]["mean_abs_deg"] for p in head},
+            "report": report,
+        }
 
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work,
-                       name=name, force=force)
+    return store.build(
+        STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work, name=name, force=force
+    )

@@ -111,8 +111,10 @@ class TrainingData:
             cam = reader.camera(t)
             if cam is None:
                 if kind == "savla":
-                    raise UserError("--features: the features have no camera geometry per task, which the SAVLA "
-                                    "head's reference points need; rebuild them with cache-features from LIBERO demos")
+                    raise UserError(
+                        "--features: the features have no camera geometry per task, which the SAVLA "
+                        "head's reference points need; rebuild them with cache-features from LIBERO demos"
+                    )
                 xi0.append(np.zeros((len(self.tp_index), 3)))
             else:
                 xi0.append(reference_points(cam, reader.layout.patch_centers))
@@ -125,8 +127,14 @@ class TrainingData:
         import torch
 
         from savla_cli.canon.geometry import rotate_reference_points
-        from savla_cli.geometry import (rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state,
-                                        untyped_action)
+        from savla_cli.geometry import (
+            rotate_raw_action,
+            rotate_raw_state,
+            rz,
+            typed_action,
+            typed_state,
+            untyped_action,
+        )
         from savla_cli.policy import condition_vectors
 
         b = self.r.batch(rows, horizon=horizon)
@@ -146,9 +154,15 @@ class TrainingData:
         c_vec = condition_vectors(b["C0"].shape[1], self.tp_index, xi)
         f = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))  # noqa: E731
         n = self.norm
-        out = {"a_vec": n.apply("a_vec", f(a_vec)), "a_sca": n.apply("a_sca", f(a_sca)),
-               "s_vec": n.apply("s_vec", f(s_vec)), "s_sca": n.apply("s_sca", f(s_sca)),
-               "c_sca": f(b["C0"]), "c_vec": f(c_vec), "c_mask": torch.from_numpy(b["C0_mask"])}
+        out = {
+            "a_vec": n.apply("a_vec", f(a_vec)),
+            "a_sca": n.apply("a_sca", f(a_sca)),
+            "s_vec": n.apply("s_vec", f(s_vec)),
+            "s_sca": n.apply("s_sca", f(s_sca)),
+            "c_sca": f(b["C0"]),
+            "c_vec": f(c_vec),
+            "c_mask": torch.from_numpy(b["C0_mask"]),
+        }
         if targets:
             out["a_raw"], out["a_mask"] = untyped_action(a_vec, a_sca), b["action_mask"]
         return out
@@ -165,8 +179,9 @@ def fit_normalizer(reader, kind: str, episodes: np.ndarray | None = None, action
         steps = np.isin(reader.steps["episode"], episodes)
         rows = np.isin(reader.steps["episode"][reader.rows["step"]], episodes)
     a_vec, a_sca = typed_action(reader.steps["action_raw"][steps])
-    return Normalizer.fit(kind, reader.rows["state_vec"][rows], reader.rows["state_sca"][rows], a_vec, a_sca,
-                          action_norm=action_norm)
+    return Normalizer.fit(
+        kind, reader.rows["state_vec"][rows], reader.rows["state_sca"][rows], a_vec, a_sca, action_norm=action_norm
+    )
 
 
 def holdout(reader, frac: float, seed: int) -> dict:
@@ -186,13 +201,23 @@ def holdout(reader, frac: float, seed: int) -> dict:
         pick = sorted((eps[i] for i in order[:k]), key=lambda e: demo_sort_key(ep_demo[e]))
         held += pick
         if pick:
-            listing.append({"task": t, "file": str(reader.tasks["file"][t]) if "file" in reader.tasks else "",
-                            "demos": [ep_demo[e] for e in pick]})
+            listing.append(
+                {
+                    "task": t,
+                    "file": str(reader.tasks["file"][t]) if "file" in reader.tasks else "",
+                    "demos": [ep_demo[e] for e in pick],
+                }
+            )
     val_ep = np.asarray(sorted(held), np.int64)
     train_ep = np.setdiff1d(np.arange(len(ep_demo)), val_ep)
     row_ep = reader.steps["episode"][reader.rows["step"]]
-    return {"demos": listing, "train_episodes": train_ep, "val_episodes": val_ep,
-            "train_rows": np.flatnonzero(~np.isin(row_ep, val_ep)), "val_rows": np.flatnonzero(np.isin(row_ep, val_ep))}
+    return {
+        "demos": listing,
+        "train_episodes": train_ep,
+        "val_episodes": val_ep,
+        "train_rows": np.flatnonzero(~np.isin(row_ep, val_ep)),
+        "val_rows": np.flatnonzero(np.isin(row_ep, val_ep)),
+    }
 
 
 class Validator:
@@ -246,20 +271,28 @@ class Validator:
                 sl = slice(i, i + self.CHUNK)
                 d = lambda k: self.b[k][sl].to(self.device)  # noqa: E731
                 nv, ns = self.noise[0][sl].to(self.device), self.noise[1][sl].to(self.device)
-                a_vec, a_sca = head.sample(d("s_vec"), d("s_sca"), d("c_sca"), d("c_vec"), d("c_mask"),
-                                           noise=(nv, ns), steps=self.steps)
+                a_vec, a_sca = head.sample(
+                    d("s_vec"), d("s_sca"), d("c_sca"), d("c_vec"), d("c_mask"), noise=(nv, ns), steps=self.steps
+                )
                 a_vec = self.norm.invert("a_vec", a_vec.double().cpu()).numpy()
                 a_sca = self.norm.invert("a_sca", a_sca.double().cpu()).numpy()
                 preds.append(untyped_action(a_vec, a_sca))
         head.train(was_training)
         pred = np.concatenate(preds)
-        return {"step": step, "val_err": self._err(pred), "zero_err": self.zero_err, "mean_err": self.mean_err,
-                **{f"val_err_{k}": v for k, v in self._parts(pred).items()},
-                **{f"zero_err_{k}": v for k, v in self.zero_parts.items()}}
+        return {
+            "step": step,
+            "val_err": self._err(pred),
+            "zero_err": self.zero_err,
+            "mean_err": self.mean_err,
+            **{f"val_err_{k}": v for k, v in self._parts(pred).items()},
+            **{f"zero_err_{k}": v for k, v in self.zero_parts.items()},
+        }
 
 
-VAL_METRIC = ("mean absolute error of the denormalised sampled chunk vs the demonstrated one, over the 7 raw "
-              "action numbers and the chunk's steps inside the episode (LIBERO action units)")
+VAL_METRIC = (
+    "mean absolute error of the denormalised sampled chunk vs the demonstrated one, over the 7 raw "
+    "action numbers and the chunk's steps inside the episode (LIBERO action units)"
+)
 PARTS = {"xyz": slice(0, 3), "rot": slice(3, 6), "grip": slice(6, 7)}  # the raw action's 7 numbers
 MAX_HORIZON = 256  # longest action chunk fit-head accepts (the paper's is 16)
 DEVICE_HELP = "cpu, cuda or cuda:<index>"  # savla_cli.device.DEVICE_HELP
@@ -287,8 +320,9 @@ def check_train_config(tc: TrainConfig) -> None:
     if not finite(tc.weight_decay) or tc.weight_decay < 0:
         raise UserError(f"--weight-decay: {tc.weight_decay} must be a finite number of at least 0 (GR00T: 1e-5)")
     if not finite(tc.val_frac) or not 0 <= tc.val_frac < 1:
-        raise UserError(f"--val-frac: {tc.val_frac} must be a fraction of each task's demos in [0, 1) "
-                        "(0 = no validation)")
+        raise UserError(
+            f"--val-frac: {tc.val_frac} must be a fraction of each task's demos in [0, 1) (0 = no validation)"
+        )
     if tc.val_every < 1:
         raise UserError(f"--val-every: {tc.val_every} must be at least 1 step")
     if tc.val_frames < 1:
@@ -304,14 +338,17 @@ def check_head_config(cfg) -> None:
         if v < 1:
             raise UserError(f"{flag}: {v} must be at least 1")
     if cfg.c0 % cfg.heads or cfg.c1 % cfg.heads:
-        raise UserError(f"--heads {cfg.heads} must divide both --c0 ({cfg.c0}) and --c1 ({cfg.c1}): "
-                        f"the attention heads split both tracks")
+        raise UserError(
+            f"--heads {cfg.heads} must divide both --c0 ({cfg.c0}) and --c1 ({cfg.c1}): "
+            f"the attention heads split both tracks"
+        )
     if not 1 <= cfg.horizon <= MAX_HORIZON:
         raise UserError(f"--horizon: {cfg.horizon} must be 1-{MAX_HORIZON} action steps (the paper's is 16)")
     if cfg.groot_vl_layers < 0:
         raise UserError(f"--vl-layers: {cfg.groot_vl_layers} must be at least 0 (GR00T N1.5: 1)")
-    if not (isinstance(cfg.groot_dropout, (int, float)) and math.isfinite(cfg.groot_dropout)
-            and 0 <= cfg.groot_dropout < 1):
+    if not (
+        isinstance(cfg.groot_dropout, (int, float)) and math.isfinite(cfg.groot_dropout) and 0 <= cfg.groot_dropout < 1
+    ):
         raise UserError(f"--dropout: {cfg.groot_dropout} must be a probability in [0, 1) (GR00T N1.5: 0.2)")
     if cfg.groot_heads < 1 or cfg.groot_head_dim < 1:
         raise UserError("the baseline's groot_heads and groot_head_dim must be at least 1")
@@ -321,9 +358,23 @@ class NonFiniteLoss(UserError):
     """The training loss became NaN or inf."""
 
 
-def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, resume: bool = True,
-          device: str = "cpu", rank: int = 0, world: int = 1, progress: bool = True, on_step=None,
-          canonical_frame: bool = False, action_norm: str | None = None, dtype: str = "float32") -> dict:
+def train(
+    reader,
+    kind: str,
+    head_cfg,
+    tc: TrainConfig,
+    out: Path | None,
+    *,
+    resume: bool = True,
+    device: str = "cpu",
+    rank: int = 0,
+    world: int = 1,
+    progress: bool = True,
+    on_step=None,
+    canonical_frame: bool = False,
+    action_norm: str | None = None,
+    dtype: str = "float32",
+) -> dict:
     """The training loop; rank 0 writes checkpoints and the resume state into `out`.
     `on_step(step, loss)` is called after every step (and may raise to interrupt). Raises
     NonFiniteLoss (a UserError) when the loss becomes NaN or inf. dtype "bfloat16" autocasts the
@@ -393,8 +444,11 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
             k = state["step"]
             t0 = time.perf_counter()
             rng = np.random.default_rng(_seed(tc.seed, "batch", k, rank))
-            rows = (reader.sample(tc.batch, rng) if train_rows is None
-                    else train_rows[rng.integers(0, len(train_rows), size=tc.batch)])
+            rows = (
+                reader.sample(tc.batch, rng)
+                if train_rows is None
+                else train_rows[rng.integers(0, len(train_rows), size=tc.batch)]
+            )
             b = data.batch(rows, head_cfg.horizon)
             b = {n: v.to(device) for n, v in b.items()}
             t1 = time.perf_counter()
@@ -403,14 +457,28 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
             torch.manual_seed(_seed(tc.seed, "dropout", k, rank))
             gen = torch.Generator(device=device).manual_seed(_seed(tc.seed, "noise", k, rank))
             with autocast(device, dtype):  # a no-op for float32
-                loss = head.loss(b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
-                                 b["c_mask"], generator=gen) if world == 1 else _ddp_loss(model, head, b, gen)
+                loss = (
+                    head.loss(
+                        b["a_vec"],
+                        b["a_sca"],
+                        b["s_vec"],
+                        b["s_sca"],
+                        b["c_sca"],
+                        b["c_vec"],
+                        b["c_mask"],
+                        generator=gen,
+                    )
+                    if world == 1
+                    else _ddp_loss(model, head, b, gen)
+                )
             loss = loss.float()
             value = float(loss.detach())
             if not math.isfinite(value):
-                raise NonFiniteLoss(f"fit-head: the training loss became {value} at step {k + 1} of "
-                                    f"{tc.steps} (lr {tc.lr_at(k):.3g}); nothing was stored: lower --lr, or "
-                                    f"check the features for NaN or inf")
+                raise NonFiniteLoss(
+                    f"fit-head: the training loss became {value} at step {k + 1} of "
+                    f"{tc.steps} (lr {tc.lr_at(k):.3g}); nothing was stored: lower --lr, or "
+                    f"check the features for NaN or inf"
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -429,18 +497,32 @@ def train(reader, kind: str, head_cfg, tc: TrainConfig, out: Path | None, *, res
             if bar is not None and (state["step"] % 5 == 0 or state["step"] == tc.steps):
                 now = time.perf_counter()
                 rate = (state["step"] - s_last) / max(now - t_last, 1e-9)
-                bar.update(tid, completed=state["step"],
-                           info=f"loss {state['losses'][-1][1] if state['losses'] else float(loss.detach()):.4f}  {rate:.1f} steps/s")
+                bar.update(
+                    tid,
+                    completed=state["step"],
+                    info=f"loss {state['losses'][-1][1] if state['losses'] else float(loss.detach()):.4f}  {rate:.1f} steps/s",
+                )
             if rank == 0 and out is not None:
                 if state["step"] in keep:
-                    save_head(out / "checkpoints" / f"step_{state['step']:07d}", head, kind, head_cfg, norm,
-                              dict(meta_common, step=state["step"]))
+                    save_head(
+                        out / "checkpoints" / f"step_{state['step']:07d}",
+                        head,
+                        kind,
+                        head_cfg,
+                        norm,
+                        dict(meta_common, step=state["step"]),
+                    )
                 if state["step"] % tc.save_every == 0 or state["step"] in keep:
                     save_resume()
             if on_step is not None:
                 on_step(state["step"], state["window"][-1] if state["window"] else state["losses"][-1][1])
-    return {"head": head, "normalizer": norm, "state": state, "split": split if held else None,
-            "val_rows": int(len(validate.rows)) if validate is not None else 0}
+    return {
+        "head": head,
+        "normalizer": norm,
+        "state": state,
+        "split": split if held else None,
+        "val_rows": int(len(validate.rows)) if validate is not None else 0,
+    }
 
 
 def _ddp_loss(model, head, b, gen):
@@ -453,8 +535,9 @@ def _ddp_loss(model, head, b, gen):
         def __call__(self, *args):
             return model(*args)
 
-    return flow_matching_loss(_Through(), b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"],
-                              b["c_mask"], gen)
+    return flow_matching_loss(
+        _Through(), b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], gen
+    )
 
 
 def head_config(reader, overrides: dict, match_budget: bool | str = False):
@@ -488,13 +571,17 @@ def check_run_args(head: str, state_frame: str, action_norm: str | None, match_b
     if state_frame not in ("observed", "canonical"):
         raise UserError(f"--state-frame: '{state_frame}' must be observed or canonical")
     if state_frame == "canonical" and head != "groot":
-        raise UserError("--state-frame canonical is for the groot head; the SAVLA head is equivariant and "
-                        "takes the state in the observed frame with the rotated reference points")
+        raise UserError(
+            "--state-frame canonical is for the groot head; the SAVLA head is equivariant and "
+            "takes the state in the observed frame with the rotated reference points"
+        )
     if action_norm is not None and action_norm not in ACTION_NORMS:
         raise UserError(f"--action-norm: '{action_norm}' must be one of {', '.join(ACTION_NORMS)}")
     if head == "savla" and action_norm not in (None, "rms"):
-        raise UserError("--action-norm minmax is for the groot head: per-axis min-max scaling of the SAVLA "
-                        "head's action vectors would break its equivariance; use rms (its default)")
+        raise UserError(
+            "--action-norm minmax is for the groot head: per-axis min-max scaling of the SAVLA "
+            "head's action vectors would break its equivariance; use rms (its default)"
+        )
     if match_budget not in (True, False) and match_budget not in MATCH_SCOPES:
         raise UserError(f"--match-scope: '{match_budget}' must be one of {', '.join(MATCH_SCOPES)}")
 
@@ -580,8 +667,15 @@ class Options:
         return canonical_dtype(self.dtype)
 
 
-def run(store: Store, features: Artifact, options: Options | None = None, *, name: str | None = None,
-        force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    features: Artifact,
+    options: Options | None = None,
+    *,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Train (or find) a head on a features artifact. The knobs are `Options` (given whole, or as
     keyword arguments: run(store, feats, head="groot", config=PRESETS["cpu"], train_config=tc)).
     Under torchrun the ranks other than 0 train alongside rank 0 and return None. The features
@@ -596,8 +690,9 @@ def run(store: Store, features: Artifact, options: Options | None = None, *, nam
         return _run(store, features, opts, reader, device, name=name, force=force)
 
 
-def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *, name: str | None,
-         force: bool) -> Artifact | None:
+def _run(
+    store: Store, features: Artifact, opts: Options, reader, device: str, *, name: str | None, force: bool
+) -> Artifact | None:
     import torch
 
     from savla_cli.heads_io import save_head
@@ -605,8 +700,13 @@ def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *
     from savla_cli.normalize import default_action_norm
     from savla_cli.plots import plot_losses, plot_train_val
 
-    head, tc, state_frame, action_norm, progress = (opts.head, opts.train_config, opts.state_frame,
-                                                    opts.action_norm, opts.progress)
+    head, tc, state_frame, action_norm, progress = (
+        opts.head,
+        opts.train_config,
+        opts.state_frame,
+        opts.action_norm,
+        opts.progress,
+    )
     cfg = opts.head_config(reader.dim)
     dtype = opts.dtype_name()
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -627,8 +727,20 @@ def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *
         if box[0]:
             return store.get(aid) if rank == 0 else None
         if rank != 0:  # the other ranks train alongside rank 0, which alone owns the artifact
-            train(reader, head, cfg, tc, None, device=device, rank=rank, world=world, progress=False,
-                  canonical_frame=state_frame == "canonical", action_norm=action_norm, dtype=dtype)
+            train(
+                reader,
+                head,
+                cfg,
+                tc,
+                None,
+                device=device,
+                rank=rank,
+                world=world,
+                progress=False,
+                canonical_frame=state_frame == "canonical",
+                action_norm=action_norm,
+                dtype=dtype,
+            )
             return None
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
@@ -636,16 +748,34 @@ def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *
 
         t0 = time.perf_counter()
         try:
-            res = train(reader, head, cfg, tc, tmp, resume=ctx.resumed, device=device, rank=rank, world=world,
-                        progress=progress, canonical_frame=state_frame == "canonical", action_norm=action_norm,
-                        dtype=dtype)
+            res = train(
+                reader,
+                head,
+                cfg,
+                tc,
+                tmp,
+                resume=ctx.resumed,
+                device=device,
+                rank=rank,
+                world=world,
+                progress=progress,
+                canonical_frame=state_frame == "canonical",
+                action_norm=action_norm,
+                dtype=dtype,
+            )
         except NonFiniteLoss:  # a resume would only diverge again: leave nothing of this build behind
             for p in tmp.iterdir():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
             raise
         wall = time.perf_counter() - t0
-        meta = {"features": features.id, "canon": canon_id, "backbone": backbone,
-                "image_size": int(reader.layout.image_size[0]), "train": tc_dict, "step": tc.steps}
+        meta = {
+            "features": features.id,
+            "canon": canon_id,
+            "backbone": backbone,
+            "image_size": int(reader.layout.image_size[0]),
+            "train": tc_dict,
+            "step": tc.steps,
+        }
         if res["split"] is not None:
             meta["val_demos"] = res["split"]["demos"]
         save_head(tmp, res["head"], head, cfg, res["normalizer"], meta)
@@ -661,28 +791,59 @@ def _run(store: Store, features: Artifact, opts: Options, reader, device: str, *
         extra = {}
         if "val_curve" in st:  # validation was asked for (val_frac > 0)
             split = res["split"]
-            extra = {"val_curve": st["val_curve"],
-                     "final_val_err": st["val_curve"][-1]["val_err"] if st["val_curve"] else None,
-                     "final_val_err_parts": ({k: st["val_curve"][-1][f"val_err_{k}"] for k in PARTS}
-                                             if st["val_curve"] and "val_err_xyz" in st["val_curve"][-1] else None),
-                     "val": {"frac": tc.val_frac, "every": tc.val_every, "seed": tc.val_seed,
-                             "frames": res["val_rows"], "metric": VAL_METRIC,
-                             "demos": split["demos"] if split else [],
-                             "train_demos": (int(len(split["train_episodes"])) if split
-                                             else len(reader.episodes["demo"])),
-                             "val_demos": int(len(split["val_episodes"])) if split else 0}}
+            extra = {
+                "val_curve": st["val_curve"],
+                "final_val_err": st["val_curve"][-1]["val_err"] if st["val_curve"] else None,
+                "final_val_err_parts": (
+                    {k: st["val_curve"][-1][f"val_err_{k}"] for k in PARTS}
+                    if st["val_curve"] and "val_err_xyz" in st["val_curve"][-1]
+                    else None
+                ),
+                "val": {
+                    "frac": tc.val_frac,
+                    "every": tc.val_every,
+                    "seed": tc.val_seed,
+                    "frames": res["val_rows"],
+                    "metric": VAL_METRIC,
+                    "demos": split["demos"] if split else [],
+                    "train_demos": (int(len(split["train_episodes"])) if split else len(reader.episodes["demo"])),
+                    "val_demos": int(len(split["val_episodes"])) if split else 0,
+                },
+            }
             if st["val_curve"]:
                 plot_train_val(tmp / "curves.png", (list(steps), list(losses)), st["val_curve"], f"{head} head")
-        return {"head": head, "params": param_count(HEADS[head], cfg), "param_split": param_split(HEADS[head], cfg),
-                "action_norm": action_norm or default_action_norm(head), **extra, "steps": tc.steps,
-                "final_loss": losses[-1] if losses else None, "loss_curve": st["losses"],
-                "compute_fraction": busy, "data_s": round(st["data_s"], 3), "compute_s": round(st["compute_s"], 3),
-                "steps_per_s": tc.steps / max(st["compute_s"] + st["data_s"], 1e-9), "wall_s_this_run": round(wall, 2),
-                "device": device, "dtype": dtype, "world_size": world, "threads": 1 if device == "cpu" else torch.get_num_threads(),
-                "checkpoints": sorted(p.name for p in (tmp / "checkpoints").glob("step_*"))}
+        return {
+            "head": head,
+            "params": param_count(HEADS[head], cfg),
+            "param_split": param_split(HEADS[head], cfg),
+            "action_norm": action_norm or default_action_norm(head),
+            **extra,
+            "steps": tc.steps,
+            "final_loss": losses[-1] if losses else None,
+            "loss_curve": st["losses"],
+            "compute_fraction": busy,
+            "data_s": round(st["data_s"], 3),
+            "compute_s": round(st["compute_s"], 3),
+            "steps_per_s": tc.steps / max(st["compute_s"] + st["data_s"], 1e-9),
+            "wall_s_this_run": round(wall, 2),
+            "device": device,
+            "dtype": dtype,
+            "world_size": world,
+            "threads": 1 if device == "cpu" else torch.get_num_threads(),
+            "checkpoints": sorted(p.name for p in (tmp / "checkpoints").glob("step_*")),
+        }
 
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"features": features}, work=work,
-                       name=name, force=force, resumable=True)
+    return store.build(
+        STAGE,
+        version=VERSION,
+        kind=KIND,
+        params=params,
+        inputs={"features": features},
+        work=work,
+        name=name,
+        force=force,
+        resumable=True,
+    )
 
 
 def _fits_in_memory(features: Artifact, budget: float = 4e9) -> bool:

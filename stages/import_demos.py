@@ -44,8 +44,9 @@ class LeRobotOptions:
 
     def __post_init__(self):
         if self.orientation not in D.LEROBOT_ORIENTATIONS:
-            raise UserError(f"--orientation: unknown '{self.orientation}'; choose one of "
-                            f"{', '.join(D.LEROBOT_ORIENTATIONS)}")
+            raise UserError(
+                f"--orientation: unknown '{self.orientation}'; choose one of {', '.join(D.LEROBOT_ORIENTATIONS)}"
+            )
         if self.suite is not None and self.suite not in SUITES:
             raise UserError(f"--suite: unknown suite '{self.suite}'; choose one of {', '.join(SUITES)}")
 
@@ -60,8 +61,9 @@ class Options:
 
     def __post_init__(self):
         if self.lerobot is not None and not isinstance(self.lerobot, LeRobotOptions):
-            raise TypeError(f"import_demos.Options: lerobot must be a LeRobotOptions, not "
-                            f"{type(self.lerobot).__name__}")
+            raise TypeError(
+                f"import_demos.Options: lerobot must be a LeRobotOptions, not {type(self.lerobot).__name__}"
+            )
 
     @staticmethod
     def params(files: list[dict]) -> dict:
@@ -70,8 +72,15 @@ class Options:
         return {"files": files}
 
 
-def run(store: Store, paths: list[Path], options: Options | None = None, *, name: str | None = None,
-        force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    paths: list[Path],
+    options: Options | None = None,
+    *,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Register official LIBERO HDF5 files, or ONE LeRobot dataset folder, as a demos artifact; the
     knobs are `Options` (given whole, or as keyword arguments: run(store, [folder], lerobot=LeRobotOptions(...)))."""
     opts = options_from(Options, options, knobs, "import_demos.run")
@@ -84,14 +93,18 @@ def run(store: Store, paths: list[Path], options: Options | None = None, *, name
             raise UserError(f"{folders[0]}: is a LeRobot dataset; import it alone (one folder, no other paths)")
         return run_lerobot(store, folders[0], lerobot or LeRobotOptions(), name=name, force=force)
     if lerobot is not None:
-        raise UserError("--image-key, --wrist-key, --state-key, --action-key, --orientation and --suite read a "
-                        "LeRobot dataset folder (one with meta/info.json); drop them for HDF5 files")
+        raise UserError(
+            "--image-key, --wrist-key, --state-key, --action-key, --orientation and --suite read a "
+            "LeRobot dataset folder (one with meta/info.json); drop them for HDF5 files"
+        )
     infos = [D.validate_demo_file(p) for p in paths]
     seen: dict[str, Path] = {}
     for info in infos:
         if info.path.name in seen:
-            raise UserError(f"{info.path}: has the same file name as {seen[info.path.name]}; "
-                            f"LIBERO keeps one file per task, rename one of them")
+            raise UserError(
+                f"{info.path}: has the same file name as {seen[info.path.name]}; "
+                f"LIBERO keeps one file per task, rename one of them"
+            )
         seen[info.path.name] = info.path
     infos.sort(key=lambda i: i.path.name)
     files = [{"name": i.path.name, "sha256": sha256_file(i.path)} for i in infos]
@@ -104,11 +117,15 @@ def run(store: Store, paths: list[Path], options: Options | None = None, *, name
             shutil.copyfile(info.path, tmp / rel)
             tasks.append(D.task_entry(info, rel, task_index=task_index_of(info.suite, info.bddl_file_name)))
         D.write_demos_index(tmp, tasks)
-        return {"tasks": len(tasks), "demos": sum(len(i.demos) for i in infos),
-                "frames": sum(sum(i.lengths.values()) for i in infos)}
+        return {
+            "tasks": len(tasks),
+            "demos": sum(len(i.demos) for i in infos),
+            "frames": sum(sum(i.lengths.values()) for i in infos),
+        }
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params=opts.params(files), inputs={},
-                       work=work, name=name, force=force)
+    return store.build(
+        STAGE, version=VERSION, kind=D.KIND, params=opts.params(files), inputs={}, work=work, name=name, force=force
+    )
 
 
 # ------------------------------------------------------------------ LeRobot datasets
@@ -134,8 +151,10 @@ def _tasks(ds: LR.Dataset, suite: str | None) -> tuple[list[_Task], int]:
     for t in groups.values():
         hits = tasks_with_language(t.language, [suite] if suite else SUITES)
         if len(hits) > 1:
-            raise UserError(f"{ds.root}: the instruction '{t.language}' is a task of "
-                            f"{', '.join(s for s, _ in hits)}; pick one with --suite")
+            raise UserError(
+                f"{ds.root}: the instruction '{t.language}' is a task of "
+                f"{', '.join(s for s, _ in hits)}; pick one with --suite"
+            )
         if not hits and suite:
             skipped += len(t.episodes)
             continue
@@ -143,8 +162,10 @@ def _tasks(ds: LR.Dataset, suite: str | None) -> tuple[list[_Task], int]:
             info = task_info(*hits[0])
             t.suite, t.index, t.name, t.bddl_path = info.suite, info.task_index, info.name, info.bddl_file
         else:
-            ui.log(f"import-demos: '{t.language}' is no task of {', '.join(SUITES)}; imported without a scene "
-                   f"(cache-features then needs --c-ws)")
+            ui.log(
+                f"import-demos: '{t.language}' is no task of {', '.join(SUITES)}; imported without a scene "
+                f"(cache-features then needs --c-ws)"
+            )
         kept.append(t)
     if not kept:
         raise UserError(f"--suite: no episode of {ds.root} is a task of {suite}")
@@ -161,14 +182,22 @@ def _file_name(t: _Task, taken: set) -> str:
     return f"{stem}_demo.hdf5"
 
 
-def run_lerobot(store: Store, root: Path, opts: LeRobotOptions, *, name: str | None = None,
-                force: bool = False) -> Artifact:
-    ds = LR.open_dataset(root, image_key=opts.image_key, wrist_key=opts.wrist_key, state_key=opts.state_key,
-                         action_key=opts.action_key)
+def run_lerobot(
+    store: Store, root: Path, opts: LeRobotOptions, *, name: str | None = None, force: bool = False
+) -> Artifact:
+    ds = LR.open_dataset(
+        root, image_key=opts.image_key, wrist_key=opts.wrist_key, state_key=opts.state_key, action_key=opts.action_key
+    )
     tasks, skipped = _tasks(ds, opts.suite)
     files = [{"name": str(p.relative_to(root)), "sha256": sha256_file(p)} for p in ds.files()]
-    params = {"format": "lerobot", "codebase_version": ds.version, "files": files, "keys": asdict(ds.keys),
-              "orientation": opts.orientation, "suite": opts.suite}
+    params = {
+        "format": "lerobot",
+        "codebase_version": ds.version,
+        "files": files,
+        "keys": asdict(ds.keys),
+        "orientation": opts.orientation,
+        "suite": opts.suite,
+    }
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         (tmp / "tasks").mkdir(exist_ok=True)
@@ -181,23 +210,42 @@ def run_lerobot(store: Store, root: Path, opts: LeRobotOptions, *, name: str | N
                 text = Path(t.bddl_path).read_text() if t.bddl_path else ""
                 problem = re.search(r"\(problem\s+([^\s)]+)", text)
                 problem_name = problem.group(1).lower() if problem else ""
-                with D.LiberoFileWriter(tmp / rel, env_name=problem.group(1) if problem else "",
-                                        problem_info={"problem_name": problem_name, "domain_name": "robosuite",
-                                                      "language_instruction": t.language},
-                                        bddl_file_name=bddl, bddl_file_content=text,
-                                        env_args={"source": "lerobot", "codebase_version": ds.version,
-                                                  "fps": ds.fps, "keys": asdict(ds.keys)}) as w:
+                with D.LiberoFileWriter(
+                    tmp / rel,
+                    env_name=problem.group(1) if problem else "",
+                    problem_info={
+                        "problem_name": problem_name,
+                        "domain_name": "robosuite",
+                        "language_instruction": t.language,
+                    },
+                    bddl_file_name=bddl,
+                    bddl_file_content=text,
+                    env_args={
+                        "source": "lerobot",
+                        "codebase_version": ds.version,
+                        "fps": ds.fps,
+                        "keys": asdict(ds.keys),
+                    },
+                ) as w:
                     for j, e in enumerate(t.episodes):
                         a = reader.read(e)
-                        w.add_demo(f"demo_{j}", obs=LR.libero_obs(a, opts.orientation), actions=a["action"],
-                                   states=None, attrs={"lerobot_episode_index": e.index})
+                        w.add_demo(
+                            f"demo_{j}",
+                            obs=LR.libero_obs(a, opts.orientation),
+                            actions=a["action"],
+                            states=None,
+                            attrs={"lerobot_episode_index": e.index},
+                        )
                         bar.update(b, completed=j + 1)
                 info = D.validate_demo_file(tmp / rel, sim_states=False)
                 entries.append(D.task_entry(info, rel, suite=t.suite, task_index=t.index, sim_states=False))
         D.write_demos_index(tmp, entries)
-        return {"tasks": len(entries), "demos": sum(len(t.episodes) for t in tasks),
-                "frames": sum(e.length for t in tasks for e in t.episodes), "format": f"lerobot {ds.version}",
-                "episodes_skipped": skipped}
+        return {
+            "tasks": len(entries),
+            "demos": sum(len(t.episodes) for t in tasks),
+            "frames": sum(e.length for t in tasks for e in t.episodes),
+            "format": f"lerobot {ds.version}",
+            "episodes_skipped": skipped,
+        }
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params=params, inputs={}, work=work, name=name,
-                       force=force)
+    return store.build(STAGE, version=VERSION, kind=D.KIND, params=params, inputs={}, work=work, name=name, force=force)

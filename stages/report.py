@@ -34,8 +34,10 @@ from savla_cli.options import options_from
 STAGE = "report"
 VERSION = 4  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
 # 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening
-SCREENING_RULE = ("per head, the checkpoint with the highest screening success rate (successes / episodes over "
-                  "its screening evals); ties go to the later step")
+SCREENING_RULE = (
+    "per head, the checkpoint with the highest screening success rate (successes / episodes over "
+    "its screening evals); ties go to the later step"
+)
 KIND = "report"
 
 METHOD_NAMES = {
@@ -68,14 +70,26 @@ def provenance(store: Store, ev: Artifact) -> dict:
     """What made an eval: head kind, canon mode, features recipe, demo fraction, suite."""
     head = store.get(ev.inputs["head"])
     hp = head.params
-    info = {"head": hp.get("head"), "canon_mode": ev.params["canon_mode"], "suite": ev.params["suite"],
-            "augmentation": None, "recipe": None, "fraction": 1.0, "head_id": head.id,
-            "checkpoint": ev.params.get("checkpoint"), "step": eval_step(head, ev),
-            "init_states": eval_init_states(ev.params)}
+    info = {
+        "head": hp.get("head"),
+        "canon_mode": ev.params["canon_mode"],
+        "suite": ev.params["suite"],
+        "augmentation": None,
+        "recipe": None,
+        "fraction": 1.0,
+        "head_id": head.id,
+        "checkpoint": ev.params.get("checkpoint"),
+        "step": eval_step(head, ev),
+        "init_states": eval_init_states(ev.params),
+    }
     fe = ev.metrics.get("frontend")
     if fe:
-        info["frontend"] = {"train": fe["train"]["text"], "eval": fe["eval"]["text"], "relation": fe["relation"],
-                            "mismatch_allowed": bool(fe["mismatch_allowed"])}
+        info["frontend"] = {
+            "train": fe["train"]["text"],
+            "eval": fe["eval"]["text"],
+            "relation": fe["relation"],
+            "mismatch_allowed": bool(fe["mismatch_allowed"]),
+        }
     feats_id = head.inputs.get("features")
     if feats_id:
         feats = store.get(feats_id)
@@ -161,15 +175,24 @@ def merge(store: Store, evals: list[Artifact]) -> list[dict]:
             for r in _records(m):
                 k = stats.episode_key(r)
                 if k in owner:
-                    raise UserError(f"report: evals {owner[k][:12]} and {m.id[:12]} of one method ({label(info)}) "
-                                    f"both hold episode task|angle|seed|init = {k}; pass each episode once "
-                                    f"(not a shard together with the unsharded eval)")
+                    raise UserError(
+                        f"report: evals {owner[k][:12]} and {m.id[:12]} of one method ({label(info)}) "
+                        f"both hold episode task|angle|seed|init = {k}; pass each episode once "
+                        f"(not a shard together with the unsharded eval)"
+                    )
                 owner[k] = m.id
                 records.append(r)
         info["init_states"] = sorted({i for m in members for i in eval_init_states(m.params)})
-        rows.append({"label": label(info), "info": info, "evals": [m.id for m in members],
-                     "shards": ", ".join(shard_text), "complete": complete,
-                     "summary": stats.summarize(records)})
+        rows.append(
+            {
+                "label": label(info),
+                "info": info,
+                "evals": [m.id for m in members],
+                "shards": ", ".join(shard_text),
+                "complete": complete,
+                "summary": stats.summarize(records),
+            }
+        )
     return rows
 
 
@@ -184,50 +207,81 @@ def screen(store: Store, screening: list[Artifact], rows: list[dict]) -> dict:
     for head_id, cands in by_head.items():
         setups = {json.dumps({k: c["info"][k] for k in ("suite", "canon_mode")}, sort_keys=True) for c in cands}
         if len(setups) > 1:
-            raise UserError(f"--screening: the evals of head {head_id[:12]} differ in more than the checkpoint "
-                            f"({', '.join(sorted(c['label'] for c in cands))}); screen one head's checkpoints "
-                            f"with one eval setup")
+            raise UserError(
+                f"--screening: the evals of head {head_id[:12]} differ in more than the checkpoint "
+                f"({', '.join(sorted(c['label'] for c in cands))}); screen one head's checkpoints "
+                f"with one eval setup"
+            )
         steps = [c["info"]["step"] for c in cands]
         if len(set(steps)) != len(steps):
-            raise UserError(f"--screening: head {head_id[:12]} has two screening rows at step "
-                            f"{next(s for s in steps if steps.count(s) > 1)}; give each checkpoint once")
+            raise UserError(
+                f"--screening: head {head_id[:12]} has two screening rows at step "
+                f"{next(s for s in steps if steps.count(s) > 1)}; give each checkpoint once"
+            )
         table = []
         for c in sorted(cands, key=lambda c: (c["info"]["step"] is None, c["info"]["step"] or 0)):
             cell = c["summary"]["success"]
-            table.append({"step": c["info"]["step"], "checkpoint": c["info"]["checkpoint"], "label": c["label"],
-                          "successes": cell["successes"], "n": cell["n"], "rate": cell["rate"], "ci95": cell["ci95"],
-                          "evals": c["evals"], "init_states": c["info"]["init_states"]})
+            table.append(
+                {
+                    "step": c["info"]["step"],
+                    "checkpoint": c["info"]["checkpoint"],
+                    "label": c["label"],
+                    "successes": cell["successes"],
+                    "n": cell["n"],
+                    "rate": cell["rate"],
+                    "ci95": cell["ci95"],
+                    "evals": c["evals"],
+                    "init_states": c["info"]["init_states"],
+                }
+            )
         best = max(table, key=lambda t: (t["rate"] or 0.0, t["step"] if t["step"] is not None else -1))
         screen_inits = sorted({i for t in table for i in t["init_states"]})
-        out[head_id] = {"rule": SCREENING_RULE, "candidates": table, "chosen_step": best["step"],
-                        "chosen_checkpoint": best["checkpoint"], "init_states": screen_inits}
+        out[head_id] = {
+            "rule": SCREENING_RULE,
+            "candidates": table,
+            "chosen_step": best["step"],
+            "chosen_checkpoint": best["checkpoint"],
+            "init_states": screen_inits,
+        }
         for r in rows:
             info = r["info"]
             if info["head_id"] != head_id:
                 continue
             if info["step"] != best["step"]:
-                raise UserError(f"--screening: '{r['label']}' runs head {head_id[:12]} at step {info['step']}, but "
-                                f"screening chose step {best['step']} ({best['successes']}/{best['n']}); evaluate "
-                                f"that checkpoint (savla eval --checkpoint {best['step']})")
+                raise UserError(
+                    f"--screening: '{r['label']}' runs head {head_id[:12]} at step {info['step']}, but "
+                    f"screening chose step {best['step']} ({best['successes']}/{best['n']}); evaluate "
+                    f"that checkpoint (savla eval --checkpoint {best['step']})"
+                )
             both = sorted(set(info["init_states"]) & set(screen_inits))
             if both:
-                raise UserError(f"--screening: '{r['label']}' uses init states {both} that also screened head "
-                                f"{head_id[:12]}; report evals on --init-states disjoint from the screening ones")
+                raise UserError(
+                    f"--screening: '{r['label']}' uses init states {both} that also screened head "
+                    f"{head_id[:12]}; report evals on --init-states disjoint from the screening ones"
+                )
     return out
 
 
 def screening_markdown(store: Store, screened: dict) -> str:
     if not screened:
         return ""
-    lines = ["### Checkpoint screening", "", f"Rule: {SCREENING_RULE}.", "",
-             "| head | step | screening success (%) [Wilson 95 %] (n) | init states | chosen |", "|---|---|---|---|---|"]
+    lines = [
+        "### Checkpoint screening",
+        "",
+        f"Rule: {SCREENING_RULE}.",
+        "",
+        "| head | step | screening success (%) [Wilson 95 %] (n) | init states | chosen |",
+        "|---|---|---|---|---|",
+    ]
     for head_id, s in screened.items():
         names = sorted(store.names_of(head_id))
         head = f"{names[0]} ({head_id[:12]})" if names else head_id[:12]
         for t in s["candidates"]:
             cell = stats.pct({"n": t["n"], "rate": t["rate"], "ci95": t["ci95"]})
-            lines.append(f"| {head} | {t['step']} | {cell} | {_ranges(t['init_states'])} | "
-                         f"{'**chosen**' if t['step'] == s['chosen_step'] else ''} |")
+            lines.append(
+                f"| {head} | {t['step']} | {cell} | {_ranges(t['init_states'])} | "
+                f"{'**chosen**' if t['step'] == s['chosen_step'] else ''} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -253,25 +307,38 @@ def _mean(c: dict | None) -> str:
 def tables(rows: list[dict]) -> dict[str, dict]:
     """Each table as {"columns": [...], "rows": [[label, cells...]]}; cells are formatted strings."""
     suites = sorted({r["info"]["suite"] for r in rows})
-    t1 = {"title": "Table 1: success (%) at 0 deg per suite [Wilson 95 %] (n episodes)",
-          "columns": ["method", *suites], "rows": []}
+    t1 = {
+        "title": "Table 1: success (%) at 0 deg per suite [Wilson 95 %] (n episodes)",
+        "columns": ["method", *suites],
+        "rows": [],
+    }
     by_label = defaultdict(dict)
     for r in rows:
         by_label[r["label"]][r["info"]["suite"]] = stats.pct(r["summary"]["per_angle"].get("0"))
     for lab, cells in by_label.items():
         t1["rows"].append([lab, *[cells.get(s, "-") for s in suites]])
-    t2 = {"title": "Table 2 / Fig. 4: mean success (%) over the angles -30..30, and at +-35/45",
-          "columns": ["method", "suite", "-30..30", "+-35/45"], "rows": []}
-    t4 = {"title": "Table 4: mean success (%) over -30..30 and at |theta| >= 25",
-          "columns": ["method", "suite", "-30..30", "|theta| >= 25"], "rows": []}
+    t2 = {
+        "title": "Table 2 / Fig. 4: mean success (%) over the angles -30..30, and at +-35/45",
+        "columns": ["method", "suite", "-30..30", "+-35/45"],
+        "rows": [],
+    }
+    t4 = {
+        "title": "Table 4: mean success (%) over -30..30 and at |theta| >= 25",
+        "columns": ["method", "suite", "-30..30", "|theta| >= 25"],
+        "rows": [],
+    }
     for r in rows:
         s = r["summary"]
-        t2["rows"].append([r["label"], r["info"]["suite"], _mean(s["mean_in_range_30"]),
-                           _mean(s["mean_extrapolation_35_45"])])
+        t2["rows"].append(
+            [r["label"], r["info"]["suite"], _mean(s["mean_in_range_30"]), _mean(s["mean_extrapolation_35_45"])]
+        )
         t4["rows"].append([r["label"], r["info"]["suite"], _mean(s["mean_in_range_30"]), _mean(s["mean_abs_ge_25"])])
     fracs = sorted({r["info"]["fraction"] for r in rows})
-    t5 = {"title": "Table 5: success (%) at 0 deg by demonstration fraction",
-          "columns": ["method", *[f"{100 * f:g}% data" for f in fracs]], "rows": []}
+    t5 = {
+        "title": "Table 5: success (%) at 0 deg by demonstration fraction",
+        "columns": ["method", *[f"{100 * f:g}% data" for f in fracs]],
+        "rows": [],
+    }
     by_method = defaultdict(dict)
     for r in rows:
         base = label(dict(r["info"], fraction=1.0))  # the whole label but the fraction: recipes stay apart
@@ -308,9 +375,16 @@ class Options:
         return p
 
 
-def run(store: Store, evals: list[Artifact], options: Options | None = None, *,
-        screening: list[Artifact] | None = None, name: str | None = None, force: bool = False,
-        **knobs) -> Artifact:
+def run(
+    store: Store,
+    evals: list[Artifact],
+    options: Options | None = None,
+    *,
+    screening: list[Artifact] | None = None,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Build (or find) the report of `evals` (each eval once, whatever the order), with checkpoint
     screening over `screening` (module docstring)."""
     opts = options_from(Options, options, knobs, "report.run")
@@ -330,19 +404,32 @@ def run(store: Store, evals: list[Artifact], options: Options | None = None, *,
         tabs = tables(rows)
         md = markdown(tabs) + ("\n" + screening_markdown(store, screened) if screened else "")
         (tmp / "report.md").write_text(md)
-        (tmp / "report.json").write_text(json.dumps({"rows": rows, "tables": tabs, "screening": screened},
-                                                    indent=2) + "\n")
+        (tmp / "report.json").write_text(
+            json.dumps({"rows": rows, "tables": tabs, "screening": screened}, indent=2) + "\n"
+        )
         plot_success(tmp / "success_vs_angle.png", {r["label"]: r["summary"] for r in rows})
-        return {"rows": [{"label": r["label"], "shards": r["shards"], "complete": r["complete"],
-                          "episodes": r["summary"]["episodes"],
-                          "mean_in_range_30": r["summary"]["mean_in_range_30"],
-                          "mean_extrapolation_35_45": r["summary"]["mean_extrapolation_35_45"]} for r in rows],
-                "screening": {h: {k: v for k, v in s.items() if k != "candidates"} | {
-                    "candidates": [{k: t[k] for k in ("step", "successes", "n", "rate")} for t in s["candidates"]]}
-                    for h, s in screened.items()}}
+        return {
+            "rows": [
+                {
+                    "label": r["label"],
+                    "shards": r["shards"],
+                    "complete": r["complete"],
+                    "episodes": r["summary"]["episodes"],
+                    "mean_in_range_30": r["summary"]["mean_in_range_30"],
+                    "mean_extrapolation_35_45": r["summary"]["mean_extrapolation_35_45"],
+                }
+                for r in rows
+            ],
+            "screening": {
+                h: {k: v for k, v in s.items() if k != "candidates"}
+                | {"candidates": [{k: t[k] for k in ("step", "successes", "n", "rate")} for t in s["candidates"]]}
+                for h, s in screened.items()
+            },
+        }
 
     params = opts.params(ids, screen_ids)
     inputs = {f"eval{j}": e for j, e in enumerate(evals)}
     inputs.update({f"screen{j}": e for j, e in enumerate(screening)})
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work, name=name,
-                       force=force)
+    return store.build(
+        STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work, name=name, force=force
+    )

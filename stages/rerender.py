@@ -42,11 +42,19 @@ VERSION = 1
 def frame_angle(seed: int, source: str, demo: str, t: int, max_deg: float) -> float:
     """theta ~ U(-max_deg, max_deg) degrees of one frame, a pure function of its arguments."""
     h = hashlib.sha256(f"{seed}|{source}|{demo}|{t}".encode()).digest()
-    return (2.0 * int.from_bytes(h[:8], "little") / 2.0 ** 64 - 1.0) * float(max_deg)
+    return (2.0 * int.from_bytes(h[:8], "little") / 2.0**64 - 1.0) * float(max_deg)
 
 
-def rerender_task(td: D.TaskDemos, suite: str, task_index: int, rotations: list[float], out: Path,
-                  progress=None, random_deg: float | None = None, seed: int = 0) -> int:
+def rerender_task(
+    td: D.TaskDemos,
+    suite: str,
+    task_index: int,
+    rotations: list[float],
+    out: Path,
+    progress=None,
+    random_deg: float | None = None,
+    seed: int = 0,
+) -> int:
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
@@ -120,13 +128,24 @@ class Options:
     def params(self) -> dict:
         """The artifact's hashed params."""
         if self.random_deg is not None:
-            return {"rotations_deg": [], "random_deg": float(self.random_deg), "seed": int(self.seed),
-                    "camera": "agentview"}
+            return {
+                "rotations_deg": [],
+                "random_deg": float(self.random_deg),
+                "seed": int(self.seed),
+                "camera": "agentview",
+            }
         return {"rotations_deg": self.angles(), "camera": "agentview"}
 
 
-def run(store: Store, parent: Artifact, options: Options | None = None, *, name: str | None = None,
-        force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    parent: Artifact,
+    options: Options | None = None,
+    *,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Build (or find) the rerender of the demos artifact `parent`; the knobs are `Options` (given
     whole, or as keyword arguments: run(store, demos, rotations=[0, 15], random_deg=None, seed=0))."""
     opts = options_from(Options, options, knobs, "rerender.run")
@@ -143,21 +162,52 @@ def run(store: Store, parent: Artifact, options: Options | None = None, *, name:
                 rel = f"tasks/{Path(td.file).stem.removesuffix('_demo')}_rerender.hdf5"
                 if not (tmp / rel).is_file():  # resume: finished task files are kept
                     b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos), info="")
-                    rerender_task(td, suite, ti, rotations, tmp / rel, progress=lambda k: bar.update(b, completed=k),
-                                  random_deg=random_deg, seed=seed)
+                    rerender_task(
+                        td,
+                        suite,
+                        ti,
+                        rotations,
+                        tmp / rel,
+                        progress=lambda k: bar.update(b, completed=k),
+                        random_deg=random_deg,
+                        seed=seed,
+                    )
                 frames += sum(td.lengths.get(d, 0) for d in td.demos)
-                entries.append({"file": rel, "source": td.file.name, "suite": suite, "task_index": ti,
-                                "language": td.language, "demos": list(td.demos)})
+                entries.append(
+                    {
+                        "file": rel,
+                        "source": td.file.name,
+                        "suite": suite,
+                        "task_index": ti,
+                        "language": td.language,
+                        "demos": list(td.demos),
+                    }
+                )
         index = {"kind": KIND, "parent": parent.id, "rotations_deg": params["rotations_deg"], "tasks": entries}
         if random_deg is not None:
             index.update(mode="random", random_deg=params["random_deg"], seed=params["seed"])
         write_json_atomic(tmp / "index.json", index)
         renders = frames if random_deg is not None else frames * len(rotations)
         secs = time.time() - t0
-        return {"tasks": len(entries), "frames": frames, "rotations": params["rotations_deg"],
-                "random_deg": params.get("random_deg"), "renders": renders, "seconds": round(secs, 1),
-                "renders_per_s": round(renders / max(secs, 1e-9), 2)}
+        return {
+            "tasks": len(entries),
+            "frames": frames,
+            "rotations": params["rotations_deg"],
+            "random_deg": params.get("random_deg"),
+            "renders": renders,
+            "seconds": round(secs, 1),
+            "renders_per_s": round(renders / max(secs, 1e-9), 2),
+        }
 
-    return store.build(STAGE, version=VERSION, kind=KIND, params=params, inputs={"demos": parent}, work=work,
-                       name=name, force=force, resumable=True,
-                       simulator_dependent=True)  # its output depends on the simulator's version
+    return store.build(
+        STAGE,
+        version=VERSION,
+        kind=KIND,
+        params=params,
+        inputs={"demos": parent},
+        work=work,
+        name=name,
+        force=force,
+        resumable=True,
+        simulator_dependent=True,
+    )  # its output depends on the simulator's version

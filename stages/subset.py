@@ -62,8 +62,15 @@ class Options:
         return {"fraction": self.fraction, "seed": self.seed}
 
 
-def run(store: Store, demos: Artifact, options: Options | None = None, *, name: str | None = None,
-        force: bool = False, **knobs) -> Artifact:
+def run(
+    store: Store,
+    demos: Artifact,
+    options: Options | None = None,
+    *,
+    name: str | None = None,
+    force: bool = False,
+    **knobs,
+) -> Artifact:
     """Build (or find) the subset of `demos`; the knobs are `Options` (given whole, or as keyword
     arguments: run(store, demos, fraction=0.1, seed=0))."""
     opts = options_from(Options, options, knobs, "subset.run")
@@ -75,9 +82,20 @@ def run(store: Store, demos: Artifact, options: Options | None = None, *, name: 
         for t, keys in zip(tasks, chosen):
             index.append(dict(t.entry, demos=keys, lengths={k: t.lengths[k] for k in keys if k in t.lengths}))
         D.write_demos_index(tmp, index, parent=demos.id)
-        return {"tasks": len(tasks), "demos": sum(map(len, chosen)),
-                "parent_demos": sum(len(t.demos) for t in tasks),
-                "per_task": {t.language: len(k) for t, k in zip(tasks, chosen)}}
+        return {
+            "tasks": len(tasks),
+            "demos": sum(map(len, chosen)),
+            "parent_demos": sum(len(t.demos) for t in tasks),
+            "per_task": {t.language: len(k) for t, k in zip(tasks, chosen)},
+        }
 
-    return store.build(STAGE, version=VERSION, kind=D.KIND, params=opts.params(), inputs={"demos": demos},
-                       work=work, name=name, force=force)
+    return store.build(
+        STAGE,
+        version=VERSION,
+        kind=D.KIND,
+        params=opts.params(),
+        inputs={"demos": demos},
+        work=work,
+        name=name,
+        force=force,
+    )

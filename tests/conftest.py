@@ -21,29 +21,56 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 
-def make_official_file(path: Path, *, demos: int = 3, steps: int = 5, size: int = 16, seed: int = 0,
-                       language: str = "pick up the alphabet soup and place it in the basket",
-                       suite: str = "libero_object") -> Path:
+def make_official_file(
+    path: Path,
+    *,
+    demos: int = 3,
+    steps: int = 5,
+    size: int = 16,
+    seed: int = 0,
+    language: str = "pick up the alphabet soup and place it in the basket",
+    suite: str = "libero_object",
+) -> Path:
     """A LIBERO-layout task file with `demos` demos of `steps` frames each (random but seeded)."""
     from savla_cli.demos import LiberoFileWriter
 
     rng = np.random.default_rng(seed)
     name = language.replace(" ", "_")
-    info = {"problem_name": "libero_tabletop_manipulation", "domain_name": "robosuite",
-            "language_instruction": language}
-    with LiberoFileWriter(path, env_name="Libero_Tabletop_Manipulation", problem_info=info,
-                          bddl_file_name=f"libero/bddl_files/{suite}/{name}.bddl",
-                          bddl_file_content="(define (problem x))", env_args={"type": 1}) as w:
+    info = {
+        "problem_name": "libero_tabletop_manipulation",
+        "domain_name": "robosuite",
+        "language_instruction": language,
+    }
+    with LiberoFileWriter(
+        path,
+        env_name="Libero_Tabletop_Manipulation",
+        problem_info=info,
+        bddl_file_name=f"libero/bddl_files/{suite}/{name}.bddl",
+        bddl_file_content="(define (problem x))",
+        env_args={"type": 1},
+    ) as w:
         for i in range(demos):
             t = steps + i  # unequal lengths, as real demos have
-            obs = {"agentview_rgb": rng.integers(0, 255, (t, size, size, 3), dtype=np.uint8),
-                   "eye_in_hand_rgb": rng.integers(0, 255, (t, size, size, 3), dtype=np.uint8),
-                   "ee_pos": rng.normal(size=(t, 3)), "ee_ori": rng.normal(size=(t, 3)),
-                   "ee_states": rng.normal(size=(t, 6)), "gripper_states": rng.normal(size=(t, 2)),
-                   "joint_states": rng.normal(size=(t, 7))}
-            w.add_demo(f"demo_{i}", obs=obs, actions=rng.uniform(-1, 1, (t, 7)), states=rng.normal(size=(t, 20)),
-                       robot_states=rng.normal(size=(t, 9)), rewards=np.zeros(t), dones=np.r_[np.zeros(t - 1), 1],
-                       init_state=rng.normal(size=20), model_file="<mujoco/>")
+            obs = {
+                "agentview_rgb": rng.integers(0, 255, (t, size, size, 3), dtype=np.uint8),
+                "eye_in_hand_rgb": rng.integers(0, 255, (t, size, size, 3), dtype=np.uint8),
+                "ee_pos": rng.normal(size=(t, 3)),
+                "ee_ori": rng.normal(size=(t, 3)),
+                "ee_states": rng.normal(size=(t, 6)),
+                "gripper_states": rng.normal(size=(t, 2)),
+                "joint_states": rng.normal(size=(t, 7)),
+            }
+            w.add_demo(
+                f"demo_{i}",
+                obs=obs,
+                actions=rng.uniform(-1, 1, (t, 7)),
+                states=rng.normal(size=(t, 20)),
+                robot_states=rng.normal(size=(t, 9)),
+                rewards=np.zeros(t),
+                dones=np.r_[np.zeros(t - 1), 1],
+                init_state=rng.normal(size=20),
+                model_file="<mujoco/>",
+            )
     return path
 
 
@@ -59,8 +86,15 @@ def plane_camera(size: int = 32, c_ws=(0.0, 0.0, 0.9)):
     down = np.cross(fwd, right)
     f = 0.5 * size / np.tan(np.radians(22.5))
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
-    return PlaneCamera(K=K, R_wc=np.stack([right, down, fwd], 1), position=pos, plane_z=float(c_ws[2]),
-                       c_ws=c_ws, width=size, height=size)
+    return PlaneCamera(
+        K=K,
+        R_wc=np.stack([right, down, fwd], 1),
+        position=pos,
+        plane_z=float(c_ws[2]),
+        c_ws=c_ws,
+        width=size,
+        height=size,
+    )
 
 
 @pytest.fixture
@@ -75,9 +109,12 @@ def official_files(tmp_path):
     """Two task files in the official layout."""
     d = tmp_path / "official"
     d.mkdir()
-    return [make_official_file(d / "task_a_demo.hdf5", demos=4, seed=1),
-            make_official_file(d / "task_b_demo.hdf5", demos=10, seed=2,
-                               language="pick up the ketchup and place it in the basket")]
+    return [
+        make_official_file(d / "task_a_demo.hdf5", demos=4, seed=1),
+        make_official_file(
+            d / "task_b_demo.hdf5", demos=10, seed=2, language="pick up the ketchup and place it in the basket"
+        ),
+    ]
 
 
 def ok_cli(args, capsys) -> str:

@@ -48,8 +48,7 @@ def _cast(x, dtype):
     return x.to(dtype) if isinstance(x, torch.Tensor) and x.is_floating_point() else x
 
 
-def equivariance_error(module, call, args, in_types, out_types, dtype=torch.float64,
-                       n_rotations=3, seed=0) -> float:
+def equivariance_error(module, call, args, in_types, out_types, dtype=torch.float64, n_rotations=3, seed=0) -> float:
     """Max over `n_rotations` random R and over outputs of |f(R x) - R f(x)| / max|f(x)|.
 
     `module` (or None) is deep-copied, cast to `dtype` and put in eval mode; `call(module, *args)`

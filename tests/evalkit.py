@@ -13,8 +13,18 @@ import pytest
 from conftest import make_official_file, plane_camera
 
 C_WS = [0.0, 0.0, 0.9]
-TINY = {"depth": 1, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.0,
-        "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16, "groot_future_tokens": 2}
+TINY = {
+    "depth": 1,
+    "c0": 16,
+    "c1": 16,
+    "heads": 2,
+    "horizon": 4,
+    "ffn_mult": 1.0,
+    "groot_heads": 2,
+    "groot_head_dim": 8,
+    "groot_mlp_hidden": 16,
+    "groot_future_tokens": 2,
+}
 
 
 def random_canon(store, cam, seed: int, name: str):
@@ -25,8 +35,15 @@ def random_canon(store, cam, seed: int, name: str):
 
     torch.manual_seed(seed)
     model = Canonicalizer()
-    return store.build("fit-canon", version=1, kind="canon", params={"test": seed}, inputs={},
-                       work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}), name=name)
+    return store.build(
+        "fit-canon",
+        version=1,
+        kind="canon",
+        params={"test": seed},
+        inputs={},
+        work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}),
+        name=name,
+    )
 
 
 def build_kit(store, folder) -> dict:
@@ -44,22 +61,48 @@ def build_kit(store, folder) -> dict:
     tc = fit_head.TrainConfig(steps=2, batch=4, checkpoints=[1], log_every=1, save_every=1)
     for kind in ("savla", "groot"):
         for fe in ("raw", "a"):
-            kit[f"{kind}-{fe}"] = fit_head.run(store, kit[f"feats-{fe}"], head=kind, config=TINY, train_config=tc,
-                                               progress=False, name=f"{kind}-{fe}")
+            kit[f"{kind}-{fe}"] = fit_head.run(
+                store, kit[f"feats-{fe}"], head=kind, config=TINY, train_config=tc, progress=False, name=f"{kind}-{fe}"
+            )
     return kit
 
 
-def fake_eval(store, head, *, tasks=(0,), angles=(0.0, 30.0), inits=(0, 1), seeds=(0,), shard=(0, 1),
-              checkpoint=None, canon_mode="none", canon=None, successes=None, frontend=None, name=None, tag=None):
+def fake_eval(
+    store,
+    head,
+    *,
+    tasks=(0,),
+    angles=(0.0, 30.0),
+    inits=(0, 1),
+    seeds=(0,),
+    shard=(0, 1),
+    checkpoint=None,
+    canon_mode="none",
+    canon=None,
+    successes=None,
+    frontend=None,
+    name=None,
+    tag=None,
+):
     """An eval artifact of `head` in eval's layout (params as `stages.evaluate.prepare` makes them,
     episodes.jsonl, metrics.json) whose episodes succeed where `successes(record)` says."""
     from savla_cli import stats
     from stages.evaluate import VERSION, plan, shard as take_shard
 
     inits = list(inits)
-    params = {"suite": "libero_spatial", "tasks": list(tasks), "rotations": [float(a) for a in angles],
-              "episodes_per_angle": len(inits), "seeds": list(seeds), "canon_mode": canon_mode, "n_exec": 4,
-              "max_steps": 15, "wait_steps": 10, "videos": 0, "shard": list(shard)}
+    params = {
+        "suite": "libero_spatial",
+        "tasks": list(tasks),
+        "rotations": [float(a) for a in angles],
+        "episodes_per_angle": len(inits),
+        "seeds": list(seeds),
+        "canon_mode": canon_mode,
+        "n_exec": 4,
+        "max_steps": 15,
+        "wait_steps": 10,
+        "videos": 0,
+        "shard": list(shard),
+    }
     if checkpoint is not None:
         params["checkpoint"] = checkpoint
     if inits != list(range(len(inits))):
@@ -69,8 +112,15 @@ def fake_eval(store, head, *, tasks=(0,), angles=(0.0, 30.0), inits=(0, 1), seed
     episodes = take_shard(plan(list(tasks), params["rotations"], list(seeds), inits), *shard)
     records = []
     for e in episodes:
-        r = {"task": e.task, "angle": e.angle, "seed": e.seed, "init": e.init, "steps": 15, "queries": 4,
-             "theta_abs_err_deg_mean": None}
+        r = {
+            "task": e.task,
+            "angle": e.angle,
+            "seed": e.seed,
+            "init": e.init,
+            "steps": 15,
+            "queries": 4,
+            "theta_abs_err_deg_mean": None,
+        }
         r["success"] = bool(successes(r)) if successes else False
         records.append(r)
 

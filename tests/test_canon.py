@@ -27,8 +27,15 @@ def look_at_camera(position=(0.9, 0.0, 0.65), target=(0.0, 0.0, 0.0), size=128, 
     y = np.cross(z, x)
     f = 0.5 * size / math.tan(math.radians(fovy_deg) / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
-    return G.PlaneCamera(K=K, R_wc=np.stack([x, y, z], 1), position=p, plane_z=plane_z,
-                         c_ws=np.array([c[0], c[1], plane_z]), width=size, height=size)
+    return G.PlaneCamera(
+        K=K,
+        R_wc=np.stack([x, y, z], 1),
+        position=p,
+        plane_z=plane_z,
+        c_ws=np.array([c[0], c[1], plane_z]),
+        width=size,
+        height=size,
+    )
 
 
 class PlaneScene:
@@ -51,7 +58,7 @@ class PlaneScene:
         rgb = rgb * (1 - robot) + robot * np.array([0.9, 0.9, 0.95])
         centres, colours = self.blobs
         for cc, col in zip(centres, colours):
-            w = np.exp(-np.sum((q - cc) ** 2, -1) / 0.03 ** 2)[..., None]
+            w = np.exp(-np.sum((q - cc) ** 2, -1) / 0.03**2)[..., None]
             rgb = rgb * (1 - w) + w * col
         return np.clip(rgb, 0, 1)
 
@@ -66,7 +73,7 @@ class PlaneScene:
                 X = cam.back_project(cam.pixel_grid() + np.array([du, dv]))
                 q = ((X - cam.c_ws) @ rz(-theta).T)[..., :2]  # the canonical plane point seen here
                 acc = acc + np.nan_to_num(self.texture(q))
-        return np.round(255 * acc / s ** 2).astype(np.uint8)
+        return np.round(255 * acc / s**2).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
@@ -80,14 +87,17 @@ def _normalized(H):
 
 # --- geometry ----------------------------------------------------------------------------------
 
+
 def test_h0_is_identity_and_h_composes_like_rotations(cam):
     np.testing.assert_allclose(_normalized(cam.homography(0.0)), np.eye(3), atol=1e-12)
     rng = np.random.default_rng(0)
     for a, b in rng.uniform(-math.pi, math.pi, (10, 2)):
-        np.testing.assert_allclose(_normalized(cam.homography(a) @ cam.homography(b)),
-                                   _normalized(cam.homography(a + b)), atol=1e-9)
-        np.testing.assert_allclose(_normalized(np.linalg.inv(cam.homography(a))), _normalized(cam.homography(-a)),
-                                   atol=1e-9)
+        np.testing.assert_allclose(
+            _normalized(cam.homography(a) @ cam.homography(b)), _normalized(cam.homography(a + b)), atol=1e-9
+        )
+        np.testing.assert_allclose(
+            _normalized(np.linalg.inv(cam.homography(a))), _normalized(cam.homography(-a)), atol=1e-9
+        )
     # batched over theta
     assert cam.homography(np.zeros((4, 2))).shape == (4, 2, 3, 3)
 
@@ -103,8 +113,7 @@ def test_h_maps_plane_points_to_their_rotated_images(cam):
         assert (h[:, 2] > 0).all()  # natural scale: w > 0 on visible plane points
         np.testing.assert_allclose(h[:, :2] / h[:, 2:], u_t, atol=1e-8)
     # counter-clockwise seen from above: a point on +x goes toward +y
-    np.testing.assert_allclose(cam.c_ws + np.array([0.1, 0, 0]) @ rz(math.pi / 2).T, cam.c_ws + [0, 0.1, 0],
-                               atol=1e-12)
+    np.testing.assert_allclose(cam.c_ws + np.array([0.1, 0, 0]) @ rz(math.pi / 2).T, cam.c_ws + [0, 0.1, 0], atol=1e-12)
 
 
 def test_warp_maps_a_rotated_view_back_to_canonical_and_torch_matches_cv2(cam):
@@ -155,8 +164,9 @@ def test_reference_points_land_on_the_plane_within_a_pixel_footprint(cam):
     uv = np.rint(cam.project(X))  # the pixel each known plane point falls in
     xi0 = G.reference_points(cam, uv)
     assert np.abs(xi0[:, 2]).max() < 1e-12
-    footprint = np.linalg.norm(cam.back_project(uv + [1, 0]) - cam.back_project(uv), axis=1) + \
-        np.linalg.norm(cam.back_project(uv + [0, 1]) - cam.back_project(uv), axis=1)
+    footprint = np.linalg.norm(cam.back_project(uv + [1, 0]) - cam.back_project(uv), axis=1) + np.linalg.norm(
+        cam.back_project(uv + [0, 1]) - cam.back_project(uv), axis=1
+    )
     assert (np.linalg.norm(xi0 - (X - cam.c_ws), axis=1) < footprint).all()
     # Eq. anchors: xi(theta) = Rz(theta) xi0, batched over theta
     th = np.array([0.3, -1.0])
@@ -181,6 +191,7 @@ def test_disk_mask_is_rotation_invariant(cam):
 
 
 # --- the scorer --------------------------------------------------------------------------------
+
 
 def test_scorer_has_the_papers_0_09_m_parameters():
     s = S.Scorer()
@@ -241,8 +252,10 @@ def test_short_training_on_synthetic_warps_beats_chance(cam):
     before = err_deg()
     losses = S.train(model, frames, [cam], np.zeros(len(frames), int), seed=0)
     after = err_deg()
-    print(f"synthetic: mean abs error {before:.1f} -> {after:.1f} deg (chance 90), loss {losses[0]:.3f} -> "
-          f"{np.mean(losses[-10:]):.3f}")
+    print(
+        f"synthetic: mean abs error {before:.1f} -> {after:.1f} deg (chance 90), loss {losses[0]:.3f} -> "
+        f"{np.mean(losses[-10:]):.3f}"
+    )
     assert after < 25.0 and after < before / 2
     model.config.passes = 2  # re-centred candidates, same weights
     assert err_deg() < 25.0
@@ -300,6 +313,7 @@ def test_save_load_round_trip(tmp_path, cam):
 
 # --- the stage -----------------------------------------------------------------------------------
 
+
 class SyntheticViews:
     """fit-canon's Views over PlaneScene: layouts ('cal', i) / ('eval', i) are distinct seeds."""
 
@@ -326,16 +340,31 @@ def _tiny_demos(store, tmp_path, cam):
     def work(tmp, ctx):
         path = tmp / "task_demo.hdf5"
         info = {"problem_name": "p", "language_instruction": "pick up the soup"}
-        with D.LiberoFileWriter(path, env_name="x", problem_info=info, bddl_file_name="libero_object/a.bddl",
-                                bddl_file_content="", env_args={}) as w:
+        with D.LiberoFileWriter(
+            path,
+            env_name="x",
+            problem_info=info,
+            bddl_file_name="libero_object/a.bddl",
+            bddl_file_content="",
+            env_args={},
+        ) as w:
             for d in range(2):
                 imgs = np.stack([PlaneScene(cam, layout=10 * d + t).render(0.0, supersample=1) for t in range(4)])
                 n = len(imgs)
-                w.add_demo(f"demo_{d}", obs={"agentview_rgb": imgs[:, ::-1], "eye_in_hand_rgb": imgs[:, ::-1],
-                                             "ee_pos": np.zeros((n, 3)), "ee_ori": np.zeros((n, 3)),
-                                             "ee_states": np.zeros((n, 6)), "gripper_states": np.zeros((n, 2)),
-                                             "joint_states": np.zeros((n, 7))},
-                           actions=np.zeros((n, 7)), states=np.zeros((n, 5)))
+                w.add_demo(
+                    f"demo_{d}",
+                    obs={
+                        "agentview_rgb": imgs[:, ::-1],
+                        "eye_in_hand_rgb": imgs[:, ::-1],
+                        "ee_pos": np.zeros((n, 3)),
+                        "ee_ori": np.zeros((n, 3)),
+                        "ee_states": np.zeros((n, 6)),
+                        "gripper_states": np.zeros((n, 2)),
+                        "joint_states": np.zeros((n, 7)),
+                    },
+                    actions=np.zeros((n, 7)),
+                    states=np.zeros((n, 5)),
+                )
         info = D.validate_demo_file(path)
         D.write_demos_index(tmp, [D.task_entry(info, path.name, suite="libero_object", task_index=0)])
         return {}
@@ -350,8 +379,9 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
     views = SyntheticViews(cam)
     cfg = S.CanonConfig(image_size=32, steps=4, batch=4)
     steps = []
-    art = fit_canon.run(store, demos, config=cfg, n_cal=6, n_eval=1, views=views,
-                        on_step=lambda s, loss, st: steps.append(loss))
+    art = fit_canon.run(
+        store, demos, config=cfg, n_cal=6, n_eval=1, views=views, on_step=lambda s, loss, st: steps.append(loss)
+    )
     assert len(steps) == 4 and not art.cached
     for f in ("weights.safetensors", "canon.json", "accuracy.png", "metrics.json"):
         assert art.file(f).is_file(), f
@@ -390,14 +420,27 @@ def _tiny_rerender(store, demos, cam, max_deg=40.0):
         with h5py.File(tmp / "tasks/t_rerender.hdf5", "w") as f:
             for d in range(2):
                 deg = np.array([frame_angle(0, td.file.name, f"demo_{d}", t, max_deg) for t in range(4)])
-                imgs = np.stack([PlaneScene(cam, layout=10 * d + t).render(math.radians(a), supersample=1)
-                                 for t, a in enumerate(deg)])
+                imgs = np.stack(
+                    [
+                        PlaneScene(cam, layout=10 * d + t).render(math.radians(a), supersample=1)
+                        for t, a in enumerate(deg)
+                    ]
+                )
                 g = f.create_group(f"data/demo_{d}")
                 g["agentview_rgb"], g["theta_deg"] = imgs[None, :, ::-1], deg[None]
-        (tmp / "index.json").write_text(json.dumps({
-            "kind": "rerender", "parent": demos.id, "rotations_deg": [], "mode": "random", "random_deg": max_deg,
-            "seed": 0, "tasks": [{"file": "tasks/t_rerender.hdf5", "source": td.file.name,
-                                  "demos": ["demo_0", "demo_1"]}]}))
+        (tmp / "index.json").write_text(
+            json.dumps(
+                {
+                    "kind": "rerender",
+                    "parent": demos.id,
+                    "rotations_deg": [],
+                    "mode": "random",
+                    "random_deg": max_deg,
+                    "seed": 0,
+                    "tasks": [{"file": "tasks/t_rerender.hdf5", "source": td.file.name, "demos": ["demo_0", "demo_1"]}],
+                }
+            )
+        )
         return {}
 
     return store.build("rerender", version=1, kind="rerender", params={"t": 1}, inputs={"demos": demos}, work=work)
@@ -418,7 +461,9 @@ def test_fit_canon_trains_on_rendered_pairs_when_given(store, tmp_path, cam):
     np.testing.assert_allclose(pairs["delta"], want, rtol=0, atol=1e-12)
     render = PlaneScene(cam, layout=11).render(pairs["delta"][5], supersample=1)  # demo_1, t = 1
     np.testing.assert_array_equal(pairs["xd"][5], S.prepare(render[None], 32)[0])
-    np.testing.assert_array_equal(pairs["x0"][5], S.prepare(PlaneScene(cam, layout=11).render(0.0, supersample=1)[None], 32)[0])
+    np.testing.assert_array_equal(
+        pairs["x0"][5], S.prepare(PlaneScene(cam, layout=11).render(0.0, supersample=1)[None], 32)[0]
+    )
     cfg = S.CanonConfig(image_size=32, steps=3, batch=4)
     art = fit_canon.run(store, demos, config=cfg, n_cal=2, n_eval=1, views=SyntheticViews(cam), rendered=rr)
     assert art.metrics["rendered_pairs"] == 8 and art.params["rendered_frac"] == 0.5
@@ -471,6 +516,7 @@ def test_calibration_range_sets_the_angles_and_the_identity(store, tmp_path, cam
 
 
 # --- LIBERO renders (slow) -----------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def object_env():
@@ -525,8 +571,10 @@ def test_homography_warp_beats_naive_rotation_on_libero_renders(object_env):
             A = cv2.getRotationMatrix2D(((x0.shape[1] - 1) / 2, (x0.shape[0] - 1) / 2), sign * theta, 1.0)
             okr = floor & (cv2.warpAffine(full, A, full.shape[::-1]) == 255)
             e_naive.append(np.abs(cv2.warpAffine(xt, A, full.shape[::-1]).astype(float) - x0)[okr].mean())
-        print(f"theta {theta:+.0f}: floor mean abs error, homography warp {e_warp:.2f} vs best naive rotation "
-              f"{min(e_naive):.2f}")
+        print(
+            f"theta {theta:+.0f}: floor mean abs error, homography warp {e_warp:.2f} vs best naive rotation "
+            f"{min(e_naive):.2f}"
+        )
         assert e_warp < 0.6 * min(e_naive)
 
 
@@ -552,6 +600,8 @@ def test_reference_points_match_rendered_plane_points(object_env):
         return np.linalg.norm(xi0 - truth, axis=1) / foot
 
     ok, slipped = ratio(0.0), ratio(np.array([0.0, 0.5]))
-    print(f"reference points vs rendered floor: error / pixel footprint median {np.median(ok):.3f}, max "
-          f"{ok.max():.3f}; with a half-pixel slip median {np.median(slipped):.3f}")
+    print(
+        f"reference points vs rendered floor: error / pixel footprint median {np.median(ok):.3f}, max "
+        f"{ok.max():.3f}; with a half-pixel slip median {np.median(slipped):.3f}"
+    )
     assert ok.max() < 0.25 and np.median(slipped) > 0.3

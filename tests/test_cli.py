@@ -27,8 +27,18 @@ def test_help_lists_stages_in_pipeline_order_then_store(capsys):
     from savla_cli.cli import typer_command
 
     names = list(typer_command().commands)
-    pipeline = ["quickstart", "collect", "rerender", "import-demos", "subset", "cache-features",
-                "fit-canon", "fit-head", "eval", "report"]
+    pipeline = [
+        "quickstart",
+        "collect",
+        "rerender",
+        "import-demos",
+        "subset",
+        "cache-features",
+        "fit-canon",
+        "fit-head",
+        "eval",
+        "report",
+    ]
     present = [n for n in pipeline if n in names]
     assert present == [n for n in names if n in pipeline]  # registered in pipeline order
     assert names[-4:] == ["ls", "show", "verify", "gc"]
@@ -73,8 +83,7 @@ BAD = [
     (["subset", "--demos", "x", "--fraction", "abc"], "Invalid value for '--fraction'"),
     (["import-demos", "/no/such/file_demo.hdf5"], "/no/such/file_demo.hdf5: no such file"),
     (["show", "zzz"], "REF: no artifact named or with id prefix 'zzz'"),
-    (["verify", "c"], "REF: 'c' is not a name, and an id prefix needs at least 6 hex characters (names resolve "
-                      "first)"),
+    (["verify", "c"], "REF: 'c' is not a name, and an id prefix needs at least 6 hex characters (names resolve first)"),
     (["nosuchcommand"], "No such command"),
     (["ls", "--bogus"], "No such option"),
 ]
@@ -90,8 +99,13 @@ def test_errors_are_one_line_exit_2_without_traceback(tmp_path, capsys, args, me
 
 def test_error_in_a_real_process_has_no_traceback(tmp_path):
     env = dict(os.environ, SAVLA_DATA=str(tmp_path / "d"))
-    p = subprocess.run([sys.executable, "-m", "savla_cli", "subset", "--demos", "x", "--fraction", "2"],
-                       capture_output=True, text=True, env=env, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "savla_cli", "subset", "--demos", "x", "--fraction", "2"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().startswith("error: --demos: no artifact")
 
@@ -102,8 +116,14 @@ def test_rotation_and_index_specs():
     assert parse_rotations("-45,-35,35,45") == [-45.0, -35.0, 35.0, 45.0]
     assert parse_rotations("0") == [0.0]
     assert parse_rotations("0:1:0.25") == [0.0, 0.25, 0.5, 0.75, 1.0]
-    for bad, msg in (("-30:30:0", "step must be positive"), ("30:-30:5", "start 30 is above stop -30"),
-                     ("a:b:c", "not a number"), ("1,x", "not a number"), ("1:2", "start:stop:step"), ("", "empty")):
+    for bad, msg in (
+        ("-30:30:0", "step must be positive"),
+        ("30:-30:5", "start 30 is above stop -30"),
+        ("a:b:c", "not a number"),
+        ("1,x", "not a number"),
+        ("1:2", "start:stop:step"),
+        ("", "empty"),
+    ):
         with pytest.raises(UserError, match=msg):
             parse_rotations(bad)
     assert parse_indices("0-2,7") == [0, 1, 2, 7]
@@ -117,11 +137,16 @@ def test_rotation_specs_reject_repeats_range_and_size():
     assert parse_rotations("-180,180") == [-180.0, 180.0]
     assert len(parse_rotations("-180:180:1")) == 361
     assert parse_rotations("30,30.00001") == [30.0, 30.00001]  # 1e-5 apart: two angles
-    for bad, msg in (("0,0,30.0000001,30", "angle 0.0 .* repeats 0.0"),
-                     ("30.0000001,30", "angle 30.0 .* repeats 30.0000001"),
-                     ("0,-0", "repeats"), ("180.5", "outside \\[-180, 180\\]"), ("-181:0:1", "outside"),
-                     ("-180:180:0.5", "gives 721 angles; at most 361"), ("0:1e15:1e-15", "at most 361"),
-                     (",".join(str(i) for i in range(-180, 182)) + ",0.5", "lists 363 angles; at most 361")):
+    for bad, msg in (
+        ("0,0,30.0000001,30", "angle 0.0 .* repeats 0.0"),
+        ("30.0000001,30", "angle 30.0 .* repeats 30.0000001"),
+        ("0,-0", "repeats"),
+        ("180.5", "outside \\[-180, 180\\]"),
+        ("-181:0:1", "outside"),
+        ("-180:180:0.5", "gives 721 angles; at most 361"),
+        ("0:1e15:1e-15", "at most 361"),
+        (",".join(str(i) for i in range(-180, 182)) + ",0.5", "lists 363 angles; at most 361"),
+    ):
         with pytest.raises(UserError, match=f"^--rotations: .*{msg}"):
             parse_rotations(bad)
     with pytest.raises(UserError, match="^--angles: "):  # the flag of the caller (rerender shares the parser)
@@ -152,18 +177,34 @@ def test_report_table5_keeps_recipes_apart_and_columns_fractions():
     from stages.report import tables
 
     def row(recipe, fraction, ok):
-        info = {"head": "savla", "canon_mode": "learned", "recipe": recipe, "fraction": fraction,
-                "suite": "libero_object", "augmentation": None}
+        info = {
+            "head": "savla",
+            "canon_mode": "learned",
+            "recipe": recipe,
+            "fraction": fraction,
+            "suite": "libero_object",
+            "augmentation": None,
+        }
         per = {"0": {"successes": ok, "n": 5, "rate": ok / 5, "ci95": [0.0, 1.0]}}
-        return {"label": "x", "info": info, "summary": {"per_angle": per, "mean_in_range_30": None,
-                                                         "mean_extrapolation_35_45": None, "mean_abs_ge_25": None}}
+        return {
+            "label": "x",
+            "info": info,
+            "summary": {
+                "per_angle": per,
+                "mean_in_range_30": None,
+                "mean_extrapolation_35_45": None,
+                "mean_abs_ge_25": None,
+            },
+        }
 
     t5 = tables([row(None, 1.0, 1), row("consistent", 1.0, 2), row(None, 0.1, 3)])["table5"]
     assert t5["columns"] == ["method", "10% data", "100% data"]
     got = {r[0]: r[1:] for r in t5["rows"]}
     assert set(got) == {"SAVLA", "SAVLA [consistent]"}
     assert got["SAVLA"][0].startswith("60.0") and got["SAVLA"][1].startswith("20.0")
-    assert got["SAVLA [consistent]"] == ["-", got["SAVLA [consistent]"][1]] and got["SAVLA [consistent]"][1].startswith("40.0")
+    assert got["SAVLA [consistent]"] == ["-", got["SAVLA [consistent]"][1]] and got["SAVLA [consistent]"][1].startswith(
+        "40.0"
+    )
 
 
 def test_report_label_names_a_different_canonicalizer_and_checkpoint():
@@ -172,10 +213,14 @@ def test_report_label_names_a_different_canonicalizer_and_checkpoint():
     info = {"head": "savla", "canon_mode": "learned", "fraction": 1.0, "canon": "canon-b", "checkpoint": 1500}
     assert label(info) == "SAVLA (step 1500) (canonicalizer canon-b)"
     assert label(dict(info, canon=None, checkpoint=None)) == "SAVLA"
-    fe = {"train": "canonical views through canonicalizer canon-a (features 0123456789ab)",
-          "eval": "--canon-mode learned feeds canonical views through canonicalizer canon-b",
-          "relation": "mismatch", "mismatch_allowed": True}
+    fe = {
+        "train": "canonical views through canonicalizer canon-a (features 0123456789ab)",
+        "eval": "--canon-mode learned feeds canonical views through canonicalizer canon-b",
+        "relation": "mismatch",
+        "mismatch_allowed": True,
+    }
     assert label(dict(info, checkpoint=None, frontend=fe)) == (
         "SAVLA (canonicalizer canon-b) [front-end mismatch allowed: trained on canonical views through canonicalizer "
-        "canon-a; --canon-mode learned feeds canonical views through canonicalizer canon-b]")
+        "canon-a; --canon-mode learned feeds canonical views through canonicalizer canon-b]"
+    )
     assert label(dict(info, checkpoint=None, canon=None, frontend=dict(fe, mismatch_allowed=False))) == "SAVLA"

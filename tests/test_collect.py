@@ -31,7 +31,9 @@ def test_the_expert_tag_keeps_the_pick_place_artifact_ids():
     assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [3]) == "pick-place-v2"
     assert expert_tag("libero_goal", [1, 2, 4, 6, 8, 9]) == "pick-place-v2"
     assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v1"
-    assert all(covered(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in range(10))
+    assert all(
+        covered(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in range(10)
+    )
 
 
 @pytest.mark.slow
@@ -50,8 +52,15 @@ def test_collected_file_has_the_official_layout_and_rerenders(tmp_path):
             assert a in data.attrs
         g = data["demo_0"]
         T = g["actions"].shape[0]
-        for k, shape in {"agentview_rgb": (32, 32, 3), "eye_in_hand_rgb": (32, 32, 3), "ee_pos": (3,),
-                         "ee_ori": (3,), "ee_states": (6,), "gripper_states": (2,), "joint_states": (7,)}.items():
+        for k, shape in {
+            "agentview_rgb": (32, 32, 3),
+            "eye_in_hand_rgb": (32, 32, 3),
+            "ee_pos": (3,),
+            "ee_ori": (3,),
+            "ee_states": (6,),
+            "gripper_states": (2,),
+            "joint_states": (7,),
+        }.items():
             assert g["obs"][k].shape == (T, *shape)
         assert g["obs/agentview_rgb"].dtype == np.uint8 and g["actions"].dtype == np.float64
         assert g["states"].shape == (T, 110) and g["dones"][-1] == 1
@@ -103,8 +112,12 @@ def test_collect_killed_while_rendering_resumes_without_the_half_written_file(tm
 
     def states(suite, task_index, n, seed, **kw):
         return [{"actions": np.zeros((5, 7)), "layout_distance": 0.1}], {
-            "attempts": 1, "successes": 1, "outcomes": {"success": 1}, "seconds_states": 0.1,
-            "seconds_per_demo_states": 0.1}
+            "attempts": 1,
+            "successes": 1,
+            "outcomes": {"success": 1},
+            "seconds_states": 0.1,
+            "seconds_per_demo_states": 0.1,
+        }
 
     calls = []
 
@@ -130,14 +143,17 @@ def test_collect_killed_while_rendering_resumes_without_the_half_written_file(tm
     assert not list(art.path.rglob("*.tmp-*")) and store.verify(art) == []
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--tasks", "0-1000000000"], "libero_object has 10 tasks (0-9)"),
-    (["--tasks", "12"], "libero_object has 10 tasks (0-9)"),
-    (["--image-size", "0"], "--image-size: 0 must be 8-1024"),
-    (["--image-size", "100000"], "--image-size: 100000 must be 8-1024"),
-    (["--demos-per-task", "0"], "--demos-per-task: 0 must be"),
-    (["--seed", "-1"], "--seed: -1 must be"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--tasks", "0-1000000000"], "libero_object has 10 tasks (0-9)"),
+        (["--tasks", "12"], "libero_object has 10 tasks (0-9)"),
+        (["--image-size", "0"], "--image-size: 0 must be 8-1024"),
+        (["--image-size", "100000"], "--image-size: 100000 must be 8-1024"),
+        (["--demos-per-task", "0"], "--demos-per-task: 0 must be"),
+        (["--seed", "-1"], "--seed: -1 must be"),
+    ],
+)
 def test_collect_flags_are_checked_before_any_work(tmp_path, capsys, monkeypatch, args, message):
     from savla_cli.cli import main
     from stages import collect
@@ -168,19 +184,40 @@ def test_collect_suite_lists_and_ranges(tmp_path, monkeypatch):
     with pytest.raises(UserError, match="4 suites"):
         suite_list("4")
     calls = []
-    monkeypatch.setattr(collect, "run", lambda store, opts, **kw: (calls.append((opts.suite, opts.tasks, kw["name"])),
-                                                                   _fake_art(opts.suite))[1])
+    monkeypatch.setattr(
+        collect,
+        "run",
+        lambda store, opts, **kw: (calls.append((opts.suite, opts.tasks, kw["name"])), _fake_art(opts.suite))[1],
+    )
     monkeypatch.setattr("savla_cli.cli.collect.report", lambda art, store: None)
-    main(["collect", "--suite", "libero_goal,libero_10", "--tasks", "0,7", "--name", "x",
-          "--data-dir", str(tmp_path / "data")])
+    main(
+        [
+            "collect",
+            "--suite",
+            "libero_goal,libero_10",
+            "--tasks",
+            "0,7",
+            "--name",
+            "x",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ]
+    )
     assert calls == [("libero_goal", [0, 7], "x-libero_goal"), ("libero_10", [0, 7], "x-libero_10")]
 
 
 def _fake_art(suite):
     from types import SimpleNamespace
 
-    return SimpleNamespace(metrics={"demos": 1, "attempts": 1, "tasks": 2, "demos_per_hour_states_only": 1.0,
-                                    "demos_per_hour_with_rendering": 1.0})
+    return SimpleNamespace(
+        metrics={
+            "demos": 1,
+            "attempts": 1,
+            "tasks": 2,
+            "demos_per_hour_states_only": 1.0,
+            "demos_per_hour_with_rendering": 1.0,
+        }
+    )
 
 
 @pytest.mark.slow

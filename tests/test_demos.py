@@ -18,8 +18,10 @@ def test_import_accepts_official_layout_and_is_content_addressed(store, official
     art = import_demos.run(store, official_files)
     assert art.kind == "demos" and art.metrics["tasks"] == 2 and art.metrics["demos"] == 14
     tasks = D.load_demos(store, art)
-    assert [t.language for t in tasks] == ["pick up the alphabet soup and place it in the basket",
-                                           "pick up the ketchup and place it in the basket"]
+    assert [t.language for t in tasks] == [
+        "pick up the alphabet soup and place it in the basket",
+        "pick up the ketchup and place it in the basket",
+    ]
     assert tasks[1].demos == [f"demo_{i}" for i in range(10)]  # numeric, not lexicographic, order
     assert tasks[0].suite == "libero_object" and tasks[0].lengths["demo_2"] == 7
     # LIBERO's task index, looked up from the BDDL file name (alphabet soup is Object task 0)
@@ -27,7 +29,8 @@ def test_import_accepts_official_layout_and_is_content_addressed(store, official
 
     assert tasks[0].task_index == 0 and isinstance(tasks[1].task_index, int)
     assert task_info("libero_object", tasks[1].task_index).bddl_file.endswith(
-        "pick_up_the_ketchup_and_place_it_in_the_basket.bddl")
+        "pick_up_the_ketchup_and_place_it_in_the_basket.bddl"
+    )
     assert task_index_of("libero_object", "x/not_a_task.bddl") is None and task_index_of(None, "a.bddl") is None
     from stages.fit_canon import _with_task_index
 
@@ -58,37 +61,67 @@ CORRUPTIONS = {
     "missing obs key": (lambda f: f.__delitem__("data/demo_1/obs/ee_pos"), "data/demo_1/obs is missing 'ee_pos'"),
     "missing actions": (lambda f: f.__delitem__("data/demo_0/actions"), "data/demo_0 is missing 'actions'"),
     "missing obs group": (lambda f: f.__delitem__("data/demo_2/obs"), "data/demo_2 is missing group 'obs'"),
-    "wrong action width": (lambda f: (f.__delitem__("data/demo_0/actions"),
-                                      f.create_dataset("data/demo_0/actions", data=np.zeros((5, 6)))),
-                           r"data/demo_0/actions has shape \(5, 6\), expected \(T, 7\)"),
-    "float images": (lambda f: (f.__delitem__("data/demo_0/obs/agentview_rgb"),
-                                f.create_dataset("data/demo_0/obs/agentview_rgb", data=np.zeros((5, 16, 16, 3)))),
-                     "agentview_rgb has dtype float64, expected uint8"),
-    "inconsistent length": (lambda f: (f.__delitem__("data/demo_1/obs/joint_states"),
-                                       f.create_dataset("data/demo_1/obs/joint_states", data=np.zeros((3, 7)))),
-                            "joint_states has 3 steps but actions has 6"),
-    "empty demo": (lambda f: (f.__delitem__("data/demo_0/actions"),
-                              f.create_dataset("data/demo_0/actions", data=np.zeros((0, 7)))),
-                   r"data/demo_0/actions is empty"),
+    "wrong action width": (
+        lambda f: (
+            f.__delitem__("data/demo_0/actions"),
+            f.create_dataset("data/demo_0/actions", data=np.zeros((5, 6))),
+        ),
+        r"data/demo_0/actions has shape \(5, 6\), expected \(T, 7\)",
+    ),
+    "float images": (
+        lambda f: (
+            f.__delitem__("data/demo_0/obs/agentview_rgb"),
+            f.create_dataset("data/demo_0/obs/agentview_rgb", data=np.zeros((5, 16, 16, 3))),
+        ),
+        "agentview_rgb has dtype float64, expected uint8",
+    ),
+    "inconsistent length": (
+        lambda f: (
+            f.__delitem__("data/demo_1/obs/joint_states"),
+            f.create_dataset("data/demo_1/obs/joint_states", data=np.zeros((3, 7))),
+        ),
+        "joint_states has 3 steps but actions has 6",
+    ),
+    "empty demo": (
+        lambda f: (
+            f.__delitem__("data/demo_0/actions"),
+            f.create_dataset("data/demo_0/actions", data=np.zeros((0, 7))),
+        ),
+        r"data/demo_0/actions is empty",
+    ),
     "no demos": (lambda f: [f.__delitem__(f"data/demo_{i}") for i in range(3)], "data has no demo_<i> groups"),
     "no data group": (lambda f: f.move("data", "stuff"), "missing group 'data'"),
-    "bad problem_info": (lambda f: f["data"].attrs.__setitem__("problem_info", "not json"),
-                         "problem_info' is not JSON"),
-    "nan action": (lambda f: f["data/demo_1/actions"].__setitem__((2, 3), np.nan),
-                   r"demo demo_1: data/demo_1/actions has 1 NaN or inf value\(s\) \(first at index \(2, 3\)\)"),
-    "inf state": (lambda f: f["data/demo_2/states"].__setitem__((0, 0), -np.inf),
-                  "demo demo_2: data/demo_2/states has 1 NaN or inf"),
-    "nan observation": (lambda f: f["data/demo_0/obs/ee_pos"].__setitem__((4, 1), np.nan),
-                        "demo demo_0: data/demo_0/obs/ee_pos has 1 NaN or inf"),
-    "nan robot_states": (lambda f: f["data/demo_0/robot_states"].__setitem__((1, 1), np.nan),
-                         "demo demo_0: data/demo_0/robot_states has 1 NaN or inf"),
-    "0x0 images": (lambda f: (f.__delitem__("data/demo_0/obs/eye_in_hand_rgb"),
-                              f.create_dataset("data/demo_0/obs/eye_in_hand_rgb",
-                                               data=np.zeros((5, 0, 0, 3), np.uint8))),
-                   r"data/demo_0/obs/eye_in_hand_rgb has empty images \(shape \(5, 0, 0, 3\)\)"),
-    "zero-width states": (lambda f: (f.__delitem__("data/demo_0/states"),
-                                     f.create_dataset("data/demo_0/states", data=np.zeros((5, 0)))),
-                          r"data/demo_0/states has zero width \(shape \(5, 0\)\)"),
+    "bad problem_info": (
+        lambda f: f["data"].attrs.__setitem__("problem_info", "not json"),
+        "problem_info' is not JSON",
+    ),
+    "nan action": (
+        lambda f: f["data/demo_1/actions"].__setitem__((2, 3), np.nan),
+        r"demo demo_1: data/demo_1/actions has 1 NaN or inf value\(s\) \(first at index \(2, 3\)\)",
+    ),
+    "inf state": (
+        lambda f: f["data/demo_2/states"].__setitem__((0, 0), -np.inf),
+        "demo demo_2: data/demo_2/states has 1 NaN or inf",
+    ),
+    "nan observation": (
+        lambda f: f["data/demo_0/obs/ee_pos"].__setitem__((4, 1), np.nan),
+        "demo demo_0: data/demo_0/obs/ee_pos has 1 NaN or inf",
+    ),
+    "nan robot_states": (
+        lambda f: f["data/demo_0/robot_states"].__setitem__((1, 1), np.nan),
+        "demo demo_0: data/demo_0/robot_states has 1 NaN or inf",
+    ),
+    "0x0 images": (
+        lambda f: (
+            f.__delitem__("data/demo_0/obs/eye_in_hand_rgb"),
+            f.create_dataset("data/demo_0/obs/eye_in_hand_rgb", data=np.zeros((5, 0, 0, 3), np.uint8)),
+        ),
+        r"data/demo_0/obs/eye_in_hand_rgb has empty images \(shape \(5, 0, 0, 3\)\)",
+    ),
+    "zero-width states": (
+        lambda f: (f.__delitem__("data/demo_0/states"), f.create_dataset("data/demo_0/states", data=np.zeros((5, 0)))),
+        r"data/demo_0/states has zero width \(shape \(5, 0\)\)",
+    ),
 }
 
 

@@ -74,8 +74,19 @@ def _features(store, demos, threads: int, force: bool):
     from stages import cache_features
 
     geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}]
-    return cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
-                              augment_warped=1, progress=False, bench_batches=1, threads=threads, force=force)
+    return cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        geometry=geometry,
+        rows_per_part=8,
+        batch_size=4,
+        augment_warped=1,
+        progress=False,
+        bench_batches=1,
+        threads=threads,
+        force=force,
+    )
 
 
 def _data_files(art) -> dict[str, str]:

@@ -251,8 +251,19 @@ def test_front_end_batch_matches_front_end():
 # ------------------------------------------------------------------ Policy
 
 
-HEAD = {"depth": 2, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.0, "cond_dim": 16,
-        "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16, "groot_future_tokens": 2}
+HEAD = {
+    "depth": 2,
+    "c0": 16,
+    "c1": 16,
+    "heads": 2,
+    "horizon": 4,
+    "ffn_mult": 1.0,
+    "cond_dim": 16,
+    "groot_heads": 2,
+    "groot_head_dim": 8,
+    "groot_mlp_hidden": 16,
+    "groot_future_tokens": 2,
+}
 
 
 def _policy(kind, canon_mode="learned", **kw):
@@ -312,8 +323,15 @@ def test_policy_bfloat16_on_cpu_runs_and_stays_close(kind):
 def test_policy_with_a_parameterless_head_and_a_stub_canonicalizer():
     from savla_cli.policy import Policy
 
-    p = Policy(torch.nn.Identity(), "savla", get_backbone("tiny"), None, canonicalizer=object(), canon_mode="learned",
-               device="cpu")
+    p = Policy(
+        torch.nn.Identity(),
+        "savla",
+        get_backbone("tiny"),
+        None,
+        canonicalizer=object(),
+        canon_mode="learned",
+        device="cpu",
+    )
     assert p.device == torch.device("cpu")
 
 

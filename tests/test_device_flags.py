@@ -19,8 +19,26 @@ from savla_cli.store import Store, artifact_id
 
 C_WS = [0.0, 0.0, 0.9]
 no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-HEAD = ["--preset", "cpu", "--depth", "1", "--c0", "16", "--c1", "16", "--heads", "2", "--horizon", "4",
-        "--steps", "2", "--batch", "4", "--val-frac", "0"]
+HEAD = [
+    "--preset",
+    "cpu",
+    "--depth",
+    "1",
+    "--c0",
+    "16",
+    "--c1",
+    "16",
+    "--heads",
+    "2",
+    "--horizon",
+    "4",
+    "--steps",
+    "2",
+    "--batch",
+    "4",
+    "--val-frac",
+    "0",
+]
 CANON = ["--steps", "2", "--batch", "2", "--image-size", "16", "--max-frames", "8", "--n-cal", "2", "--n-eval", "1"]
 
 
@@ -56,16 +74,42 @@ def kit(tmp_path_factory):
     root = tmp_path_factory.mktemp("device-flags")
     store = Store(root / "data")
     (root / "official").mkdir()
-    demos = import_demos.run(store, [make_official_file(root / "official" / "a_demo.hdf5", demos=2, steps=6,
-                                                        size=32, seed=1)], name="demos")
+    demos = import_demos.run(
+        store, [make_official_file(root / "official" / "a_demo.hdf5", demos=2, steps=6, size=32, seed=1)], name="demos"
+    )
     geometry = [{"c_ws": C_WS, "camera": plane_camera(32, C_WS).to_dict()}]
-    feats = cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
-                               progress=False, bench_batches=1, name="feats")
+    feats = cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        geometry=geometry,
+        rows_per_part=8,
+        batch_size=4,
+        progress=False,
+        bench_batches=1,
+        name="feats",
+    )
     tc = fit_head.TrainConfig(steps=2, batch=4, checkpoints=[1], log_every=1, save_every=1)
-    head = fit_head.run(store, feats, head="groot", train_config=tc, progress=False, name="head",
-                        config={"depth": 1, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.0,
-                                "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16,
-                                "groot_future_tokens": 2})
+    head = fit_head.run(
+        store,
+        feats,
+        head="groot",
+        train_config=tc,
+        progress=False,
+        name="head",
+        config={
+            "depth": 1,
+            "c0": 16,
+            "c1": 16,
+            "heads": 2,
+            "horizon": 4,
+            "ffn_mult": 1.0,
+            "groot_heads": 2,
+            "groot_head_dim": 8,
+            "groot_mlp_hidden": 16,
+            "groot_future_tokens": 2,
+        },
+    )
     return {"root": root, "store": store, "demos": demos, "feats": feats, "head": head}
 
 
@@ -96,6 +140,7 @@ def test_cache_features_device_and_dtype(kit, capsys):
 
 
 # ------------------------------------------------------------------ fit-canon (the scorer)
+
 
 @pytest.fixture(scope="module")
 def canon_kit(tmp_path_factory):
@@ -132,6 +177,7 @@ def test_fit_canon_device_and_dtype(canon_kit, capsys, monkeypatch):
 
 # ------------------------------------------------------------------ fit-head
 
+
 def test_fit_head_device_and_dtype(kit, capsys):
     store, root = kit["store"], kit["store"].root
     args = ["fit-head", "--features", "feats", "--head", "savla", *HEAD]
@@ -153,8 +199,25 @@ def test_fit_head_device_and_dtype(kit, capsys):
 
 # ------------------------------------------------------------------ eval (backbone, canonicalizer, head)
 
-EVAL = ["eval", "--head", "head", "--suite", "libero_spatial", "--tasks", "0", "--rotations", "0",
-        "--episodes-per-angle", "1", "--max-steps", "5", "--n-exec", "4", "--canon-mode", "none"]
+EVAL = [
+    "eval",
+    "--head",
+    "head",
+    "--suite",
+    "libero_spatial",
+    "--tasks",
+    "0",
+    "--rotations",
+    "0",
+    "--episodes-per-angle",
+    "1",
+    "--max-steps",
+    "5",
+    "--n-exec",
+    "4",
+    "--canon-mode",
+    "none",
+]
 
 
 class Captured(Exception):
@@ -170,8 +233,10 @@ def _eval_id(args, capsys, root, monkeypatch) -> Captured:
         from savla_cli.provenance import simulator_versions
 
         sim = simulator_versions() if simulator_dependent else None  # as Store.build hashes it
-        raise Captured(artifact_id(stage, version, params, {n: a.id for n, a in inputs.items()}, sim),
-                       json.loads(json.dumps(params)))
+        raise Captured(
+            artifact_id(stage, version, params, {n: a.id for n, a in inputs.items()}, sim),
+            json.loads(json.dumps(params)),
+        )
 
     with monkeypatch.context() as m:
         m.setattr(Store, "build", build)
@@ -271,8 +336,9 @@ def test_options_check_device_and_dtype_and_hash_dtype_only_when_not_float32(kit
         evaluate.Options(**ev, dtype="half")
     assert evaluate.Options(**ev, device="cpu").params() == evaluate.Options(**ev).params()
     assert evaluate.Options(**ev, dtype="bf16").params() == dict(evaluate.Options(**ev).params(), dtype="bfloat16")
-    assert fit_canon.Options(device="cpu").params(("libero_object", 0), False) == \
-        fit_canon.Options().params(("libero_object", 0), False)
+    assert fit_canon.Options(device="cpu").params(("libero_object", 0), False) == fit_canon.Options().params(
+        ("libero_object", 0), False
+    )
     assert fit_canon.Options(dtype="bfloat16").params(("libero_object", 0), False)["dtype"] == "bfloat16"
 
 

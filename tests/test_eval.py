@@ -28,11 +28,25 @@ def one_line_error(args, store, capsys) -> str:
     return err.strip()
 
 
-EVAL = ["eval", "--suite", "libero_spatial", "--tasks", "0", "--rotations", "0", "--episodes-per-angle", "1",
-        "--max-steps", "5", "--n-exec", "4"]
+EVAL = [
+    "eval",
+    "--suite",
+    "libero_spatial",
+    "--tasks",
+    "0",
+    "--rotations",
+    "0",
+    "--episodes-per-angle",
+    "1",
+    "--max-steps",
+    "5",
+    "--n-exec",
+    "4",
+]
 
 
 # ---------------------------------------------------------------------------------- front end
+
 
 def test_frontend_relation_table():
     R = lambda *a: relation(*a)[0]  # noqa: E731
@@ -87,8 +101,12 @@ def _prep(store, head, **kw):
 
 def test_named_ablations_need_no_flag_and_the_frontend_is_recorded(kit):
     store, k = kit
-    for mode, rel in (("none", "ablation"), ("oracle-angle", "oracle"), ("oracle-view", "oracle"),
-                      ("learned", "matched")):
+    for mode, rel in (
+        ("none", "ablation"),
+        ("oracle-angle", "oracle"),
+        ("oracle-view", "oracle"),
+        ("learned", "matched"),
+    ):
         p = _prep(store, k["savla-a"], canon_mode=mode)
         assert p.frontend["relation"] == rel and not p.frontend["mismatch_allowed"]
     p = _prep(store, k["groot-raw"], canon_mode="learned", canon=k["canon-b"])  # GR00T + full canonicalization
@@ -103,10 +121,17 @@ def test_named_ablations_need_no_flag_and_the_frontend_is_recorded(kit):
 
 # ---------------------------------------------------------------------------------- init states, bounds
 
+
 def test_init_states_define_the_episodes_and_enter_params_only_when_not_the_default(kit):
     store, k = kit
-    p = _prep(store, k["groot-raw"], canon_mode="none", episodes_per_angle=None, init_states=[49, 40, 41],
-              rotations=[0.0, 30.0])
+    p = _prep(
+        store,
+        k["groot-raw"],
+        canon_mode="none",
+        episodes_per_angle=None,
+        init_states=[49, 40, 41],
+        rotations=[0.0, 30.0],
+    )
     assert p.params["init_states"] == [40, 41, 49] and p.params["episodes_per_angle"] == 3
     assert [e.init for e in p.episodes] == [40, 41, 49, 40, 41, 49]
     default = _prep(store, k["groot-raw"], canon_mode="none", episodes_per_angle=3)
@@ -151,29 +176,66 @@ BAD = [
 @pytest.mark.parametrize("extra,message", BAD, ids=[" ".join(a) for a, _ in BAD])
 def test_eval_bounds_are_one_line_errors(kit, capsys, extra, message):
     store, _ = kit
-    args = ["eval", "--head", "groot-raw", "--canon-mode", "none", "--suite", "libero_spatial", "--tasks", "0",
-            "--rotations", "0", "--episodes-per-angle", "1", "--max-steps", "5", "--n-exec", "4"]
+    args = [
+        "eval",
+        "--head",
+        "groot-raw",
+        "--canon-mode",
+        "none",
+        "--suite",
+        "libero_spatial",
+        "--tasks",
+        "0",
+        "--rotations",
+        "0",
+        "--episodes-per-angle",
+        "1",
+        "--max-steps",
+        "5",
+        "--n-exec",
+        "4",
+    ]
     for j in range(0, len(extra), 2):  # the flag under test replaces the valid one
         if extra[j] in args:
             i = args.index(extra[j])
-            del args[i:i + 2]
+            del args[i : i + 2]
     if "--init-states" in extra:
         i = args.index("--episodes-per-angle")
-        del args[i:i + 2]
+        del args[i : i + 2]
     err = one_line_error([*args, *extra], store, capsys)
     assert message in err, err
 
 
 # ---------------------------------------------------------------------------------- resuming
 
-PHASES_S = {"physics": 0.05, "reset": 0.02, "rendering": 0.01, "canonicalizer": 0.0, "backbone": 0.007,
-            "head": 0.011, "other": 0.002}  # an episode's phases_s, 0.1 s in all
+PHASES_S = {
+    "physics": 0.05,
+    "reset": 0.02,
+    "rendering": 0.01,
+    "canonicalizer": 0.0,
+    "backbone": 0.007,
+    "head": 0.011,
+    "other": 0.002,
+}  # an episode's phases_s, 0.1 s in all
 
 
 def _record(ep, success, tag=""):
-    return {"task": ep.task, "angle": ep.angle, "seed": ep.seed, "init": ep.init, "success": success, "steps": 5,
-            "queries": 2, "theta_true_deg": ep.angle, "theta_hat_deg_first": 0.0, "theta_hat_deg_mean": 0.0,
-            "theta_abs_err_deg_mean": abs(ep.angle), "actions_sha256": tag, "wall_s": 0.1, "phases_s": PHASES_S}
+    return {
+        "task": ep.task,
+        "angle": ep.angle,
+        "seed": ep.seed,
+        "init": ep.init,
+        "success": success,
+        "steps": 5,
+        "queries": 2,
+        "theta_true_deg": ep.angle,
+        "theta_hat_deg_first": 0.0,
+        "theta_hat_deg_mean": 0.0,
+        "theta_abs_err_deg_mean": abs(ep.angle),
+        "actions_sha256": tag,
+        "wall_s": 0.1,
+        "phases_s": PHASES_S,
+    }
 
 
 def check_profile(p: dict, episodes: int) -> None:
@@ -191,21 +253,35 @@ def test_rerun_after_a_killed_workers_run_counts_each_episode_once(kit, capsys):
     cut) in the build folder; the rerun folds them in, each episode once, and runs the rest."""
     store, k = kit
     head = k["groot-raw"]
-    kw = dict(suite="libero_spatial", tasks=[0], rotations=[0.0, 30.0], episodes_per_angle=2, canon_mode="none",
-              max_steps=5, n_exec=4)
+    kw = dict(
+        suite="libero_spatial",
+        tasks=[0],
+        rotations=[0.0, 30.0],
+        episodes_per_angle=2,
+        canon_mode="none",
+        max_steps=5,
+        n_exec=4,
+    )
     p = evaluate.prepare(store, head, **kw)
     eps = p.episodes
     assert len(eps) == 4
-    aid = artifact_id(evaluate.STAGE, evaluate.VERSION, p.params, {n: a.id for n, a in p.inputs.items()},
-                      provenance.simulator_versions())  # eval's ids hash the simulator's versions
+    aid = artifact_id(
+        evaluate.STAGE,
+        evaluate.VERSION,
+        p.params,
+        {n: a.id for n, a in p.inputs.items()},
+        provenance.simulator_versions(),
+    )  # eval's ids hash the simulator's versions
     tmp = store.root / evaluate.STAGE / f".tmp-{aid}"
     tmp.mkdir(parents=True)
     first = json.dumps(_record(eps[0], True, "main"))
     (tmp / "episodes.jsonl").write_text(first + "\n" + first[:20])  # the kill cut the second line
-    (tmp / "episodes.part0.jsonl").write_text("".join(json.dumps(_record(e, False, "part0")) + "\n"
-                                                      for e in (eps[0], eps[2])))
-    (tmp / "episodes.part1.jsonl").write_text("".join(json.dumps(_record(e, False, "part1")) + "\n"
-                                                      for e in (eps[1], eps[3], eps[2])))
+    (tmp / "episodes.part0.jsonl").write_text(
+        "".join(json.dumps(_record(e, False, "part0")) + "\n" for e in (eps[0], eps[2]))
+    )
+    (tmp / "episodes.part1.jsonl").write_text(
+        "".join(json.dumps(_record(e, False, "part1")) + "\n" for e in (eps[1], eps[3], eps[2]))
+    )
     art = evaluate.run(store, head, workers=2, **kw)
     assert art.id == aid and art.manifest["resumed"]
     recs = records_of(art)
@@ -271,6 +347,7 @@ def test_verify_reports_duplicate_episode_keys(kit, capsys):
 
 
 # ---------------------------------------------------------------------------------- determinism (LIBERO)
+
 
 @pytest.mark.slow
 def test_an_episode_is_the_same_alone_and_after_another(kit):

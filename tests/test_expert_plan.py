@@ -24,6 +24,9 @@ def test_other_goals_keep_their_bddl_order():
     env = _env({"flat_stove_1_cook_region": "flat_stove_1"})
     goal = [("turnon", "flat_stove_1"), ("on", "moka_pot_1", "flat_stove_1_cook_region")]
     assert _ordered(goal, env) == goal
-    goal = [("on", "moka_pot_1", "flat_stove_1_cook_region"), ("on", "moka_pot_2", "flat_stove_1_cook_region"),
-            ("turnon", "flat_stove_1")]
+    goal = [
+        ("on", "moka_pot_1", "flat_stove_1_cook_region"),
+        ("on", "moka_pot_2", "flat_stove_1_cook_region"),
+        ("turnon", "flat_stove_1"),
+    ]
     assert _ordered(goal, env) == goal

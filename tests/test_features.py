@@ -23,9 +23,17 @@ def demos(store, tmp_path):
     """2 tasks x 2 demos x 6-7 frames of 32 x 32 images."""
     d = tmp_path / "official"
     d.mkdir()
-    files = [make_official_file(d / "a_demo.hdf5", demos=2, steps=6, size=32, seed=1),
-             make_official_file(d / "b_demo.hdf5", demos=2, steps=6, size=32, seed=2,
-                                language="pick up the ketchup and place it in the basket")]
+    files = [
+        make_official_file(d / "a_demo.hdf5", demos=2, steps=6, size=32, seed=1),
+        make_official_file(
+            d / "b_demo.hdf5",
+            demos=2,
+            steps=6,
+            size=32,
+            seed=2,
+            language="pick up the ketchup and place it in the basket",
+        ),
+    ]
     return import_demos.run(store, files)
 
 
@@ -34,20 +42,48 @@ def test_writes_documented_layout_and_reader_matches_backbone(store, demos):
     assert art.kind == "features" and not art.cached
     m = art.metrics
     assert m["frames"] == m["steps"] == 2 * (6 + 7) and m["parts"] == 6 and m["frames_this_run"] == 26
-    for k in ("seconds", "frames_per_s", "raw_frames_per_s", "throughput_ratio", "forward_s",
-              "raw_bench_frames_per_s", "s_per_10k_frames"):
+    for k in (
+        "seconds",
+        "frames_per_s",
+        "raw_frames_per_s",
+        "throughput_ratio",
+        "forward_s",
+        "raw_bench_frames_per_s",
+        "s_per_10k_frames",
+    ):
         assert m[k] > 0
     with h5py.File(art.path / F.MAIN, "r") as f:
         assert f.attrs["format"] == F.FORMAT and f.attrs["backbone"] == "tiny"
         N, nf = 26, 32
-        shapes = {"layout/kinds": (40,), "layout/patch_centers": (16, 2), "tasks/tokens": (2, 8, 16),
-                  "tasks/mask": (2, 8), "tasks/c_ws": (2, 3), "tasks/language": (2,), "tasks/camera": (2,),
-                  "episodes/start": (4,), "episodes/length": (4,), "episodes/task": (4,), "episodes/demo": (4,),
-                  "steps/state_raw": (N, 8), "steps/action_raw": (N, 7), "rows/step": (N,), "rows/theta": (N,),
-                  "rows/theta_hat": (N,), "rows/state_vec": (N, 4, 3), "rows/state_sca": (N, 2),
-                  "rows/action_vec": (N, 2, 3), "rows/action_sca": (N, 1), "rows/state_raw": (N, 8),
-                  "rows/action_raw": (N, 7), "stats/state_raw/mean": (8,), "stats/action_raw/q99": (7,),
-                  "stats/state_vec_rms": (4,), "stats/action_vec_rms": (2,), "stats/action_sca/min": (1,)}
+        shapes = {
+            "layout/kinds": (40,),
+            "layout/patch_centers": (16, 2),
+            "tasks/tokens": (2, 8, 16),
+            "tasks/mask": (2, 8),
+            "tasks/c_ws": (2, 3),
+            "tasks/language": (2,),
+            "tasks/camera": (2,),
+            "episodes/start": (4,),
+            "episodes/length": (4,),
+            "episodes/task": (4,),
+            "episodes/demo": (4,),
+            "steps/state_raw": (N, 8),
+            "steps/action_raw": (N, 7),
+            "rows/step": (N,),
+            "rows/theta": (N,),
+            "rows/theta_hat": (N,),
+            "rows/state_vec": (N, 4, 3),
+            "rows/state_sca": (N, 2),
+            "rows/action_vec": (N, 2, 3),
+            "rows/action_sca": (N, 1),
+            "rows/state_raw": (N, 8),
+            "rows/action_raw": (N, 7),
+            "stats/state_raw/mean": (8,),
+            "stats/action_raw/q99": (7,),
+            "stats/state_vec_rms": (4,),
+            "stats/action_vec_rms": (2,),
+            "stats/action_sca/min": (1,),
+        }
         for k, shape in shapes.items():
             assert f[k].shape == shape, k
         assert list(f["episodes/length"][()]) == [6, 7, 6, 7]
@@ -194,8 +230,9 @@ def hand_rerender(store, demos, rotations, *, sign=1.0, random_deg=None):
             rel = f"tasks/{td.file.stem}_rerender.hdf5"
             (tmp / "tasks").mkdir(exist_ok=True)
             with td.open() as src, h5py.File(tmp / rel, "w") as f:
-                f.attrs.update(rotations_deg=np.asarray(rotations, float), c_ws=np.array(C_WS), image_size=32,
-                               source=td.file.name)
+                f.attrs.update(
+                    rotations_deg=np.asarray(rotations, float), c_ws=np.array(C_WS), image_size=32, source=td.file.name
+                )
                 for key in td.demos:
                     o = src[f"data/{key}/obs"]
                     up = o["agentview_rgb"][()][:, ::-1]
@@ -205,11 +242,17 @@ def hand_rerender(store, demos, rotations, *, sign=1.0, random_deg=None):
                     if random_deg is not None:
                         angles = np.array([frame_angle(0, td.file.name, key, t, random_deg) for t in range(len(up))])
                         one = [(RotatedScene(_PlaneEnv(), sign * a), np.radians(a)) for a in angles]
-                        imgs = [[warp(np.ascontiguousarray(x), cam.homography(-th))[::-1] for x, (_, th) in zip(up, one)]]
+                        imgs = [
+                            [warp(np.ascontiguousarray(x), cam.homography(-th))[::-1] for x, (_, th) in zip(up, one)]
+                        ]
                         s8 = [np.stack([sc.state_to_policy(s_) for s_, (sc, _) in zip(state, one)])]
                         acts = [np.stack([sc.action_to_policy(a_) for a_, (sc, _) in zip(actions, one)])]
                         g = f.create_group(f"data/{key}")
-                        g["agentview_rgb"], g["states8"], g["actions"] = np.asarray(imgs, np.uint8), s8[0][None], acts[0][None]
+                        g["agentview_rgb"], g["states8"], g["actions"] = (
+                            np.asarray(imgs, np.uint8),
+                            s8[0][None],
+                            acts[0][None],
+                        )
                         g["theta_deg"] = angles[None]
                         continue
                     for deg in rotations:
@@ -219,17 +262,34 @@ def hand_rerender(store, demos, rotations, *, sign=1.0, random_deg=None):
                         s8.append(scene.state_to_policy(state))
                         acts.append(scene.action_to_policy(actions))
                     g = f.create_group(f"data/{key}")
-                    g["agentview_rgb"], g["states8"], g["actions"] = np.asarray(imgs, np.uint8), np.stack(s8), np.stack(acts)
-                entries.append({"file": rel, "source": td.file.name, "suite": td.suite, "task_index": 0,
-                                "language": td.language, "demos": list(td.demos)})
+                    g["agentview_rgb"], g["states8"], g["actions"] = (
+                        np.asarray(imgs, np.uint8),
+                        np.stack(s8),
+                        np.stack(acts),
+                    )
+                entries.append(
+                    {
+                        "file": rel,
+                        "source": td.file.name,
+                        "suite": td.suite,
+                        "task_index": 0,
+                        "language": td.language,
+                        "demos": list(td.demos),
+                    }
+                )
         index = {"kind": "rerender", "parent": demos.id, "rotations_deg": list(rotations), "tasks": entries}
         if random_deg is not None:
             index.update(rotations_deg=[], mode="random", random_deg=random_deg, seed=0)
         (tmp / "index.json").write_text(json.dumps(index))
 
-    return store.build("rerender", version=1, kind="rerender",
-                       params={"rotations_deg": list(rotations), "sign": sign, "random_deg": random_deg},
-                       inputs={"demos": demos}, work=work)
+    return store.build(
+        "rerender",
+        version=1,
+        kind="rerender",
+        params={"rotations_deg": list(rotations), "sign": sign, "random_deg": random_deg},
+        inputs={"demos": demos},
+        work=work,
+    )
 
 
 def rerender_arrays(art, task_file, demo, *, with_angles=False):
@@ -273,8 +333,12 @@ def check_rows_match_rerender(r, rr, tasks, horizon=4):
         else:
             assert np.array_equal(b["state_raw"][i], s8[ri, t])
         if angles is None or r.rows["copy"][i]:
-            np.testing.assert_allclose(b["action_raw"][i], acts[ri, idx] if angles is None else
-                                       _rotated_chunk(acts[0], angles, t, idx), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                b["action_raw"][i],
+                acts[ri, idx] if angles is None else _rotated_chunk(acts[0], angles, t, idx),
+                rtol=0,
+                atol=1e-12,
+            )
 
 
 def _rotated_chunk(acts, angles, t, idx):
@@ -350,10 +414,17 @@ def random_canon(store, cam):
     from savla_cli.canon.scorer import save
 
     import torch
+
     torch.manual_seed(0)
     model = Canonicalizer()
-    return store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
-                       work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}))
+    return store.build(
+        "fit-canon",
+        version=1,
+        kind="canon",
+        params={"test": 1},
+        inputs={},
+        work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}),
+    )
 
 
 def eval_policy(store, canon, cam, mode, language):
@@ -390,8 +461,13 @@ def test_consistent_recipe_features_are_evals_front_end_on_the_rerendered_view(s
     rr = hand_rerender(store, demos, [0.0, 20.0, -30.0])
     canon = random_canon(store, cam) if angle == "estimated" else None
     geometry = [{"c_ws": C_WS, "camera": cam.to_dict()}] * 2
-    art = cache_features.run(store, demos, **dict(KW, c_ws=None, geometry=geometry, canon=canon, rerendered=rr,
-                                                  recipe="consistent", consistent_angle=angle))
+    art = cache_features.run(
+        store,
+        demos,
+        **dict(
+            KW, c_ws=None, geometry=geometry, canon=canon, rerendered=rr, recipe="consistent", consistent_angle=angle
+        ),
+    )
     assert art.params["recipe"] == "consistent" and art.params["consistent_angle"] == angle
     assert art.inputs["rerendered"] == rr.id
     r = FeatureReader(art.path)
@@ -437,8 +513,19 @@ def test_recipe_flags_are_checked(store, demos):
 def test_cli_cache_features(store, demos, capsys):
     from savla_cli.cli import main
 
-    args = ["cache-features", "--demos", demos.id[:10], "--backbone", "tiny", "--c-ws", "0,0,0.9",
-            "--data-dir", str(store.root), "--name", "feat"]
+    args = [
+        "cache-features",
+        "--demos",
+        demos.id[:10],
+        "--backbone",
+        "tiny",
+        "--c-ws",
+        "0,0,0.9",
+        "--data-dir",
+        str(store.root),
+        "--name",
+        "feat",
+    ]
     try:
         main(args)
     except SystemExit as e:
@@ -455,8 +542,17 @@ def test_cli_rerendered_takes_its_demos_and_the_consistent_recipe(store, demos, 
     from savla_cli.cli import main
 
     rr = hand_rerender(store, demos, [0.0, 15.0])
-    base = ["cache-features", "--rerendered", rr.id[:10], "--backbone", "tiny", "--c-ws", "0,0,0.9",
-            "--data-dir", str(store.root)]
+    base = [
+        "cache-features",
+        "--rerendered",
+        rr.id[:10],
+        "--backbone",
+        "tiny",
+        "--c-ws",
+        "0,0,0.9",
+        "--data-dir",
+        str(store.root),
+    ]
     try:
         main(base + ["--name", "rr"])
     except SystemExit as e:
@@ -476,10 +572,17 @@ def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
 
     cam = plane_camera()
     import torch
+
     torch.manual_seed(0)
     model = Canonicalizer()
-    canon = store.build("fit-canon", version=1, kind="canon", params={"test": 1}, inputs={},
-                        work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}))
+    canon = store.build(
+        "fit-canon",
+        version=1,
+        kind="canon",
+        params={"test": 1},
+        inputs={},
+        work=lambda tmp, ctx: save(model, tmp, {"agentview": cam}),
+    )
     geometry = [{"c_ws": C_WS, "camera": cam.to_dict()}] * 2
     art = cache_features.run(store, demos, **dict(KW, c_ws=None, geometry=geometry, canon=canon))
     assert art.inputs["canon"] == canon.id
@@ -513,8 +616,18 @@ def test_consistent_recipe_on_a_real_rerender_is_evals_front_end(tmp_path):
     (td,) = D.load_demos(store, demos)
     cam = PlaneCamera.from_dict(cache_features.sim_geometry(td, 32)["camera"])
     canon = random_canon(store, cam)
-    art = cache_features.run(store, demos, backbone="tiny", rows_per_part=64, batch_size=8, progress=False,
-                             bench_batches=0, canon=canon, rerendered=rr, recipe="consistent")
+    art = cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        rows_per_part=64,
+        batch_size=8,
+        progress=False,
+        bench_batches=0,
+        canon=canon,
+        rerendered=rr,
+        recipe="consistent",
+    )
     r = FeatureReader(art.path)
     T = int(r.episodes["length"][0])
     assert len(r) == 2 * T and np.allclose(r.c_ws[0], cam.c_ws)

@@ -16,8 +16,18 @@ from savla_cli.heads_io import load_head
 from stages import cache_features, fit_head, import_demos
 
 C_WS = [0.0, 0.0, 0.9]
-TINY = {"depth": 1, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.0,
-        "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16, "groot_future_tokens": 2}
+TINY = {
+    "depth": 1,
+    "c0": 16,
+    "c1": 16,
+    "heads": 2,
+    "horizon": 4,
+    "ffn_mult": 1.0,
+    "groot_heads": 2,
+    "groot_head_dim": 8,
+    "groot_mlp_hidden": 16,
+    "groot_future_tokens": 2,
+}
 
 
 @pytest.fixture
@@ -26,8 +36,9 @@ def features(store, tmp_path):
     d.mkdir()
     demos = import_demos.run(store, [make_official_file(d / "a_demo.hdf5", demos=2, steps=6, seed=1)])
     geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}]
-    return cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
-                              progress=False, bench_batches=1)
+    return cache_features.run(
+        store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4, progress=False, bench_batches=1
+    )
 
 
 @pytest.mark.parametrize("kind", ["savla", "groot"])
@@ -75,8 +86,9 @@ def test_resumed_training_equals_uninterrupted(store, features, tmp_path):
     r = FeatureReader(features.path)
     cfg = fit_head.head_config(r, TINY)
     (tmp_path / "a").mkdir()
-    full = fit_head.train(r, "savla", cfg, fit_head.TrainConfig(steps=12, batch=4, save_every=4), tmp_path / "a",
-                          progress=False)
+    full = fit_head.train(
+        r, "savla", cfg, fit_head.TrainConfig(steps=12, batch=4, save_every=4), tmp_path / "a", progress=False
+    )
     out = tmp_path / "b"
     out.mkdir()
 
@@ -85,10 +97,18 @@ def test_resumed_training_equals_uninterrupted(store, features, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        fit_head.train(r, "savla", cfg, fit_head.TrainConfig(steps=12, batch=4, save_every=4), out, progress=False,
-                       on_step=interrupt)
-    resumed = fit_head.train(r, "savla", cfg, fit_head.TrainConfig(steps=12, batch=4, save_every=4), out,
-                             progress=False)
+        fit_head.train(
+            r,
+            "savla",
+            cfg,
+            fit_head.TrainConfig(steps=12, batch=4, save_every=4),
+            out,
+            progress=False,
+            on_step=interrupt,
+        )
+    resumed = fit_head.train(
+        r, "savla", cfg, fit_head.TrainConfig(steps=12, batch=4, save_every=4), out, progress=False
+    )
     assert resumed["state"]["step"] == 12
     assert torch.equal(_weights(full["head"]), _weights(resumed["head"]))
     # the loss-curve point of the interrupted window (steps 1-10: 1-8 before the step-8 resume
@@ -105,8 +125,9 @@ def _ddp_rank(rank: int, world: int, port: int, features_path: str, out: str) ->
     dist.init_process_group("gloo", rank=rank, world_size=world)
     r = FeatureReader(features_path)
     cfg = fit_head.head_config(r, TINY)
-    res = fit_head.train(r, "groot", cfg, fit_head.TrainConfig(steps=3, batch=2), None, rank=rank, world=world,
-                         progress=False)
+    res = fit_head.train(
+        r, "groot", cfg, fit_head.TrainConfig(steps=3, batch=2), None, rank=rank, world=world, progress=False
+    )
     torch.save(_weights(res["head"]), os.path.join(out, f"rank{rank}.pt"))
     dist.destroy_process_group()
 
@@ -133,17 +154,27 @@ def test_canonical_state_frame_undoes_the_row_rotation(store, tmp_path):
     d = tmp_path / "aug"
     d.mkdir()
     demos = import_demos.run(store, [make_official_file(d / "a_demo.hdf5", demos=1, steps=6, seed=4)])
-    feats = cache_features.run(store, demos, backbone="tiny", rows_per_part=8, batch_size=4, progress=False,
-                               bench_batches=1, augment_warped=1, seed=1,
-                               geometry=[{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}])
+    feats = cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        rows_per_part=8,
+        batch_size=4,
+        progress=False,
+        bench_batches=1,
+        augment_warped=1,
+        seed=1,
+        geometry=[{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}],
+    )
     r = FeatureReader(feats.path)
     r.rows["theta_hat"] = r.rows["theta"].astype(np.float32)  # a perfect canonicalizer
     norm = fit_head.fit_normalizer(r, "groot")
     canon = fit_head.TrainingData(r, "groot", norm, canonical_frame=True)
     plain = fit_head.TrainingData(r, "groot", norm, canonical_frame=False)
     copies = np.flatnonzero(r.rows["copy"] == 1)
-    originals = np.array([np.flatnonzero((r.rows["copy"] == 0) & (r.rows["step"] == r.rows["step"][i]))[0]
-                          for i in copies])
+    originals = np.array(
+        [np.flatnonzero((r.rows["copy"] == 0) & (r.rows["step"] == r.rows["step"][i]))[0] for i in copies]
+    )
     assert np.abs(r.rows["theta"][copies]).min() > 0
     a, b = canon.batch(copies, 4), plain.batch(originals, 4)
     for k in ("s_vec", "s_sca", "a_vec", "a_sca"):
@@ -153,18 +184,30 @@ def test_canonical_state_frame_undoes_the_row_rotation(store, tmp_path):
 
 # --- validation on held-out demos --------------------------------------------------------------
 
+
 @pytest.fixture
 def two_task_features(store, tmp_path):
     """Task 0 with 4 demos, task 1 with a single demo (which cannot be held out)."""
     d = tmp_path / "two"
     d.mkdir()
-    files = [make_official_file(d / "a_demo.hdf5", demos=4, steps=6, seed=1),
-             make_official_file(d / "b_demo.hdf5", demos=1, steps=6, seed=2,
-                                language="pick up the ketchup and place it in the basket")]
+    files = [
+        make_official_file(d / "a_demo.hdf5", demos=4, steps=6, seed=1),
+        make_official_file(
+            d / "b_demo.hdf5", demos=1, steps=6, seed=2, language="pick up the ketchup and place it in the basket"
+        ),
+    ]
     demos = import_demos.run(store, files)
     geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}] * 2
-    return cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=16, batch_size=8,
-                              progress=False, bench_batches=1)
+    return cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        geometry=geometry,
+        rows_per_part=16,
+        batch_size=8,
+        progress=False,
+        bench_batches=1,
+    )
 
 
 def test_holdout_is_seeded_per_task_and_separates_rows(two_task_features):
@@ -182,8 +225,9 @@ def test_holdout_is_seeded_per_task_and_separates_rows(two_task_features):
 
 
 def test_validation_curve_is_logged_plotted_and_changes_the_id(store, two_task_features):
-    tc = fit_head.TrainConfig(steps=10, batch=4, lr=3e-3, log_every=5, save_every=5, val_frac=0.3, val_every=4,
-                              val_frames=5)
+    tc = fit_head.TrainConfig(
+        steps=10, batch=4, lr=3e-3, log_every=5, save_every=5, val_frac=0.3, val_every=4, val_frames=5
+    )
     art = fit_head.run(store, two_task_features, head="groot", config=TINY, train_config=tc, progress=False)
     m = art.metrics
     assert [p["step"] for p in m["val_curve"]] == [0, 4, 8, 10]
@@ -197,8 +241,14 @@ def test_validation_curve_is_logged_plotted_and_changes_the_id(store, two_task_f
     assert meta["val_demos"] == held
     assert (art.path / "curves.png").stat().st_size > 0
     assert art.manifest["params"]["train"]["val_frac"] == 0.3
-    off = fit_head.run(store, two_task_features, head="groot", config=TINY, progress=False,
-                       train_config=fit_head.TrainConfig(steps=10, batch=4, lr=3e-3, log_every=5, save_every=5))
+    off = fit_head.run(
+        store,
+        two_task_features,
+        head="groot",
+        config=TINY,
+        progress=False,
+        train_config=fit_head.TrainConfig(steps=10, batch=4, lr=3e-3, log_every=5, save_every=5),
+    )
     assert off.id != art.id and "val_frac" not in off.manifest["params"]["train"]  # the id of a run before validation
     assert "val_curve" not in off.metrics and not (off.path / "curves.png").exists()
 
@@ -218,8 +268,9 @@ def test_validation_error_matches_a_direct_computation(two_task_features):
     a_vec, a_sca = head.sample(b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], noise=v.noise)
     from savla_cli.geometry import untyped_action
 
-    pred = untyped_action(data.norm.invert("a_vec", a_vec.double()).numpy(),
-                          data.norm.invert("a_sca", a_sca.double()).numpy())
+    pred = untyped_action(
+        data.norm.invert("a_vec", a_vec.double()).numpy(), data.norm.invert("a_sca", a_sca.double()).numpy()
+    )
     m = b["a_mask"]
     want = np.abs(pred - b["a_raw"])[m].mean()
     assert res["state"]["val_curve"][-1]["val_err"] == pytest.approx(want, rel=1e-6)
@@ -256,12 +307,19 @@ def test_validation_leaves_training_unchanged_apart_from_the_split(two_task_feat
     val_every 1 equal those with val_every 1000 (the same held-out split)."""
     r = FeatureReader(two_task_features.path)
     cfg = fit_head.head_config(r, TINY)
-    w = [_weights(fit_head.train(r, "groot", cfg, fit_head.TrainConfig(steps=4, batch=4, val_frac=0.3, val_every=e),
-                                 None, progress=False)["head"]) for e in (1, 1000)]
+    w = [
+        _weights(
+            fit_head.train(
+                r, "groot", cfg, fit_head.TrainConfig(steps=4, batch=4, val_frac=0.3, val_every=e), None, progress=False
+            )["head"]
+        )
+        for e in (1, 1000)
+    ]
     assert torch.equal(w[0], w[1])
 
 
 # --- loud failures -----------------------------------------------------------------------------
+
 
 def test_nan_loss_fails_in_one_line_and_stores_nothing(store, features):
     import h5py
@@ -271,8 +329,14 @@ def test_nan_loss_fails_in_one_line_and_stores_nothing(store, features):
     from savla_cli.errors import UserError
 
     with pytest.raises(UserError, match=r"the training loss became nan at step \d+ of 5") as e:
-        fit_head.run(store, features, head="savla", config=TINY, progress=False,
-                     train_config=fit_head.TrainConfig(steps=5, batch=4))
+        fit_head.run(
+            store,
+            features,
+            head="savla",
+            config=TINY,
+            progress=False,
+            train_config=fit_head.TrainConfig(steps=5, batch=4),
+        )
     assert "\n" not in e.value.message
     assert sorted(a.stage for a in store.artifacts()) == ["cache-features", "import-demos"]
     leftovers = [p for p in (store.root / "fit-head").rglob("*") if p.is_file() and not p.name.startswith(".lock")]
@@ -288,8 +352,10 @@ BAD_FLAGS = {
     "horizon 0": (["--horizon", "0"], "--horizon: 0 must be 1-256"),
     "horizon huge": (["--horizon", "100000"], "--horizon: 100000 must be 1-256"),
     "heads": (["--preset", "cpu", "--heads", "3"], r"--heads 3 must divide both --c0 \(128\) and --c1 \(128\)"),
-    "heads c1": (["--c0", "16", "--c1", "12", "--heads", "8"],
-                 r"--heads 8 must divide both --c0 \(16\) and --c1 \(12\)"),
+    "heads c1": (
+        ["--c0", "16", "--c1", "12", "--heads", "8"],
+        r"--heads 8 must divide both --c0 \(16\) and --c1 \(12\)",
+    ),
     "device foo": (["--device", "foo"], "--device: 'foo' must be cpu, cuda or cuda:<index>"),
     "val frac": (["--val-frac", "1"], r"--val-frac: 1.0 must be a fraction"),
     "dropout": (["--head", "groot", "--dropout", "1"], r"--dropout: 1.0 must be a probability in \[0, 1\)"),
@@ -321,11 +387,19 @@ def test_device_cuda_without_cuda_is_refused(store, features):
     from savla_cli.errors import UserError
 
     with pytest.raises(UserError, match="--device cuda: this machine has no CUDA device"):
-        fit_head.run(store, features, head="savla", config=TINY, device="cuda", progress=False,
-                     train_config=fit_head.TrainConfig(steps=1, batch=2))
+        fit_head.run(
+            store,
+            features,
+            head="savla",
+            config=TINY,
+            device="cuda",
+            progress=False,
+            train_config=fit_head.TrainConfig(steps=1, batch=2),
+        )
 
 
 # --- one reference-point path for training and evaluation -------------------------------------
+
 
 def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     """One frame's condition through the training data (TrainingData.batch) and through the
@@ -340,8 +414,17 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     path = make_official_file(d / "a_demo.hdf5", demos=2, steps=6, seed=3)
     demos = import_demos.run(store, [path])
     camera = plane_camera(16, C_WS)
-    feats = cache_features.run(store, demos, backbone="tiny", geometry=[{"c_ws": C_WS, "camera": camera.to_dict()}],
-                               rows_per_part=8, batch_size=4, progress=False, bench_batches=1, token_dtype="float32")
+    feats = cache_features.run(
+        store,
+        demos,
+        backbone="tiny",
+        geometry=[{"c_ws": C_WS, "camera": camera.to_dict()}],
+        rows_per_part=8,
+        batch_size=4,
+        progress=False,
+        bench_batches=1,
+        token_dtype="float32",
+    )
     r = FeatureReader(feats.path)
     row, theta = 5, 0.375  # exact in float32, as rows/theta_hat is stored
     r.rows["theta_hat"] = np.zeros(len(r), np.float32)
@@ -352,7 +435,7 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     torch.manual_seed(0)
     head = SavlaHead(fit_head.head_config(r, TINY))
     seen = {}
-    hook = lambda name: (lambda m, args: seen.__setitem__(name, args[0]))  # noqa: E731
+    hook = lambda name: lambda m, args: seen.__setitem__(name, args[0])  # noqa: E731
     head.cond_ln.register_forward_pre_hook(hook("c_sca"))
     head.cond_V.register_forward_pre_hook(hook("c_vec"))
     head.state_h.register_forward_pre_hook(hook("s_sca"))
@@ -367,8 +450,9 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
         tp, wr = (f[f"data/{demo}/obs/{k}"][t][::-1] for k in ("agentview_rgb", "eye_in_hand_rgb"))
     policy.act(np.ascontiguousarray(tp), np.ascontiguousarray(wr), r.rows["state_raw"][row], theta_true=theta)
     assert torch.equal(seen["c_vec"][..., 0], b["c_vec"])  # cond_V sees c_vec (B, N, 3, 1)
-    assert b["c_vec"].abs().sum() > 0 and not torch.equal(b["c_vec"], fit_head.TrainingData(
-        r, "savla", norm).batch(np.array([row - 1]), horizon=4)["c_vec"])  # theta moved these points
+    assert b["c_vec"].abs().sum() > 0 and not torch.equal(
+        b["c_vec"], fit_head.TrainingData(r, "savla", norm).batch(np.array([row - 1]), horizon=4)["c_vec"]
+    )  # theta moved these points
     assert torch.equal(seen["s_vec"].transpose(-1, -2), b["s_vec"]) and torch.equal(seen["s_sca"], b["s_sca"])
     assert seen["c_sca"].shape == b["c_sca"].shape and torch.allclose(seen["c_sca"], b["c_sca"], atol=1e-5)
 
@@ -378,8 +462,9 @@ def test_action_norm_rms_for_the_baseline(features):
     from savla_cli.normalize import Normalizer
 
     r = FeatureReader(features.path)
-    groot, rms, savla = (fit_head.fit_normalizer(r, k, action_norm=a) for k, a in
-                         (("groot", None), ("groot", "rms"), ("savla", None)))
+    groot, rms, savla = (
+        fit_head.fit_normalizer(r, k, action_norm=a) for k, a in (("groot", None), ("groot", "rms"), ("savla", None))
+    )
     np.testing.assert_array_equal(rms.scale["a_vec"], savla.scale["a_vec"])
     assert not rms.shift["a_vec"].any() and groot.shift["a_vec"].any()
     np.testing.assert_array_equal(rms.scale["s_vec"], groot.scale["s_vec"])  # states keep the baseline's rule
@@ -397,13 +482,16 @@ def test_action_norm_and_fair_preset_through_run(store, features):
     tc = fit_head.TrainConfig(steps=2, batch=2)
     base = fit_head.run(store, features, head="groot", config=TINY, train_config=tc, progress=False)
     rms = fit_head.run(store, features, head="groot", config=TINY, train_config=tc, progress=False, action_norm="rms")
-    same = fit_head.run(store, features, head="groot", config=TINY, train_config=tc, progress=False,
-                        action_norm="minmax")
+    same = fit_head.run(
+        store, features, head="groot", config=TINY, train_config=tc, progress=False, action_norm="minmax"
+    )
     assert rms.id != base.id and same.id == base.id and rms.manifest["params"]["action_norm"] == "rms"
     assert not load_head(rms.path)[2].shift["a_vec"].any() and rms.metrics["action_norm"] == "rms"
     tiny = {k: v for k, v in TINY.items() if k != "groot_head_dim"}
-    cpu, fair = (fit_head.run(store, features, head="groot", config={**PRESETS[p], **tiny}, train_config=tc,
-                              progress=False) for p in ("cpu", "cpu-fair"))
+    cpu, fair = (
+        fit_head.run(store, features, head="groot", config={**PRESETS[p], **tiny}, train_config=tc, progress=False)
+        for p in ("cpu", "cpu-fair")
+    )
     dim = lambda a: a.manifest["params"]["config"]["groot_head_dim"]  # noqa: E731
     assert dim(fair) > dim(cpu) and "match_scope" not in fair.manifest["params"]["config"]
     split = fair.metrics["param_split"]

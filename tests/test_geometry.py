@@ -14,8 +14,7 @@ def _rng(seed=0):
 
 def _is_rotation(R):
     I = np.eye(3)
-    return (np.abs(R @ np.swapaxes(R, -1, -2) - I).max() < TOL
-            and np.abs(np.linalg.det(R) - 1).max() < TOL)
+    return np.abs(R @ np.swapaxes(R, -1, -2) - I).max() < TOL and np.abs(np.linalg.det(R) - 1).max() < TOL
 
 
 def _aa_with_angles(rng, angles):
@@ -25,8 +24,7 @@ def _aa_with_angles(rng, angles):
 
 
 # Angles that stress the series and the pi branch.
-ANGLES = [0.0, 1e-12, 1e-8, 1e-5, 9.9e-5, 1.01e-4, 1e-3, 0.3, 1.0, 2.0, 3.0,
-          np.pi - 1e-3, np.pi - 1e-6, np.pi - 1e-9]
+ANGLES = [0.0, 1e-12, 1e-8, 1e-5, 9.9e-5, 1.01e-4, 1e-3, 0.3, 1.0, 2.0, 3.0, np.pi - 1e-3, np.pi - 1e-6, np.pi - 1e-9]
 
 
 def test_rz_direction_and_convention():
@@ -83,8 +81,7 @@ def test_quaternion_xyzw_round_trips():
     qz = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
     assert np.abs(G.quat_xyzw_to_matrix(qz) - G.rz(np.pi / 2)).max() < TOL
     aa = _aa_with_angles(rng, ANGLES)
-    assert np.abs(G.quat_xyzw_to_matrix(G.axis_angle_to_quat_xyzw(aa))
-                  - G.axis_angle_to_matrix(aa)).max() < TOL
+    assert np.abs(G.quat_xyzw_to_matrix(G.axis_angle_to_quat_xyzw(aa)) - G.axis_angle_to_matrix(aa)).max() < TOL
 
 
 def _random_states(rng, n):
@@ -153,7 +150,7 @@ def test_typed_features_co_rotate():
 def _expm(A, terms=40):
     """Matrix exponential by scaling and squaring of a Taylor series (independent reference)."""
     s = max(0, int(np.ceil(np.log2(max(np.abs(A).max(), 1e-300)))) + 1)
-    X = A / 2.0 ** s
+    X = A / 2.0**s
     E, term = np.eye(3), np.eye(3)
     for k in range(1, terms):
         term = term @ X / k
@@ -161,4 +158,3 @@ def _expm(A, terms=40):
     for _ in range(s):
         E = E @ E
     return E
-

@@ -15,8 +15,19 @@ from savla_cli.models.layers import EqAttention, EqBlock, EqFFN, EqNormModulatio
 
 torch.set_num_threads(1)
 
-CFG = HeadConfig(depth=2, c0=16, c1=16, heads=2, horizon=4, cond_dim=8, ffn_mult=2,
-                 groot_heads=2, groot_head_dim=8, groot_future_tokens=3, groot_mlp_hidden=16)
+CFG = HeadConfig(
+    depth=2,
+    c0=16,
+    c1=16,
+    heads=2,
+    horizon=4,
+    cond_dim=8,
+    ffn_mult=2,
+    groot_heads=2,
+    groot_head_dim=8,
+    groot_future_tokens=3,
+    groot_mlp_hidden=16,
+)
 B, N = 3, 5
 DTYPES = [torch.float64, torch.float32]
 HEAD_IN = ["1", "0", "0", "1", "0", "0", "1", "0"]  # z_vec z_sca tau s_vec s_sca c_sca c_vec c_mask
@@ -41,9 +52,16 @@ def _inputs(seed=0, cfg=CFG, mask=True):
         c_mask[0, -2:] = False  # sample 0 has two padded condition tokens
     c_vec = r(B, N, 3)
     c_vec[:, 0] = 0  # a wrist/language token: zero reference point
-    return dict(z_vec=r(B, cfg.horizon, 2, 3), z_sca=r(B, cfg.horizon, 1),
-                tau=torch.rand(B, generator=g, dtype=torch.float64), s_vec=r(B, 4, 3), s_sca=r(B, 2),
-                c_sca=r(B, N, cfg.cond_dim), c_vec=c_vec, c_mask=c_mask)
+    return dict(
+        z_vec=r(B, cfg.horizon, 2, 3),
+        z_sca=r(B, cfg.horizon, 1),
+        tau=torch.rand(B, generator=g, dtype=torch.float64),
+        s_vec=r(B, 4, 3),
+        s_sca=r(B, 2),
+        c_sca=r(B, N, cfg.cond_dim),
+        c_vec=c_vec,
+        c_mask=c_mask,
+    )
 
 
 def _head_args(x):
@@ -60,6 +78,7 @@ def _block_call(m, h, V, t, ch, cV, mask):
 
 # --- every layer -----------------------------------------------------------------------------
 
+
 def _layer_cases():
     g = torch.Generator().manual_seed(1)
     r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
@@ -70,16 +89,35 @@ def _layer_cases():
         "vn_linear": (VNLinear(C1, 7), _call, [V], ["1c"], ["1c"]),
         "vector_norms": (None, lambda m, V: vector_norms(V, 1e-6), [V], ["1c"], ["0"]),
         "norm_modulation": (EqNormModulation(C0, C1, 1e-6), _call, [h, V, t], ["0", "1c", "0"], ["0", "1c"]),
-        "self_attention": (EqAttention(C0, C1, 2), lambda m, h, V: m(h, V, m.keys_values(h, V)),
-                           [h, V], ["0", "1c"], ["0", "1c"]),
-        "cross_attention": (EqAttention(C0, C1, 2), lambda m, h, V, ch, cV, mask: m(
-            h, V, m.keys_values(ch, cV), mask), [h, V, ch, cV, mask], ["0", "1c", "0", "1c", "0"],
-            ["0", "1c"]),
+        "self_attention": (
+            EqAttention(C0, C1, 2),
+            lambda m, h, V: m(h, V, m.keys_values(h, V)),
+            [h, V],
+            ["0", "1c"],
+            ["0", "1c"],
+        ),
+        "cross_attention": (
+            EqAttention(C0, C1, 2),
+            lambda m, h, V, ch, cV, mask: m(h, V, m.keys_values(ch, cV), mask),
+            [h, V, ch, cV, mask],
+            ["0", "1c", "0", "1c", "0"],
+            ["0", "1c"],
+        ),
         "ffn": (EqFFN(C0, C1, 24, 24, 1e-6), _call, [h, V], ["0", "1c"], ["0", "1c"]),
-        "block_cross": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=True), _block_call,
-                        [h, V, t, ch, cV, mask], ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
-        "block_self": (EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=False), _block_call,
-                       [h, V, t, ch, cV, None], ["0", "1c", "0", "0", "1c", "0"], ["0", "1c"]),
+        "block_cross": (
+            EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=True),
+            _block_call,
+            [h, V, t, ch, cV, mask],
+            ["0", "1c", "0", "0", "1c", "0"],
+            ["0", "1c"],
+        ),
+        "block_self": (
+            EqBlock(C0, C1, 2, 24, 24, 1e-6, cross=False),
+            _block_call,
+            [h, V, t, ch, cV, None],
+            ["0", "1c", "0", "0", "1c", "0"],
+            ["0", "1c"],
+        ),
     }
 
 
@@ -94,6 +132,7 @@ def test_layer_equivariance(name, dtype):
 
 # --- the whole velocity field and the K-step sampler -----------------------------------------
 
+
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 def test_velocity_field_equivariance(dtype):
     head = _randomize(SavlaHead(CFG))
@@ -107,8 +146,10 @@ def test_sampler_equivariance(dtype):
     head = _randomize(SavlaHead(CFG))
     x = _inputs()
     g = torch.Generator().manual_seed(2)
-    noise = (torch.randn(B, CFG.horizon, 2, 3, generator=g, dtype=torch.float64),
-             torch.randn(B, CFG.horizon, 1, generator=g, dtype=torch.float64))
+    noise = (
+        torch.randn(B, CFG.horizon, 2, 3, generator=g, dtype=torch.float64),
+        torch.randn(B, CFG.horizon, 1, generator=g, dtype=torch.float64),
+    )
     args = [x["s_vec"], x["s_sca"], x["c_sca"], x["c_vec"], x["c_mask"], noise]
     call = lambda m, sv, ss, cs, cv, cm, n: m.sample(sv, ss, cs, cv, cm, noise=n, steps=4)
     err = equivariance_error(head, call, args, ["1", "0", "0", "1", "0", ("1", "0")], HEAD_OUT, dtype)
@@ -116,6 +157,7 @@ def test_sampler_equivariance(dtype):
 
 
 # --- the helper can fail ---------------------------------------------------------------------
+
 
 class _BrokenVectorGelu(nn.Module):
     """A deliberately wrong layer: GELU applied to raw vector components."""
@@ -147,6 +189,7 @@ def test_helper_rejects_zero_output():
 
 # --- non-degeneracy and masking (default initialisation, as training starts) -----------------
 
+
 @pytest.mark.parametrize("cls", [SavlaHead, GrootHead])
 def test_shapes_and_non_degeneracy(cls):
     torch.manual_seed(0)
@@ -157,8 +200,7 @@ def test_shapes_and_non_degeneracy(cls):
     assert v_vec.abs().max() > 1e-6 and v_sca.abs().max() > 1e-6
     g = torch.Generator().manual_seed(9)
     # perturbations are random: a constant shift of c_sca would be removed by its LayerNorm
-    moved = lambda k: head(*_head_args({**x, k: x[k] + 0.1 * torch.randn(
-        x[k].shape, generator=g, dtype=x[k].dtype)}))
+    moved = lambda k: head(*_head_args({**x, k: x[k] + 0.1 * torch.randn(x[k].shape, generator=g, dtype=x[k].dtype)}))
     diff = lambda y, i: (y[i] - (v_vec, v_sca)[i]).abs().max().item()
     assert diff(moved("s_vec"), 0) > 1e-6  # the vector output follows the state's vectors
     assert diff(moved("c_sca"), 1) > 1e-6  # the scalar output follows C^(0)
@@ -200,6 +242,7 @@ def test_masked_condition_token_has_no_influence(cls):
 
 
 # --- flow matching ---------------------------------------------------------------------------
+
 
 def test_tau_distribution_and_interpolant():
     g = torch.Generator().manual_seed(0)
@@ -251,6 +294,7 @@ def test_loss_trains_and_sample_is_reproducible(cls):
 
 
 # --- parameter budget (counted on the meta device: no memory) --------------------------------
+
 
 def test_paper_config_parameter_budget():
     """Sec. V: SAVLA 103.3 M, the budget-matched GR00T head 100.8 M."""

@@ -75,7 +75,9 @@ def test_import_lerobot_dataset_equals_the_original_demos(store, official_files,
                 f32 = lambda a: a.astype(np.float32).astype(np.float64)  # LeRobot stores float32
                 for k in ("ee_pos", "ee_ori", "gripper_states"):
                     assert np.array_equal(g[f"obs/{k}"][()], f32(w[f"obs/{k}"][()])), (d, k)
-                assert np.array_equal(g["obs/ee_states"][()], f32(np.concatenate([w["obs/ee_pos"], w["obs/ee_ori"]], 1)))
+                assert np.array_equal(
+                    g["obs/ee_states"][()], f32(np.concatenate([w["obs/ee_pos"], w["obs/ee_ori"]], 1))
+                )
                 assert np.array_equal(g["actions"][()], f32(w["actions"][()]))
                 assert ("obs/joint_states" in g) == (layout == "v2.1")  # only that dataset has joint positions
                 if layout == "v2.1":
@@ -109,8 +111,10 @@ def test_suite_keeps_its_tasks_and_other_instructions_import_without_a_scene(sto
     root = K.write_v21(tmp_path / "ds", eps)
     art = import_demos.run(store, [root])
     tasks = D.load_demos(store, art)
-    assert [(t.language, t.suite, t.task_index) for t in tasks] == [(SOUP, "libero_object", 0),
-                                                                   ("wave at the camera", None, None)]
+    assert [(t.language, t.suite, t.task_index) for t in tasks] == [
+        (SOUP, "libero_object", 0),
+        ("wave at the camera", None, None),
+    ]
     assert tasks[1].file.name == "wave_at_the_camera_demo.hdf5"
     only = import_demos.run(store, [root], lerobot=import_demos.LeRobotOptions(suite="libero_object"))
     assert only.metrics["demos"] == 3 and only.metrics["episodes_skipped"] == 1
@@ -149,27 +153,45 @@ def _nan_state(root):
 BAD_V21 = {
     "missing episodes": (lambda r: (r / "meta/episodes.jsonl").unlink(), r"meta/episodes\.jsonl: missing"),
     "missing tasks": (lambda r: (r / "meta/tasks.jsonl").unlink(), r"meta/tasks\.jsonl: missing"),
-    "missing video": (lambda r: (r / "videos/chunk-000/observation.images.image/episode_000001.mp4").unlink(),
-                      r"episode_000001\.mp4: missing \(the observation\.images\.image video of episode 1\)"),
-    "missing data": (lambda r: (r / "data/chunk-000/episode_000000.parquet").unlink(),
-                     r"episode_000000\.parquet: missing \(the data of episode 0\)"),
-    "length": (lambda r: _edit_jsonl(r / "meta/episodes.jsonl", lambda rows: rows[0].update(length=99)),
-               r"episode_000000\.parquet: holds 5 frames of episode 0, its meta says 99"),
-    "short video": (_short_video, r"episode_000001\.mp4: holds 3 frames of episode 1 \(observation\.images\.wrist_image\), "
-                                  r"its data 6"),
-    "version": (lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(codebase_version="v1.6")),
-                r"info\.json: codebase_version 'v1\.6' is not one savla reads"),
-    "state width": (lambda r: _edit_json(r / "meta/info.json", lambda d: d["features"][K.STATE].update(shape=[7])),
-                    r"^--state-key: feature 'observation\.state' of .* has shape \[7\], expected \[8\]"),
-    "no camera": (lambda r: _edit_json(r / "meta/info.json",
-                                       lambda d: d["features"].update(cam=d["features"].pop(K.IMAGE))),
-                  r"no third-person camera feature among .*; name it with --image-key \(features: cam, "),
-    "two tasks": (lambda r: _edit_jsonl(r / "meta/episodes.jsonl", lambda rows: rows[1].update(tasks=["a", "b"])),
-                  r"episode 1 has tasks \['a', 'b'\]; a LIBERO demo has exactly one instruction"),
+    "missing video": (
+        lambda r: (r / "videos/chunk-000/observation.images.image/episode_000001.mp4").unlink(),
+        r"episode_000001\.mp4: missing \(the observation\.images\.image video of episode 1\)",
+    ),
+    "missing data": (
+        lambda r: (r / "data/chunk-000/episode_000000.parquet").unlink(),
+        r"episode_000000\.parquet: missing \(the data of episode 0\)",
+    ),
+    "length": (
+        lambda r: _edit_jsonl(r / "meta/episodes.jsonl", lambda rows: rows[0].update(length=99)),
+        r"episode_000000\.parquet: holds 5 frames of episode 0, its meta says 99",
+    ),
+    "short video": (
+        _short_video,
+        r"episode_000001\.mp4: holds 3 frames of episode 1 \(observation\.images\.wrist_image\), "
+        r"its data 6",
+    ),
+    "version": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(codebase_version="v1.6")),
+        r"info\.json: codebase_version 'v1\.6' is not one savla reads",
+    ),
+    "state width": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d["features"][K.STATE].update(shape=[7])),
+        r"^--state-key: feature 'observation\.state' of .* has shape \[7\], expected \[8\]",
+    ),
+    "no camera": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d["features"].update(cam=d["features"].pop(K.IMAGE))),
+        r"no third-person camera feature among .*; name it with --image-key \(features: cam, ",
+    ),
+    "two tasks": (
+        lambda r: _edit_jsonl(r / "meta/episodes.jsonl", lambda rows: rows[1].update(tasks=["a", "b"])),
+        r"episode 1 has tasks \['a', 'b'\]; a LIBERO demo has exactly one instruction",
+    ),
     "nan state": (_nan_state, r"column 'observation\.state' has NaN or inf values"),
     "not json": (lambda r: (r / "meta/info.json").write_text("{"), r"meta/info\.json: is not JSON"),
-    "template": (lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(data_path="data/{shard}.parquet")),
-                 r"info\.json: data_path 'data/\{shard\}\.parquet' uses a field other than episode_chunk, episode_index"),
+    "template": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(data_path="data/{shard}.parquet")),
+        r"info\.json: data_path 'data/\{shard\}\.parquet' uses a field other than episode_chunk, episode_index",
+    ),
 }
 
 
@@ -197,7 +219,9 @@ def test_bad_v30_meta_and_flags(store, official_files, tmp_path):
     with pytest.raises(UserError, match=r"meta/tasks\.parquet: missing"):
         import_demos.run(store, [kit])
     (root / "videos/observation.images.image/chunk-000/file-001.mp4").unlink()
-    with pytest.raises(UserError, match=r"file-001\.mp4: missing \(the observation\.images\.image video of episode 2\)"):
+    with pytest.raises(
+        UserError, match=r"file-001\.mp4: missing \(the observation\.images\.image video of episode 2\)"
+    ):
         import_demos.run(store, [root])
     with pytest.raises(UserError, match=r"^--image-key: 'front' is no feature of"):
         import_demos.run(store, [root], lerobot=import_demos.LeRobotOptions(image_key="front"))

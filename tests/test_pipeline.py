@@ -12,26 +12,100 @@ import pytest
 from conftest import ok_cli as cli
 from savla_cli.store import Store
 
-TINY_HEAD = ["--preset", "cpu", "--depth", "1", "--c0", "16", "--c1", "16", "--heads", "2", "--horizon", "4",
-             "--steps", "6", "--batch", "4"]
+TINY_HEAD = [
+    "--preset",
+    "cpu",
+    "--depth",
+    "1",
+    "--c0",
+    "16",
+    "--c1",
+    "16",
+    "--heads",
+    "2",
+    "--horizon",
+    "4",
+    "--steps",
+    "6",
+    "--batch",
+    "4",
+]
 
 
 @pytest.mark.slow
 def test_pipeline_end_to_end_through_the_cli(tmp_path, capsys):
     dd = ["--data-dir", str(tmp_path / "data")]
-    cli(["collect", "--suite", "libero_object", "--tasks", "0", "--demos-per-task", "1", "--seed", "0",
-         "--name", "demos", *dd], capsys)
+    cli(
+        [
+            "collect",
+            "--suite",
+            "libero_object",
+            "--tasks",
+            "0",
+            "--demos-per-task",
+            "1",
+            "--seed",
+            "0",
+            "--name",
+            "demos",
+            *dd,
+        ],
+        capsys,
+    )
     cli(["subset", "--demos", "demos", "--fraction", "0.5", "--name", "half", *dd], capsys)
-    cli(["fit-canon", "--demos", "half", "--steps", "4", "--batch", "4", "--max-frames", "40", "--n-cal", "2",
-         "--n-eval", "1", "--name", "canon", *dd], capsys)
+    cli(
+        [
+            "fit-canon",
+            "--demos",
+            "half",
+            "--steps",
+            "4",
+            "--batch",
+            "4",
+            "--max-frames",
+            "40",
+            "--n-cal",
+            "2",
+            "--n-eval",
+            "1",
+            "--name",
+            "canon",
+            *dd,
+        ],
+        capsys,
+    )
     cli(["cache-features", "--demos", "half", "--backbone", "tiny", "--canon", "canon", "--name", "feats", *dd], capsys)
     for kind in ("savla", "groot"):
         cli(["fit-head", "--features", "feats", "--head", kind, *TINY_HEAD, "--name", kind, *dd], capsys)
     evals = []
     for kind, mode in (("savla", "learned"), ("savla", "oracle-view"), ("groot", "learned")):
-        out = cli(["eval", "--head", kind, "--suite", "libero_object", "--tasks", "0", "--rotations", "0,30",
-                   "--episodes-per-angle", "1", "--canon-mode", mode, "--max-steps", "8", "--n-exec", "4",
-                   "--videos", "1", "--name", f"eval-{kind}-{mode}", *dd], capsys)
+        out = cli(
+            [
+                "eval",
+                "--head",
+                kind,
+                "--suite",
+                "libero_object",
+                "--tasks",
+                "0",
+                "--rotations",
+                "0,30",
+                "--episodes-per-angle",
+                "1",
+                "--canon-mode",
+                mode,
+                "--max-steps",
+                "8",
+                "--n-exec",
+                "4",
+                "--videos",
+                "1",
+                "--name",
+                f"eval-{kind}-{mode}",
+                *dd,
+            ],
+            capsys,
+        )
         assert "mean over -30..30" in out
         evals.append(f"eval-{kind}-{mode}")
     out = cli(["report", *evals, "--name", "report", *dd], capsys)
@@ -58,8 +132,10 @@ def test_pipeline_end_to_end_through_the_cli(tmp_path, capsys):
         assert [r["angle"] for r in lines] == [0.0, 30.0] and all(r["steps"] <= 8 for r in lines)
         assert (ev.path / "success_vs_angle.png").stat().st_size > 0
         assert len(list((ev.path / "videos").glob("*.mp4"))) == 1
-    oracle = [json.loads(x) for x in (store.get(refs["eval-savla-oracle-view"]).path / "episodes.jsonl")
-              .read_text().splitlines()]
+    oracle = [
+        json.loads(x)
+        for x in (store.get(refs["eval-savla-oracle-view"]).path / "episodes.jsonl").read_text().splitlines()
+    ]
     assert [r["theta_hat_deg_first"] for r in oracle] == pytest.approx([0.0, 30.0])  # the oracle's angle
     rep = store.get(refs["report"])
     assert len(rep.metrics["rows"]) == 3 and (rep.path / "report.md").is_file()

@@ -57,8 +57,10 @@ def test_bad_plans_give_one_line(tmp_path, capsys):
     assert "KEY=VALUE" in _cli_error(["plan", str(SPATIAL), "--set", "demos", "--dry-run"], capsys)
     assert "no plan file" in _cli_error(["plan", str(tmp_path / "none.toml"), "--dry-run"], capsys)
     bad = tmp_path / "bad.toml"
-    bad.write_text('[plan]\nname = "p"\n[scales.s]\nk = 1\n[[steps]]\nid = "a"\nrun = "subset --demos @b"\n'
-                   '[[steps]]\nid = "b"\nrun = "ls"\n')
+    bad.write_text(
+        '[plan]\nname = "p"\n[scales.s]\nk = 1\n[[steps]]\nid = "a"\nrun = "subset --demos @b"\n'
+        '[[steps]]\nid = "b"\nrun = "ls"\n'
+    )
     assert "not an earlier step" in _cli_error(["plan", str(bad), "--dry-run"], capsys)
     bad.write_text('[plan]\nname = "p"\n[scales.s]\nk = 1\n[[steps]]\nid = "a"\nrun = "ls {missing}"\n')
     assert "{missing}" in _cli_error(["plan", str(bad), "--dry-run"], capsys)
@@ -76,7 +78,7 @@ frac = 0.25
 frac_b = {fraction_b}
 [[steps]]
 id = "demos"
-run = "import-demos {' '.join(str(f) for f in files)}"
+run = "import-demos {" ".join(str(f) for f in files)}"
 [[steps]]
 id = "sub-a"
 run = "subset --demos @demos --fraction {{frac}}"
@@ -102,8 +104,12 @@ def test_plan_runs_resumes_and_stops_on_a_failing_step(tmp_path, official_files,
     assert state["sub-a"]["artifact"] == sub_a.id
     assert (data / "plans" / "tiny-one" / "logs" / "sub-b.log").read_text()
     # a rerun starts no process: every step is recorded as done with the same command
-    proc = subprocess.run([sys.executable, "-m", "savla_cli", "plan", str(plan), "--data-dir", str(data)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "savla_cli", "plan", str(plan), "--data-dir", str(data)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.count("done before") == 3
     # a knob changed by --set reruns only the step it reaches
@@ -207,9 +213,11 @@ def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
 
     marker = f"savla-plan-test-{os.getpid()}"
     plan = _tiny_plan(tmp_path, official_files)
-    driver = (f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
-              f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), "
-              f"program=[sys.executable, '-c', 'import time; time.sleep(120)', {marker!r}]).run()")
+    driver = (
+        f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
+        f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), "
+        f"program=[sys.executable, '-c', 'import time; time.sleep(120)', {marker!r}]).run()"
+    )
     runner = subprocess.Popen([sys.executable, "-c", driver], cwd=ROOT)
     try:
         deadline = time.time() + 60

@@ -16,8 +16,15 @@ def _build(store: Store, *, simulator_dependent: bool, value: int = 1):
         (tmp / "x.txt").write_text(str(value))
         return {"value": value}
 
-    return store.build("demo-stage", version=1, kind="demo", params={"value": value}, inputs={}, work=work,
-                       simulator_dependent=simulator_dependent)
+    return store.build(
+        "demo-stage",
+        version=1,
+        kind="demo",
+        params={"value": value},
+        inputs={},
+        work=work,
+        simulator_dependent=simulator_dependent,
+    )
 
 
 def test_versions_are_read_from_the_installed_distributions():

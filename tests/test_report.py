@@ -45,12 +45,18 @@ def test_shards_merge_and_a_shard_with_the_unsharded_eval_is_refused(kit, capsys
 
 def test_an_allowed_frontend_mismatch_shows_in_the_label(kit):
     store, k = kit
-    fe = {"train": {"text": "canonical views through canonicalizer canon-a (features abc)"},
-          "eval": {"text": "--canon-mode none feeds raw views"}, "relation": "mismatch", "mismatch_allowed": True}
+    fe = {
+        "train": {"text": "canonical views through canonicalizer canon-a (features abc)"},
+        "eval": {"text": "--canon-mode none feeds raw views"},
+        "relation": "mismatch",
+        "mismatch_allowed": True,
+    }
     ev = fake_eval(store, k["groot-a"], frontend=fe)
     (row,) = report.merge(store, [ev])
-    assert row["label"] == ("GR00T N1.5 [front-end mismatch allowed: trained on canonical views through canonicalizer "
-                            "canon-a; --canon-mode none feeds raw views]")
+    assert row["label"] == (
+        "GR00T N1.5 [front-end mismatch allowed: trained on canonical views through canonicalizer "
+        "canon-a; --canon-mode none feeds raw views]"
+    )
     assert row["info"]["frontend"]["relation"] == "mismatch"
     ok = fake_eval(store, k["groot-raw"], frontend=dict(fe, relation="matched", mismatch_allowed=False))
     assert report.merge(store, [ok])[0]["label"] == "GR00T N1.5"
@@ -62,25 +68,45 @@ def test_screening_picks_the_best_checkpoint_later_on_ties_and_checks_the_report
     screen_inits = (40, 41)
     one = lambda r: r["init"] == 40 and r["angle"] == 0  # noqa: E731  1 of 4
     two = lambda r: r["init"] == 40  # noqa: E731  2 of 4
-    ck1 = fake_eval(store, head, checkpoint=1, inits=screen_inits, canon_mode="learned", canon=k["canon-a"],
-                    successes=one, name="scr-1")
-    final = fake_eval(store, head, inits=screen_inits, canon_mode="learned", canon=k["canon-a"], successes=one,
-                      name="scr-final")
+    ck1 = fake_eval(
+        store,
+        head,
+        checkpoint=1,
+        inits=screen_inits,
+        canon_mode="learned",
+        canon=k["canon-a"],
+        successes=one,
+        name="scr-1",
+    )
+    final = fake_eval(
+        store, head, inits=screen_inits, canon_mode="learned", canon=k["canon-a"], successes=one, name="scr-final"
+    )
     reported = fake_eval(store, head, inits=(0, 1), canon_mode="learned", canon=k["canon-a"], name="rep-final")
     dd = ["--data-dir", str(store.root)]
-    out = ok_cli(["report", "rep-final", "--screening", "scr-1", "--screening", "scr-final", "--name", "rep", *dd],
-                 capsys)
+    out = ok_cli(
+        ["report", "rep-final", "--screening", "scr-1", "--screening", "scr-final", "--name", "rep", *dd], capsys
+    )
     assert "screening: head" in out and "-> step 2 (step 1: 1/4, step 2: 1/4" in out  # a tie: the later step
     rep = store.resolve("rep")
     data = json.loads((rep.path / "report.json").read_text())
     (s,) = data["screening"].values()
     assert s["chosen_step"] == 2 and s["chosen_checkpoint"] is None and s["init_states"] == [40, 41]
     assert [c["step"] for c in s["candidates"]] == [1, 2] and "ties go to the later step" in s["rule"]
-    assert rep.params["screening"] == sorted([ck1.id, final.id]) and "Checkpoint screening" in \
-        (rep.path / "report.md").read_text()
+    assert (
+        rep.params["screening"] == sorted([ck1.id, final.id])
+        and "Checkpoint screening" in (rep.path / "report.md").read_text()
+    )
     # a better early checkpoint wins; the final-weights eval then contradicts the choice
-    ck1b = fake_eval(store, head, checkpoint=1, inits=screen_inits, canon_mode="learned", canon=k["canon-a"],
-                     successes=two, tag="better")
+    ck1b = fake_eval(
+        store,
+        head,
+        checkpoint=1,
+        inits=screen_inits,
+        canon_mode="learned",
+        canon=k["canon-a"],
+        successes=two,
+        tag="better",
+    )
     with pytest.raises(UserError, match=r"runs head .* at step 2, but screening chose step 1 \(2/4\)"):
         report.run(store, [reported], screening=[ck1b, final])
     rep1 = fake_eval(store, head, checkpoint=1, inits=(0, 1), canon_mode="learned", canon=k["canon-a"])

@@ -47,6 +47,7 @@ def _edit(fn):
         with h5py.File(path, "r+") as f:
             fn(f)
         return path
+
     return make
 
 
@@ -54,6 +55,7 @@ def _replace(key, value):
     def fn(f):
         del f[key]
         f[key] = value
+
     return fn
 
 
@@ -61,6 +63,7 @@ def _raw(content: bytes):
     def make(path: Path) -> Path:
         path.write_bytes(content)
         return path
+
     return make
 
 
@@ -84,8 +87,9 @@ MALFORMED = {
     "no demos": _edit(lambda f: [f["data"].move(k, "x" + k) for k in list(f["data"].keys())]),
     "demo is a dataset": _edit(_replace("data/demo_0", np.zeros(3))),
     "no actions": _edit(lambda f: f.__delitem__("data/demo_0/actions")),
-    "actions is a group": _edit(lambda f: (f.__delitem__("data/demo_0/actions"),
-                                           f.create_group("data/demo_0/actions"))),
+    "actions is a group": _edit(
+        lambda f: (f.__delitem__("data/demo_0/actions"), f.create_group("data/demo_0/actions"))
+    ),
     "actions as strings": _edit(_replace("data/demo_0/actions", np.array([b"a", b"b", b"c", b"d"]))),
     "actions 1-d": _edit(_replace("data/demo_0/actions", np.zeros(4))),
     "actions 3 wide": _edit(_replace("data/demo_0/actions", np.zeros((4, 3)))),
@@ -234,8 +238,13 @@ else:
 
 def _kill_at_random(code: str, delay: float) -> int:
     """Start `code` in a fresh interpreter, SIGKILL it `delay` s after it says "go"; its return code."""
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                         text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    p = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     try:
         assert p.stdout.readline().strip() == "go"
         time.sleep(delay)
@@ -264,8 +273,14 @@ def test_import_demos_killed_at_random_points_leaves_a_sound_store(tmp_path, cap
     src = make_official_file(tmp_path / "big_demo.hdf5", demos=4, steps=60, size=64, seed=seed)
     data = tmp_path / "data"
     first = import_demos.run(Store(data), [src])  # a complete artifact that every --force rerun swaps out
-    code = _CHILD.format(root=str(Path(__file__).parents[1]), tests=str(Path(__file__).parent), data=str(data),
-                         kind="import", src=str(src), feats="")
+    code = _CHILD.format(
+        root=str(Path(__file__).parents[1]),
+        tests=str(Path(__file__).parent),
+        data=str(data),
+        kind="import",
+        src=str(src),
+        feats="",
+    )
     rng = np.random.default_rng(seed)
     for delay in rng.uniform(0.0, 0.4, 3):
         _kill_at_random(code, float(delay))
@@ -289,10 +304,17 @@ def test_fit_head_killed_at_random_points_resumes_to_a_sound_artifact(tmp_path, 
     store = Store(data)
     demos = import_demos.run(store, [make_official_file(tmp_path / "a_demo.hdf5", demos=2, steps=6, seed=1)])
     geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}]
-    feats = cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
-                               progress=False, bench_batches=1)
-    code = _CHILD.format(root=str(Path(__file__).parents[1]), tests=str(Path(__file__).parent), data=str(data),
-                         kind="head", src="", feats=feats.id)
+    feats = cache_features.run(
+        store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4, progress=False, bench_batches=1
+    )
+    code = _CHILD.format(
+        root=str(Path(__file__).parents[1]),
+        tests=str(Path(__file__).parent),
+        data=str(data),
+        kind="head",
+        src="",
+        feats=feats.id,
+    )
     delay = float(np.random.default_rng(seed).uniform(0.2, 2.5))
     _kill_at_random(code, delay)
     code_v, err = run_cli(["verify", "--data-dir", str(data)], capsys)

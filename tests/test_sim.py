@@ -166,8 +166,9 @@ def test_state_and_action_transforms_round_trip_and_commute_with_stepping(object
     RotatedScene(env, 0.0)
 
 
-@pytest.mark.parametrize("suite,task", [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8),
-                                        ("libero_spatial", 4)])  # 4: the bowl in the open drawer
+@pytest.mark.parametrize(
+    "suite,task", [("libero_object", 0), ("libero_spatial", 0), ("libero_goal", 8), ("libero_spatial", 4)]
+)  # 4: the bowl in the open drawer
 def test_scripted_episode_succeeds_by_the_env_check(suite, task):
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import ScriptedExpert

@@ -35,14 +35,24 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
         env.close()
 
 
-@pytest.mark.parametrize("suite,task,attempt,skills", [
-    ("libero_goal", 0, 0, ["open_drawer"]),  # open the middle drawer of the cabinet
-    ("libero_goal", 3, 0, ["open_drawer", "pick_place"]),  # open the top drawer and put the bowl inside
-    pytest.param("libero_goal", 5, 0, ["push"], marks=pytest.mark.xfail(
-        reason="push the plate to the front of the stove: the plate slips out of the rim pinch", run=False)),
-    ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
-    ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
-])
+@pytest.mark.parametrize(
+    "suite,task,attempt,skills",
+    [
+        ("libero_goal", 0, 0, ["open_drawer"]),  # open the middle drawer of the cabinet
+        ("libero_goal", 3, 0, ["open_drawer", "pick_place"]),  # open the top drawer and put the bowl inside
+        pytest.param(
+            "libero_goal",
+            5,
+            0,
+            ["push"],
+            marks=pytest.mark.xfail(
+                reason="push the plate to the front of the stove: the plate slips out of the rim pinch", run=False
+            ),
+        ),
+        ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
+        ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
+    ],
+)
 def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
     ep, stages, success = _rollout(suite, task, attempt=attempt)
     assert [s.skill for s in stages] == skills
@@ -50,11 +60,14 @@ def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
     assert ep.actions.shape == (ep.steps, 7) and ep.states.shape[0] == ep.steps
 
 
-@pytest.mark.parametrize("suite,task,steps,action_sum", [
-    # recorded with the single pick-and-place expert before the skills were split out
-    ("libero_object", 0, 119, [15.782197, 16.807634, -7.491261, 0.454018, 0.548269, -0.050691, 29.0]),
-    ("libero_spatial", 4, 311, [10.934824, 17.816334, -24.579383, -1.029863, -2.582019, 13.060893, 3.0]),
-])
+@pytest.mark.parametrize(
+    "suite,task,steps,action_sum",
+    [
+        # recorded with the single pick-and-place expert before the skills were split out
+        ("libero_object", 0, 119, [15.782197, 16.807634, -7.491261, 0.454018, 0.548269, -0.050691, 29.0]),
+        ("libero_spatial", 4, 311, [10.934824, 17.816334, -24.579383, -1.029863, -2.582019, 13.060893, 3.0]),
+    ],
+)
 def test_pick_place_demos_are_unchanged(suite, task, steps, action_sum):
     ep, stages, _ = _rollout(suite, task, attempt=0)
     assert [s.skill for s in stages] == ["pick_place"]

@@ -19,8 +19,18 @@ from savla_cli.store import sha256_file
 from stages import cache_features, collect, evaluate, fit_canon, fit_head, import_demos, report, rerender, subset
 
 C_WS = [0.0, 0.0, 0.9]
-TINY = {"depth": 1, "c0": 16, "c1": 16, "heads": 2, "horizon": 4, "ffn_mult": 1.0,
-        "groot_heads": 2, "groot_head_dim": 8, "groot_mlp_hidden": 16, "groot_future_tokens": 2}
+TINY = {
+    "depth": 1,
+    "c0": 16,
+    "c1": 16,
+    "heads": 2,
+    "horizon": 4,
+    "ffn_mult": 1.0,
+    "groot_heads": 2,
+    "groot_head_dim": 8,
+    "groot_mlp_hidden": 16,
+    "groot_future_tokens": 2,
+}
 
 
 class Captured(Exception):
@@ -52,8 +62,9 @@ def fake_head(store, kind: str = "savla", horizon: int = 4):
             (d / "head.json").write_text(json.dumps(meta))
         return {}
 
-    return store.build("fit-head", version=1, kind="head", params={"head": kind, "test": "stage-params"},
-                       inputs={}, work=work)
+    return store.build(
+        "fit-head", version=1, kind="head", params={"head": kind, "test": "stage-params"}, inputs={}, work=work
+    )
 
 
 @pytest.fixture(scope="module")
@@ -64,27 +75,71 @@ def kit(tmp_path_factory):
     root = tmp_path_factory.mktemp("stage-params")
     store = Store(root / "data")
     (root / "official").mkdir()
-    files = [make_official_file(root / "official" / "b_demo.hdf5", demos=2, steps=6, size=32, seed=1),
-             make_official_file(root / "official" / "a_demo.hdf5", demos=3, steps=5, size=32, seed=2,
-                                language="pick up the ketchup and place it in the basket")]
+    files = [
+        make_official_file(root / "official" / "b_demo.hdf5", demos=2, steps=6, size=32, seed=1),
+        make_official_file(
+            root / "official" / "a_demo.hdf5",
+            demos=3,
+            steps=5,
+            size=32,
+            seed=2,
+            language="pick up the ketchup and place it in the basket",
+        ),
+    ]
     demos = import_demos.run(store, files[:1])
     geometry = [{"c_ws": C_WS, "camera": plane_camera(32, C_WS).to_dict()}]
-    feats = cache_features.run(store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4,
-                               progress=False, bench_batches=1)
-    return {"store": store, "files": files, "demos": demos, "geometry": geometry, "feats": feats,
-            "canon": random_canon(store, plane_camera(), 0, "canon-a"), "head": fake_head(store)}
+    feats = cache_features.run(
+        store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4, progress=False, bench_batches=1
+    )
+    return {
+        "store": store,
+        "files": files,
+        "demos": demos,
+        "geometry": geometry,
+        "feats": feats,
+        "canon": random_canon(store, plane_camera(), 0, "canon-a"),
+        "head": fake_head(store),
+    }
 
 
 # ------------------------------------------------------------------ collect
 
 COLLECT = [
-    (dict(suite="libero_object", tasks=[3], demos_per_task=1),
-     {"suite": "libero_object", "tasks": [3], "demos_per_task": 1, "seed": 0, "image_size": 128,
-      "layout_radius": 0.03, "max_attempts_per_demo": 3.0, "expert": "pick-place-v2"}),
-    (dict(suite="libero_object", tasks=[3, 0], demos_per_task=5, seed=7, image_size=32, radius=0.05,
-          max_attempts_per_demo=2.5, workers=2),  # workers: not hashed
-     {"suite": "libero_object", "tasks": [3, 0], "demos_per_task": 5, "seed": 7, "image_size": 32,
-      "layout_radius": 0.05, "max_attempts_per_demo": 2.5, "expert": "pick-place-v2"}),
+    (
+        dict(suite="libero_object", tasks=[3], demos_per_task=1),
+        {
+            "suite": "libero_object",
+            "tasks": [3],
+            "demos_per_task": 1,
+            "seed": 0,
+            "image_size": 128,
+            "layout_radius": 0.03,
+            "max_attempts_per_demo": 3.0,
+            "expert": "pick-place-v2",
+        },
+    ),
+    (
+        dict(
+            suite="libero_object",
+            tasks=[3, 0],
+            demos_per_task=5,
+            seed=7,
+            image_size=32,
+            radius=0.05,
+            max_attempts_per_demo=2.5,
+            workers=2,
+        ),  # workers: not hashed
+        {
+            "suite": "libero_object",
+            "tasks": [3, 0],
+            "demos_per_task": 5,
+            "seed": 7,
+            "image_size": 32,
+            "layout_radius": 0.05,
+            "max_attempts_per_demo": 2.5,
+            "expert": "pick-place-v2",
+        },
+    ),
 ]
 
 
@@ -98,8 +153,10 @@ def test_collect_params(kit, monkeypatch, kw, want):
 
 RERENDER = [
     (dict(rotations=[-30, 0, 30.0]), {"rotations_deg": [-30.0, 0.0, 30.0], "camera": "agentview"}),
-    (dict(rotations=[0.0, 20.0], random_deg=30, seed=3),  # random_deg: rotations are ignored
-     {"rotations_deg": [], "random_deg": 30.0, "seed": 3, "camera": "agentview"}),
+    (
+        dict(rotations=[0.0, 20.0], random_deg=30, seed=3),  # random_deg: rotations are ignored
+        {"rotations_deg": [], "random_deg": 30.0, "seed": 3, "camera": "agentview"},
+    ),
 ]
 
 
@@ -111,9 +168,11 @@ def test_rerender_params(kit, monkeypatch, kw, want):
 
 # ------------------------------------------------------------------ subset
 
-SUBSET = [(dict(fraction=0.1), {"fraction": 0.1, "seed": 0}),
-          (dict(fraction=0.25, seed=2), {"fraction": 0.25, "seed": 2}),
-          (dict(fraction=1), {"fraction": 1, "seed": 0})]
+SUBSET = [
+    (dict(fraction=0.1), {"fraction": 0.1, "seed": 0}),
+    (dict(fraction=0.25, seed=2), {"fraction": 0.25, "seed": 2}),
+    (dict(fraction=1), {"fraction": 1, "seed": 0}),
+]
 
 
 @pytest.mark.parametrize("kw,want", SUBSET)
@@ -124,15 +183,21 @@ def test_subset_params(kit, monkeypatch, kw, want):
 
 # ------------------------------------------------------------------ import-demos (HDF5 files)
 
+
 def test_import_demos_params(kit, monkeypatch):
     files = kit["files"]
     c = built(kit["store"], monkeypatch, import_demos.run, files)  # b, a: sorted by file name
-    want = {"files": [{"name": "a_demo.hdf5", "sha256": sha256_file(files[1])},
-                      {"name": "b_demo.hdf5", "sha256": sha256_file(files[0])}]}
+    want = {
+        "files": [
+            {"name": "a_demo.hdf5", "sha256": sha256_file(files[1])},
+            {"name": "b_demo.hdf5", "sha256": sha256_file(files[0])},
+        ]
+    }
     assert (c.stage, c.version, c.params, c.inputs) == ("import-demos", 2, want, [])
 
 
 # ------------------------------------------------------------------ cache-features
+
 
 def _tiny_params():
     from savla_cli.backbones import get_backbone
@@ -141,35 +206,64 @@ def _tiny_params():
 
 
 def _features_want(**extra) -> dict:
-    return {"backbone": "tiny", "token_dtype": "float16", "geometry": [{"c_ws": C_WS, "camera": "CAMERA"}],
-            "augment_warped": 0, "augment_deg": None, "seed": None, "rows_per_part": 512, **extra}
+    return {
+        "backbone": "tiny",
+        "token_dtype": "float16",
+        "geometry": [{"c_ws": C_WS, "camera": "CAMERA"}],
+        "augment_warped": 0,
+        "augment_deg": None,
+        "seed": None,
+        "rows_per_part": 512,
+        **extra,
+    }
 
 
 FEATURES = [
     (dict(), _features_want()),
-    (dict(token_dtype="float32", batch_size=3, rows_per_part=8, augment_warped=2, augment_deg=20.0, seed=5,
-          threads=1, bench_batches=0, progress=False),  # batch_size, threads, bench_batches, progress: not hashed
-     _features_want(token_dtype="float32", rows_per_part=8, augment_warped=2, augment_deg=20.0, seed=5)),
-    (dict(seed=5, augment_deg=10.0),  # seed and angle range only count with augmented copies
-     _features_want()),
+    (
+        dict(
+            token_dtype="float32",
+            batch_size=3,
+            rows_per_part=8,
+            augment_warped=2,
+            augment_deg=20.0,
+            seed=5,
+            threads=1,
+            bench_batches=0,
+            progress=False,
+        ),  # batch_size, threads, bench_batches, progress: not hashed
+        _features_want(token_dtype="float32", rows_per_part=8, augment_warped=2, augment_deg=20.0, seed=5),
+    ),
+    (
+        dict(seed=5, augment_deg=10.0),  # seed and angle range only count with augmented copies
+        _features_want(),
+    ),
 ]
 
 
 def _features_check(kit, params: dict, want: dict) -> None:
     cam = kit["geometry"][0]["camera"]
-    want = dict(want, backbone_params=_tiny_params(),
-                geometry=[dict(g, camera=cam) for g in want["geometry"]])
+    want = dict(want, backbone_params=_tiny_params(), geometry=[dict(g, camera=cam) for g in want["geometry"]])
     assert params == json.loads(json.dumps(want))
 
 
 @pytest.mark.parametrize("kw,want", FEATURES)
 def test_cache_features_params(kit, monkeypatch, kw, want):
-    c = built(kit["store"], monkeypatch, cache_features.run, kit["demos"], backbone="tiny",
-              geometry=kit["geometry"], **kw)
+    c = built(
+        kit["store"], monkeypatch, cache_features.run, kit["demos"], backbone="tiny", geometry=kit["geometry"], **kw
+    )
     assert (c.stage, c.version, c.inputs) == ("cache-features", 1, ["demos"])
     _features_check(kit, c.params, want)
-    c = built(kit["store"], monkeypatch, cache_features.run, kit["demos"], backbone="tiny",
-              geometry=kit["geometry"], canon=kit["canon"], **kw)
+    c = built(
+        kit["store"],
+        monkeypatch,
+        cache_features.run,
+        kit["demos"],
+        backbone="tiny",
+        geometry=kit["geometry"],
+        canon=kit["canon"],
+        **kw,
+    )
     assert c.inputs == ["canon", "demos"]
     _features_check(kit, c.params, want)
 
@@ -182,11 +276,13 @@ def test_cache_features_recipe_params(kit):
     _features_check(kit, paper, _features_want())
     for angle in ("estimated", "true"):
         p = cache_features.Options(backbone="tiny", recipe="consistent", consistent_angle=angle).params(
-            _tiny_params(), geo)
+            _tiny_params(), geo
+        )
         _features_check(kit, p, _features_want(recipe="consistent", consistent_angle=angle))
 
 
 # ------------------------------------------------------------------ fit-canon
+
 
 def _canon_config(**kw) -> dict:
     from savla_cli.canon.scorer import CanonConfig
@@ -195,17 +291,34 @@ def _canon_config(**kw) -> dict:
 
 
 CANON = [
-    (dict(), {"max_frames": 4000, "n_cal": 12, "n_eval": 3, "cal_deg": 30.0, "eval_task": ["libero_object", 0],
-              "seed": 0}, ["demos"]),
-    (dict(config_kw=dict(steps=5, batch=4, image_size=32), max_frames=10, n_cal=2, n_eval=1, cal_deg=60, seed=3),
-     {"max_frames": 10, "n_cal": 2, "n_eval": 1, "cal_deg": 60.0, "eval_task": ["libero_object", 0], "seed": 3},
-     ["demos"]),
-    (dict(rendered=True, rendered_frac=0.25),
-     {"max_frames": 4000, "n_cal": 12, "n_eval": 3, "cal_deg": 30.0, "eval_task": ["libero_object", 0],
-      "seed": 0, "rendered_frac": 0.25}, ["demos", "rendered"]),
-    (dict(rendered_frac=0.25),  # rendered_frac counts only with --rendered
-     {"max_frames": 4000, "n_cal": 12, "n_eval": 3, "cal_deg": 30.0, "eval_task": ["libero_object", 0],
-      "seed": 0}, ["demos"]),
+    (
+        dict(),
+        {"max_frames": 4000, "n_cal": 12, "n_eval": 3, "cal_deg": 30.0, "eval_task": ["libero_object", 0], "seed": 0},
+        ["demos"],
+    ),
+    (
+        dict(config_kw=dict(steps=5, batch=4, image_size=32), max_frames=10, n_cal=2, n_eval=1, cal_deg=60, seed=3),
+        {"max_frames": 10, "n_cal": 2, "n_eval": 1, "cal_deg": 60.0, "eval_task": ["libero_object", 0], "seed": 3},
+        ["demos"],
+    ),
+    (
+        dict(rendered=True, rendered_frac=0.25),
+        {
+            "max_frames": 4000,
+            "n_cal": 12,
+            "n_eval": 3,
+            "cal_deg": 30.0,
+            "eval_task": ["libero_object", 0],
+            "seed": 0,
+            "rendered_frac": 0.25,
+        },
+        ["demos", "rendered"],
+    ),
+    (
+        dict(rendered_frac=0.25),  # rendered_frac counts only with --rendered
+        {"max_frames": 4000, "n_cal": 12, "n_eval": 3, "cal_deg": 30.0, "eval_task": ["libero_object", 0], "seed": 0},
+        ["demos"],
+    ),
 ]
 
 
@@ -231,25 +344,83 @@ def test_fit_canon_params(kit, monkeypatch, kw, want, inputs):
 
 # ------------------------------------------------------------------ fit-head
 
-_HEAD_CFG = {"c0": 16, "c1": 16, "cond_dim": 16, "depth": 1, "ffn_mult": 1.0, "groot_dropout": 0.2,
-             "groot_future_tokens": 2, "groot_head_dim": 8, "groot_heads": 2, "groot_mlp_hidden": 16,
-             "groot_vl_head_dim": 64, "groot_vl_layers": 1, "heads": 2, "horizon": 4, "norm_eps": 1e-06, "steps": 4,
-             "tau_alpha": 1.5, "tau_dist": "beta", "tau_s": 0.999, "time_scale": 1000.0}  # cond_dim: tiny's
-_HEAD_CONFIGS = {"SAVLA": dict(_HEAD_CFG, groot_head_dim=4),  # matched totals (the default) set groot's width
-                 "GROOT-TRUNK": dict(_HEAD_CFG, groot_head_dim=7), "GROOT-UNMATCHED": _HEAD_CFG}
-_TRAIN = {"steps": 2, "batch": 4, "lr": 0.0001, "weight_decay": 1e-05, "betas": [0.95, 0.999], "warmup": 0.05,
-          "seed": 0, "checkpoints": [1], "log_every": 1, "save_every": 1}
+_HEAD_CFG = {
+    "c0": 16,
+    "c1": 16,
+    "cond_dim": 16,
+    "depth": 1,
+    "ffn_mult": 1.0,
+    "groot_dropout": 0.2,
+    "groot_future_tokens": 2,
+    "groot_head_dim": 8,
+    "groot_heads": 2,
+    "groot_mlp_hidden": 16,
+    "groot_vl_head_dim": 64,
+    "groot_vl_layers": 1,
+    "heads": 2,
+    "horizon": 4,
+    "norm_eps": 1e-06,
+    "steps": 4,
+    "tau_alpha": 1.5,
+    "tau_dist": "beta",
+    "tau_s": 0.999,
+    "time_scale": 1000.0,
+}  # cond_dim: tiny's
+_HEAD_CONFIGS = {
+    "SAVLA": dict(_HEAD_CFG, groot_head_dim=4),  # matched totals (the default) set groot's width
+    "GROOT-TRUNK": dict(_HEAD_CFG, groot_head_dim=7),
+    "GROOT-UNMATCHED": _HEAD_CFG,
+}
+_TRAIN = {
+    "steps": 2,
+    "batch": 4,
+    "lr": 0.0001,
+    "weight_decay": 1e-05,
+    "betas": [0.95, 0.999],
+    "warmup": 0.05,
+    "seed": 0,
+    "checkpoints": [1],
+    "log_every": 1,
+    "save_every": 1,
+}
 HEAD = [
     (dict(head="savla"), {"head": "savla", "config": "SAVLA", "train": _TRAIN, "world_size": 1}),
-    (dict(head="groot", match_budget="trunk", state_frame="canonical", action_norm="rms", device="cpu",
-          train=dict(steps=10, checkpoints=[5, 1, 5], lr=3e-3, seed=2, val_frac=0.2, val_every=5)),
-     {"head": "groot", "config": "GROOT-TRUNK",
-      "train": dict(_TRAIN, steps=10, checkpoints=[1, 5], lr=0.003, seed=2, val_frac=0.2, val_every=5,
-                    val_frames=256, val_seed=0), "world_size": 1, "state_frame": "canonical", "action_norm": "rms"}),
-    (dict(head="groot", match_budget=False, action_norm="minmax", extra_config={"match_scope": "trunk"}),
-     {"head": "groot", "config": "GROOT-UNMATCHED", "train": _TRAIN, "world_size": 1}),
-    (dict(head="groot", extra_config={"match_scope": "trunk"}),  # a preset's scope, used as match_budget=True
-     {"head": "groot", "config": "GROOT-TRUNK", "train": _TRAIN, "world_size": 1}),
+    (
+        dict(
+            head="groot",
+            match_budget="trunk",
+            state_frame="canonical",
+            action_norm="rms",
+            device="cpu",
+            train=dict(steps=10, checkpoints=[5, 1, 5], lr=3e-3, seed=2, val_frac=0.2, val_every=5),
+        ),
+        {
+            "head": "groot",
+            "config": "GROOT-TRUNK",
+            "train": dict(
+                _TRAIN,
+                steps=10,
+                checkpoints=[1, 5],
+                lr=0.003,
+                seed=2,
+                val_frac=0.2,
+                val_every=5,
+                val_frames=256,
+                val_seed=0,
+            ),
+            "world_size": 1,
+            "state_frame": "canonical",
+            "action_norm": "rms",
+        },
+    ),
+    (
+        dict(head="groot", match_budget=False, action_norm="minmax", extra_config={"match_scope": "trunk"}),
+        {"head": "groot", "config": "GROOT-UNMATCHED", "train": _TRAIN, "world_size": 1},
+    ),
+    (
+        dict(head="groot", extra_config={"match_scope": "trunk"}),  # a preset's scope, used as match_budget=True
+        {"head": "groot", "config": "GROOT-TRUNK", "train": _TRAIN, "world_size": 1},
+    ),
 ]
 
 
@@ -271,30 +442,99 @@ def test_fit_head_params(kit, monkeypatch, kw, want):
 
 # ------------------------------------------------------------------ eval
 
-_EVAL_BASE = {"suite": "libero_object", "tasks": [0, 1], "rotations": [-30.0, 0.0, 30.0], "episodes_per_angle": 10,
-              "seeds": [0], "canon_mode": "learned", "n_exec": 2, "max_steps": 280, "wait_steps": 10,
-              "videos": 0, "shard": [0, 1]}
+_EVAL_BASE = {
+    "suite": "libero_object",
+    "tasks": [0, 1],
+    "rotations": [-30.0, 0.0, 30.0],
+    "episodes_per_angle": 10,
+    "seeds": [0],
+    "canon_mode": "learned",
+    "n_exec": 2,
+    "max_steps": 280,
+    "wait_steps": 10,
+    "videos": 0,
+    "shard": [0, 1],
+}
 EVAL = [
-    (dict(suite="libero_object", tasks=[0, 1], rotations=[-30, 0, 30], n_exec=2), True,
-     _EVAL_BASE, ["canon", "head"]),
-    (dict(suite="libero_spatial", tasks=[2], rotations=[0.0, 15.0], canon_mode="none", checkpoint=1,
-          init_states=[49, 40, 41], seeds=[1, 0], n_exec=4, max_steps=50, videos=2, shard_spec="1/3", workers=2,
-          allow_frontend_mismatch=True),  # workers and allow_frontend_mismatch: not hashed
-     False,
-     {"suite": "libero_spatial", "tasks": [2], "rotations": [0.0, 15.0], "episodes_per_angle": 3, "seeds": [1, 0],
-      "canon_mode": "none", "n_exec": 4, "max_steps": 50, "wait_steps": 10, "videos": 2, "shard": [1, 3],
-      "checkpoint": 1, "init_states": [40, 41, 49]}, ["head"]),
-    (dict(suite="libero_goal", tasks=[4], rotations=[45.0], episodes_per_angle=None, init_states=[2, 0, 1],
-          canon_mode="oracle-angle", wait_steps=3),  # init states 0..n-1 are the default episodes
-     False,
-     {"suite": "libero_goal", "tasks": [4], "rotations": [45.0], "episodes_per_angle": 3, "seeds": [0],
-      "canon_mode": "oracle-angle", "n_exec": 4, "max_steps": 300, "wait_steps": 3, "videos": 0, "shard": [0, 1]},
-     ["head"]),
-    (dict(suite="libero_10", tasks=[0], rotations=[0.0], episodes_per_angle=2, canon_mode="oracle-view",
-          n_exec=3), False,
-     {"suite": "libero_10", "tasks": [0], "rotations": [0.0], "episodes_per_angle": 2, "seeds": [0],
-      "canon_mode": "oracle-view", "n_exec": 3, "max_steps": 520, "wait_steps": 10, "videos": 0, "shard": [0, 1]},
-     ["head"]),
+    (dict(suite="libero_object", tasks=[0, 1], rotations=[-30, 0, 30], n_exec=2), True, _EVAL_BASE, ["canon", "head"]),
+    (
+        dict(
+            suite="libero_spatial",
+            tasks=[2],
+            rotations=[0.0, 15.0],
+            canon_mode="none",
+            checkpoint=1,
+            init_states=[49, 40, 41],
+            seeds=[1, 0],
+            n_exec=4,
+            max_steps=50,
+            videos=2,
+            shard_spec="1/3",
+            workers=2,
+            allow_frontend_mismatch=True,
+        ),  # workers and allow_frontend_mismatch: not hashed
+        False,
+        {
+            "suite": "libero_spatial",
+            "tasks": [2],
+            "rotations": [0.0, 15.0],
+            "episodes_per_angle": 3,
+            "seeds": [1, 0],
+            "canon_mode": "none",
+            "n_exec": 4,
+            "max_steps": 50,
+            "wait_steps": 10,
+            "videos": 2,
+            "shard": [1, 3],
+            "checkpoint": 1,
+            "init_states": [40, 41, 49],
+        },
+        ["head"],
+    ),
+    (
+        dict(
+            suite="libero_goal",
+            tasks=[4],
+            rotations=[45.0],
+            episodes_per_angle=None,
+            init_states=[2, 0, 1],
+            canon_mode="oracle-angle",
+            wait_steps=3,
+        ),  # init states 0..n-1 are the default episodes
+        False,
+        {
+            "suite": "libero_goal",
+            "tasks": [4],
+            "rotations": [45.0],
+            "episodes_per_angle": 3,
+            "seeds": [0],
+            "canon_mode": "oracle-angle",
+            "n_exec": 4,
+            "max_steps": 300,
+            "wait_steps": 3,
+            "videos": 0,
+            "shard": [0, 1],
+        },
+        ["head"],
+    ),
+    (
+        dict(suite="libero_10", tasks=[0], rotations=[0.0], episodes_per_angle=2, canon_mode="oracle-view", n_exec=3),
+        False,
+        {
+            "suite": "libero_10",
+            "tasks": [0],
+            "rotations": [0.0],
+            "episodes_per_angle": 2,
+            "seeds": [0],
+            "canon_mode": "oracle-view",
+            "n_exec": 3,
+            "max_steps": 520,
+            "wait_steps": 10,
+            "videos": 0,
+            "shard": [0, 1],
+        },
+        ["head"],
+    ),
 ]
 
 
@@ -312,6 +552,7 @@ def test_eval_params(kit, monkeypatch, kw, with_canon, want, inputs):
 
 # ------------------------------------------------------------------ report
 
+
 def test_report_params(kit, monkeypatch):
     from evalkit import fake_eval
 
@@ -319,13 +560,18 @@ def test_report_params(kit, monkeypatch):
     a, b = (fake_eval(store, head, tag=t) for t in ("a", "b"))
     s = fake_eval(store, head, tag="s", inits=(40, 41), checkpoint=1)
     c = built(store, monkeypatch, report.run, [b, a])
-    assert (c.stage, c.version, c.params, c.inputs) == ("report", 4, {"evals": sorted([a.id, b.id])},
-                                                        ["eval0", "eval1"])
+    assert (c.stage, c.version, c.params, c.inputs) == (
+        "report",
+        4,
+        {"evals": sorted([a.id, b.id])},
+        ["eval0", "eval1"],
+    )
     c = built(store, monkeypatch, report.run, [a], screening=[s])
     assert (c.params, c.inputs) == ({"evals": [a.id], "screening": [s.id]}, ["eval0", "screen0"])
 
 
 # ------------------------------------------------------------------ Options: the same params, no store
+
 
 def test_options_params_are_the_stages_params(kit):
     for kw, want in COLLECT:
@@ -337,13 +583,16 @@ def test_options_params_are_the_stages_params(kit):
     files = [{"name": "a_demo.hdf5", "sha256": "0" * 64}]
     assert import_demos.Options().params(files) == {"files": files}
     for kw, want in FEATURES:
-        _features_check(kit, cache_features.Options(backbone="tiny", **kw).params(_tiny_params(), kit["geometry"]),
-                        want)
+        _features_check(
+            kit, cache_features.Options(backbone="tiny", **kw).params(_tiny_params(), kit["geometry"]), want
+        )
     for kw, want, _ in CANON:
         kw, ckw = _canon_kw(kit, kw)
         rendered = kw.pop("rendered", None) is not None
-        assert fit_canon.Options(**kw).params(("libero_object", 0), rendered) == {"config": _canon_config(**ckw),
-                                                                                  **want}
+        assert fit_canon.Options(**kw).params(("libero_object", 0), rendered) == {
+            "config": _canon_config(**ckw),
+            **want,
+        }
     for kw, want in HEAD:
         opts = fit_head.Options(**_head_kw(kw))
         got = json.loads(json.dumps(opts.params(opts.head_config(16), 1)))  # as hashed: tuples are lists
@@ -358,8 +607,9 @@ def test_options_or_knobs_not_both(kit):
     with pytest.raises(TypeError, match="either an Options or keyword knobs"):
         subset.run(kit["store"], kit["demos"], subset.Options(fraction=0.5), seed=1)
     with pytest.raises(TypeError, match="either an Options or keyword knobs"):
-        evaluate.prepare(kit["store"], kit["head"], evaluate.Options(suite="libero_spatial", tasks=[0],
-                                                                     rotations=[0.0]), n_exec=2)
+        evaluate.prepare(
+            kit["store"], kit["head"], evaluate.Options(suite="libero_spatial", tasks=[0], rotations=[0.0]), n_exec=2
+        )
 
 
 # ------------------------------------------------------------------ Options: a bad value is the one-line error
@@ -367,7 +617,11 @@ def test_options_or_knobs_not_both(kit):
 BAD = [
     (collect.Options, dict(suite="libero_object", tasks=[3], demos_per_task=0), "--demos-per-task"),
     (collect.Options, dict(suite="libero_object", tasks=[3], demos_per_task=1, workers=0), "--workers"),
-    (collect.Options, dict(suite="libero_goal", tasks=[12], demos_per_task=1), "--tasks: task index 12 is out of range"),
+    (
+        collect.Options,
+        dict(suite="libero_goal", tasks=[12], demos_per_task=1),
+        "--tasks: task index 12 is out of range",
+    ),
     (collect.Options, dict(suite="libero_nope", tasks=[0], demos_per_task=1), "--suite: unknown suite"),
     (rerender.Options, dict(rotations=[], random_deg=0.0), "--random-deg"),
     (subset.Options, dict(fraction=1.5), "--fraction"),
@@ -389,10 +643,12 @@ BAD = [
     (evaluate.Options, dict(suite="libero_spatial", tasks=[10], rotations=[0.0]), "--tasks"),
     (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[200.0]), "--rotations"),
     (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], canon_mode="x"), "--canon-mode"),
-    (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], init_states=[3, 3]),
-     "--init-states"),
-    (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], episodes_per_angle=51),
-     "--episodes-per-angle"),
+    (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], init_states=[3, 3]), "--init-states"),
+    (
+        evaluate.Options,
+        dict(suite="libero_spatial", tasks=[0], rotations=[0.0], episodes_per_angle=51),
+        "--episodes-per-angle",
+    ),
     (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], max_steps=0), "--max-steps"),
     (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], n_exec=0), "--n-exec"),
     (evaluate.Options, dict(suite="libero_spatial", tasks=[0], rotations=[0.0], workers=0), "--workers"),

@@ -19,6 +19,7 @@ def _writer(text: str, calls: list | None = None):
             calls.append(ctx.id)
         (tmp / "out.txt").write_text(text)
         return {"chars": len(text)}
+
     return work
 
 
@@ -114,8 +115,9 @@ def test_concurrent_builds_of_one_id_end_with_one_intact_artifact(tmp_path):
 
 
 def test_refs_full_ids_and_prefixes_resolve_and_ambiguity_is_reported(store):
-    arts = [store.build("toy", version=1, kind="toy", params={"i": i}, inputs={}, work=_writer(str(i)))
-            for i in range(40)]
+    arts = [
+        store.build("toy", version=1, kind="toy", params={"i": i}, inputs={}, work=_writer(str(i))) for i in range(40)
+    ]
     named = store.build("toy", version=1, kind="toy", params={"i": 0}, inputs={}, work=_writer("0"), name="zero")
     assert named.cached and store.resolve("zero").id == arts[0].id
     assert store.resolve(arts[3].id).id == arts[3].id

@@ -23,13 +23,17 @@ def stage_imports(path: Path) -> list[str]:
     bad = []
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         if isinstance(node, ast.Import):
-            bad += [f"{node.lineno}: import {a.name}" for a in node.names
-                    if a.name == "stages" or a.name.startswith("stages.")]
+            bad += [
+                f"{node.lineno}: import {a.name}"
+                for a in node.names
+                if a.name == "stages" or a.name.startswith("stages.")
+            ]
         elif isinstance(node, ast.ImportFrom):
             mod = node.module or ""
             if node.level > 0 or mod == "stages" or mod.startswith("stages."):
-                bad.append(f"{node.lineno}: from {'.' * node.level}{mod} import "
-                           f"{', '.join(a.name for a in node.names)}")
+                bad.append(
+                    f"{node.lineno}: from {'.' * node.level}{mod} import {', '.join(a.name for a in node.names)}"
+                )
     return bad
 
 
@@ -38,14 +42,17 @@ def test_no_stage_imports_another_stage():
     assert len(modules) >= 10  # every stage module is looked at
     found = {p.name: stage_imports(p) for p in modules}
     assert not {k: v for k, v in found.items() if v}, (
-        f"stages import stages (move shared code to savla_cli/): { {k: v for k, v in found.items() if v} }")
+        f"stages import stages (move shared code to savla_cli/): { {k: v for k, v in found.items() if v} }"
+    )
 
 
 def test_the_import_check_sees_every_form(tmp_path):
     p = tmp_path / "m.py"
-    p.write_text("import os\nimport stages.rerender\nfrom stages import collect\nfrom stages.fit_canon import x\n"
-                 "from . import subset\nfrom .rerender import Rerendered\nfrom savla_cli import demos\n"
-                 "def f():\n    import stages\n")
+    p.write_text(
+        "import os\nimport stages.rerender\nfrom stages import collect\nfrom stages.fit_canon import x\n"
+        "from . import subset\nfrom .rerender import Rerendered\nfrom savla_cli import demos\n"
+        "def f():\n    import stages\n"
+    )
     assert [b.split(":")[0] for b in stage_imports(p)] == ["2", "3", "4", "5", "6", "9"]
 
 
@@ -56,9 +63,17 @@ def test_the_import_check_sees_every_form(tmp_path):
 def demos(store, tmp_path):
     d = tmp_path / "official"
     d.mkdir()
-    files = [make_official_file(d / "a_demo.hdf5", demos=2, steps=6, size=32, seed=1),
-             make_official_file(d / "b_demo.hdf5", demos=2, steps=6, size=32, seed=2,
-                                language="pick up the ketchup and place it in the basket")]
+    files = [
+        make_official_file(d / "a_demo.hdf5", demos=2, steps=6, size=32, seed=1),
+        make_official_file(
+            d / "b_demo.hdf5",
+            demos=2,
+            steps=6,
+            size=32,
+            seed=2,
+            language="pick up the ketchup and place it in the basket",
+        ),
+    ]
     return import_demos.run(store, files)
 
 
@@ -153,6 +168,8 @@ def test_frames_are_read_upright_and_written_bottom_up(store, demos):
     with td.open() as f:
         stored = f["data/demo_0/obs/agentview_rgb"][()]
         assert np.array_equal(D.frames_upright(f, "demo_0", 2), stored[2][::-1])
-        assert np.array_equal(D.frames_upright(f, "demo_0", [0, 3], camera="eye_in_hand_rgb"),
-                              f["data/demo_0/obs/eye_in_hand_rgb"][[0, 3]][:, ::-1])
+        assert np.array_equal(
+            D.frames_upright(f, "demo_0", [0, 3], camera="eye_in_hand_rgb"),
+            f["data/demo_0/obs/eye_in_hand_rgb"][[0, 3]][:, ::-1],
+        )
     assert np.array_equal(D.bottom_up(D.upright(stored)), stored)

@@ -31,15 +31,18 @@ def machine(monkeypatch):
     T.start_load.cache_clear()
 
 
-@pytest.mark.parametrize("cpus,load,cap,want", [
-    (2, 0.0, None, 1),  # an idle 2-core machine: one thread, the other core kept free
-    (2, 1.1, None, 1),  # one busy process beside us: one thread, not two that wait on each other
-    (2, 2.7, None, 1),  # overloaded: never fewer than one
-    (16, 3.4, None, 12),
-    (16, 0.0, None, 15),
-    (16, 0.2, 2, 2),  # the cap (cache-features' 2)
-    (4, 1.6, None, 1),  # rounds to 2 busy cores, one kept free
-])
+@pytest.mark.parametrize(
+    "cpus,load,cap,want",
+    [
+        (2, 0.0, None, 1),  # an idle 2-core machine: one thread, the other core kept free
+        (2, 1.1, None, 1),  # one busy process beside us: one thread, not two that wait on each other
+        (2, 2.7, None, 1),  # overloaded: never fewer than one
+        (16, 3.4, None, 12),
+        (16, 0.0, None, 15),
+        (16, 0.2, 2, 2),  # the cap (cache-features' 2)
+        (4, 1.6, None, 1),  # rounds to 2 busy cores, one kept free
+    ],
+)
 def test_default_threads_take_the_cores_the_load_leaves_free(machine, cpus, load, cap, want):
     machine(cpus, load)
     assert T.default_threads(cap) == want

@@ -12,8 +12,9 @@ from savla_cli.video import read_video, write_video
 def _frames(T=7, H=15, W=21):
     """A moving gradient: smooth, so a lossy codec keeps it within a few grey levels."""
     v, u = np.mgrid[0:H, 0:W]
-    return np.stack([np.stack([(u * 10 + 3 * t) % 256, (v * 12) % 256, np.full_like(u, 40 + 20 * t)], -1)
-                     for t in range(T)]).astype(np.uint8)
+    return np.stack(
+        [np.stack([(u * 10 + 3 * t) % 256, (v * 12) % 256, np.full_like(u, 40 + 20 * t)], -1) for t in range(T)]
+    ).astype(np.uint8)
 
 
 def test_write_video_is_h264_yuv420p_even_sized_and_reads_back(tmp_path):
@@ -55,12 +56,14 @@ def test_read_video_decodes_lerobots_default_av1(tmp_path):
     from fractions import Fraction
 
     v, u = np.mgrid[0:64, 0:64]
-    frames = np.stack([np.stack([(u * 3 + 5 * t) % 256, (v * 3) % 256, np.full_like(u, 60 + 10 * t)], -1)
-                       for t in range(6)]).astype(np.uint8)
+    frames = np.stack(
+        [np.stack([(u * 3 + 5 * t) % 256, (v * 3) % 256, np.full_like(u, 60 + 10 * t)], -1) for t in range(6)]
+    ).astype(np.uint8)
     path = tmp_path / "file-000.mp4"
     with av.open(str(path), "w", format="mp4") as c:
-        s = c.add_stream("libsvtav1", rate=Fraction(20), options={"crf": "30", "g": "2", "preset": "12",
-                                                                   "svtav1-params": "lp=1"})
+        s = c.add_stream(
+            "libsvtav1", rate=Fraction(20), options={"crf": "30", "g": "2", "preset": "12", "svtav1-params": "lp=1"}
+        )
         s.width, s.height, s.pix_fmt = 64, 64, "yuv420p"
         for f in frames:
             c.mux(s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")))

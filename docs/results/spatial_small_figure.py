@@ -17,8 +17,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 HERE = Path(__file__).resolve().parent / "spatial-small"
 OUT = Path(__file__).resolve().parents[1] / "spatial_small_gate.png"
-HEADS = [("savla-s0", "SAVLA", "tab:blue"), ("groot-s0", "GR00T-style (dropout 0.2, min-max)", "tab:orange"),
-         ("groot-d0-rms", "GR00T-style (dropout 0, RMS)", "tab:green")]
+HEADS = [
+    ("savla-s0", "SAVLA", "tab:blue"),
+    ("groot-s0", "GR00T-style (dropout 0.2, min-max)", "tab:orange"),
+    ("groot-d0-rms", "GR00T-style (dropout 0, RMS)", "tab:green"),
+]
 
 
 def load(name: str) -> dict | None:
@@ -38,8 +41,12 @@ def main() -> None:
         zero = c[-1]["zero_err"]
     if zero is not None:
         a.axhline(zero, ls="--", color="gray", label="zero predictor")
-    a.set(xlabel="training step", ylabel="open-loop error on held-out demos\n(mean |a - a_demo|, raw action units)",
-          ylim=(0, None), title="fit: held-out demos (9 train / 1 val per task)")
+    a.set(
+        xlabel="training step",
+        ylabel="open-loop error on held-out demos\n(mean |a - a_demo|, raw action units)",
+        ylim=(0, None),
+        title="fit: held-out demos (9 train / 1 val per task)",
+    )
     a.legend(fontsize=8)
     a.grid(alpha=0.3)
     xs, labels, passed = [], [], []

@@ -14,8 +14,7 @@ of stages or the CLI; the store is used only to cache converted weights.
 
 from __future__ import annotations
 
-from savla_cli.backbones.base import (KIND_NAMES, LANGUAGE, THIRD_PERSON, WRIST, Backbone, Condition,
-                                      TokenLayout)
+from savla_cli.backbones.base import KIND_NAMES, LANGUAGE, THIRD_PERSON, WRIST, Backbone, Condition, TokenLayout
 from savla_cli.errors import UserError
 
 NAMES = ("default", "eagle", "tiny")
@@ -51,5 +50,14 @@ def get_backbone(name: str, store=None, *, device=None, dtype=None, **kw) -> Bac
     return bb
 
 
-__all__ = ["NAMES", "get_backbone", "Backbone", "Condition", "TokenLayout", "THIRD_PERSON", "WRIST",
-           "LANGUAGE", "KIND_NAMES"]
+__all__ = [
+    "NAMES",
+    "get_backbone",
+    "Backbone",
+    "Condition",
+    "TokenLayout",
+    "THIRD_PERSON",
+    "WRIST",
+    "LANGUAGE",
+    "KIND_NAMES",
+]

@@ -93,8 +93,9 @@ class Condition:
         return torch.cat([self.frame_mask, self.task_mask.unsqueeze(0).expand(B, -1)], 1)  # (B, N_c)
 
 
-def grid_patch_centers(rows: int, cols: int, in_hw: tuple[int, int], model_hw: tuple[int, int],
-                       patch: int) -> tuple[np.ndarray, np.ndarray]:
+def grid_patch_centers(
+    rows: int, cols: int, in_hw: tuple[int, int], model_hw: tuple[int, int], patch: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Centres (rows*cols, 2) in input pixels of a row-major patch grid over an image resized
     from `in_hw` to `model_hw` (a resize maps centre conventions as u_in + .5 = (u_m + .5) W/W_m),
     and the patch extent (2,) in input pixels."""
@@ -167,8 +168,9 @@ class Backbone(ABC):
         """The layout for third-person input images of size (H, W)."""
 
     @abstractmethod
-    def _encode_frames(self, third_person: torch.Tensor, wrist: torch.Tensor,
-                       instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+    def _encode_frames(
+        self, third_person: torch.Tensor, wrist: torch.Tensor, instruction: str
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 (B, H, W, 3) x 2 on self.device -> frame tokens (B, n_frame, D0), mask (B, n_frame),
         on any device in any float dtype (`encode` returns them as CPU float32)."""
 
@@ -234,8 +236,7 @@ def to_model_input(images: torch.Tensor, size: tuple[int, int], mean, std) -> to
     (x/255 - mean) / std."""
     x = images.permute(0, 3, 1, 2).float().div_(255.0)
     if tuple(x.shape[-2:]) != tuple(size):
-        x = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False,
-                                            antialias=True)
+        x = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
     m = torch.tensor(mean, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     s = torch.tensor(std, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     return (x - m) / s

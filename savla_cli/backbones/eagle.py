@@ -41,8 +41,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from savla_cli.backbones.base import (LANGUAGE, THIRD_PERSON, WRIST, Backbone, TokenLayout, quiet_transformers,
-                                      to_model_input)
+from savla_cli.backbones.base import (
+    LANGUAGE,
+    THIRD_PERSON,
+    WRIST,
+    Backbone,
+    TokenLayout,
+    quiet_transformers,
+    to_model_input,
+)
 from savla_cli.errors import UserError
 
 CONFIG = "config.json"
@@ -90,20 +97,23 @@ class EagleModel(nn.Module):
         elif layers == 1:
             self.mlp1 = nn.Sequential(nn.Linear(vit, llm))
         else:
-            raise UserError(f"--eagle-path: mlp_connector_layers {layers} with use_pixel_shuffle "
-                            f"{cfg.get('use_pixel_shuffle', True)} is no projector Eagle builds (1, or 2 with the shuffle)")
+            raise UserError(
+                f"--eagle-path: mlp_connector_layers {layers} with use_pixel_shuffle "
+                f"{cfg.get('use_pixel_shuffle', True)} is no projector Eagle builds (1, or 2 with the shuffle)"
+            )
         self.language_model = Qwen3Model(tc)
 
     def image_tokens(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) -> (B, m, D_llm), m = (S/14 * token_ratio)^2."""
         v = self.vision_model(pixel_values=pixel_values).last_hidden_state  # (B, g*g, C)
         B, n, C = v.shape
-        g = int(round(n ** 0.5))
+        g = int(round(n**0.5))
         v = pixel_shuffle(v.reshape(B, g, g, C), token_ratio(self.cfg))  # (B, g*r, g*r, C/r^2)
         return self.mlp1(v.reshape(B, -1, v.shape[-1]))
 
-    def forward(self, pixel_values: torch.Tensor, input_ids: torch.Tensor, text_mask: torch.Tensor,
-                n_images: int) -> torch.Tensor:
+    def forward(
+        self, pixel_values: torch.Tensor, input_ids: torch.Tensor, text_mask: torch.Tensor, n_images: int
+    ) -> torch.Tensor:
         """pixel_values (B * n_images, 3, S, S), input_ids/text_mask (B, L) -> (B, n_images*m + L, D)."""
         img = self.image_tokens(pixel_values)  # (B*n_images, m, D)
         B = input_ids.shape[0]
@@ -143,6 +153,7 @@ def installed_eagle_config() -> Path | None:
 
 def _from_eagle_config(ecfg: dict, select_layer: int, where: Path) -> dict:
     """savla's config from an Eagle 2.5 VL config.json (GR00T N1.5's backbone) and GR00T's select_layer."""
+
     def bad(what: str) -> UserError:
         return UserError(f"--eagle-config: {where} {what}; give {EAGLE_CONFIG_DIR} of an Isaac-GR00T checkout")
 
@@ -160,13 +171,16 @@ def _from_eagle_config(ecfg: dict, select_layer: int, where: Path) -> dict:
     def plain(d: dict) -> dict:  # transformers' bookkeeping keys are no architecture
         return {k: v for k, v in d.items() if not k.startswith("_") and k not in ("architectures", "auto_map")}
 
-    return {"vision_config": plain(vc), "text_config": plain(tc),
-            "downsample_ratio": float(ecfg.get("downsample_ratio", 0.5)),
-            "use_pixel_shuffle": bool(ecfg.get("use_pixel_shuffle", True)),
-            "mlp_connector_layers": int(ecfg.get("mlp_connector_layers", 2)),
-            "select_layer": int(select_layer),
-            "image_size": int(ecfg.get("force_image_size") or vc.get("image_size", 224)),
-            "max_text_tokens": MAX_TEXT_TOKENS}
+    return {
+        "vision_config": plain(vc),
+        "text_config": plain(tc),
+        "downsample_ratio": float(ecfg.get("downsample_ratio", 0.5)),
+        "use_pixel_shuffle": bool(ecfg.get("use_pixel_shuffle", True)),
+        "mlp_connector_layers": int(ecfg.get("mlp_connector_layers", 2)),
+        "select_layer": int(select_layer),
+        "image_size": int(ecfg.get("force_image_size") or vc.get("image_size", 224)),
+        "max_text_tokens": MAX_TEXT_TOKENS,
+    }
 
 
 def resolve_config(path, eagle_config=None) -> tuple[dict, Path, str]:
@@ -180,23 +194,31 @@ def resolve_config(path, eagle_config=None) -> tuple[dict, Path, str]:
     cfg = _read_json(path / CONFIG, "the checkpoint's config")
     if "backbone_cfg" not in cfg:
         if eagle_config is not None:
-            raise UserError(f"--eagle-config: {path} is savla's own checkpoint layout, whose {CONFIG} holds the "
-                            f"architecture; drop --eagle-config")
+            raise UserError(
+                f"--eagle-config: {path} is savla's own checkpoint layout, whose {CONFIG} holds the "
+                f"architecture; drop --eagle-config"
+            )
         if not isinstance(cfg.get("vision_config"), dict) or not isinstance(cfg.get("text_config"), dict):
-            raise UserError(f"--eagle-path: {path / CONFIG} has neither GR00T's backbone_cfg nor vision_config and "
-                            f"text_config (see savla_cli/backbones/eagle.py)")
+            raise UserError(
+                f"--eagle-path: {path / CONFIG} has neither GR00T's backbone_cfg nor vision_config and "
+                f"text_config (see savla_cli/backbones/eagle.py)"
+            )
         return cfg, path, "savla"
     bcfg = cfg["backbone_cfg"]
     if not isinstance(bcfg, dict):
         raise UserError(f"--eagle-path: {path / CONFIG}: backbone_cfg is not a JSON object")
     if bcfg.get("project_to_dim") is not None:
-        raise UserError(f"--eagle-path: {path / CONFIG}: backbone_cfg.project_to_dim is {bcfg['project_to_dim']}; "
-                        f"savla reads GR00T N1.5 backbones without that projection (null, as released)")
+        raise UserError(
+            f"--eagle-path: {path / CONFIG}: backbone_cfg.project_to_dim is {bcfg['project_to_dim']}; "
+            f"savla reads GR00T N1.5 backbones without that projection (null, as released)"
+        )
     folder = Path(eagle_config) if eagle_config is not None else installed_eagle_config()
     if folder is None:
-        raise UserError(f"--eagle-path: {path} is a GR00T N1.5 checkpoint, whose Eagle architecture and tokenizer "
-                        f"ship with GR00T's code: pass --eagle-config FOLDER ({EAGLE_CONFIG_DIR} of an "
-                        f"Isaac-GR00T checkout)")
+        raise UserError(
+            f"--eagle-path: {path} is a GR00T N1.5 checkpoint, whose Eagle architecture and tokenizer "
+            f"ship with GR00T's code: pass --eagle-config FOLDER ({EAGLE_CONFIG_DIR} of an "
+            f"Isaac-GR00T checkout)"
+        )
     if not (folder / CONFIG).is_file():
         raise UserError(f"--eagle-config: {folder} has no {CONFIG}; give {EAGLE_CONFIG_DIR} of an Isaac-GR00T checkout")
     ecfg = _read_json(folder / CONFIG, "the Eagle 2.5 VL model config")
@@ -216,8 +238,9 @@ def weight_files(path) -> list[Path]:
             if Path(s).name != s:
                 raise UserError(f"--eagle-path: {path / INDEX} names shard '{s}' outside the folder")
             if not (path / s).is_file():
-                raise UserError(f"--eagle-path: {path / INDEX} names shard {s}, which is missing from {path}; "
-                                f"download every shard")
+                raise UserError(
+                    f"--eagle-path: {path / INDEX} names shard {s}, which is missing from {path}; download every shard"
+                )
         return [path / s for s in shards]
     if (path / WEIGHTS).is_file():
         return [path / WEIGHTS]
@@ -229,9 +252,9 @@ def _own_name(k: str, want: set, n_layers: int) -> str | None:
     for a tensor it does not use (layers past select_layer, lm_head, GR00T's action head)."""
     k = k.removeprefix("backbone.").removeprefix("eagle_model.")
     if k.startswith("vision_model.vision_model.") and k not in want:
-        k = "vision_model." + k[len("vision_model.vision_model."):]
+        k = "vision_model." + k[len("vision_model.vision_model.") :]
     if k.startswith("language_model.model."):
-        k = "language_model." + k[len("language_model.model."):]
+        k = "language_model." + k[len("language_model.model.") :]
     if k.startswith("language_model.layers.") and int(k.split(".")[2]) >= n_layers:
         return None  # truncated after select_layer
     return k if k in want else None
@@ -334,8 +357,12 @@ class EagleBackbone(Backbone):
         self.dim = int(cfg["text_config"]["hidden_size"])
         self.ratio = token_ratio(cfg)
         self.grid = int(self.image_size // self.patch * self.ratio)
-        self.params = {"weights_sha256": checkpoint_sha256(path), "image_size": self.image_size,
-                       "max_text": self.max_text, "select_layer": cfg["select_layer"]}
+        self.params = {
+            "weights_sha256": checkpoint_sha256(path),
+            "image_size": self.image_size,
+            "max_text": self.max_text,
+            "select_layer": cfg["select_layer"],
+        }
         if self.ratio == 1.0:  # GR00T N1.5's tokens: one per patch (savla's own layout keeps its old params)
             self.params["pixel_shuffle"] = False
         pad = self.tokenizer.pad_token_id
@@ -353,8 +380,9 @@ class EagleBackbone(Backbone):
         uvm = sh.reshape(m, -1, 2).mean(1).numpy()
         centers = (uvm + 0.5) * np.array([W, H]) / self.image_size - 0.5
         size = np.array([W, H]) * (self.patch * g / self.grid) / self.image_size
-        return TokenLayout(kinds=kinds, patch_centers=centers, patch_size=size, image_size=(int(H), int(W)),
-                           n_frame=len(kinds))
+        return TokenLayout(
+            kinds=kinds, patch_centers=centers, patch_size=size, image_size=(int(H), int(W)), n_frame=len(kinds)
+        )
 
     def _text(self, instruction: str, B: int) -> tuple[torch.Tensor, torch.Tensor]:
         ids = self.tokenizer(instruction, add_special_tokens=False)["input_ids"][: self.max_text]
@@ -366,8 +394,13 @@ class EagleBackbone(Backbone):
     def _encode_frames(self, third_person, wrist, instruction):
         B = third_person.shape[0]
         size = (self.image_size, self.image_size)
-        px = torch.stack([to_model_input(third_person, size, SIGLIP_MEAN, SIGLIP_STD),
-                          to_model_input(wrist, size, SIGLIP_MEAN, SIGLIP_STD)], 1).flatten(0, 1)  # (2B, 3, S, S)
+        px = torch.stack(
+            [
+                to_model_input(third_person, size, SIGLIP_MEAN, SIGLIP_STD),
+                to_model_input(wrist, size, SIGLIP_MEAN, SIGLIP_STD),
+            ],
+            1,
+        ).flatten(0, 1)  # (2B, 3, S, S)
         ids, tmask = self._text(instruction, B)
         ids, tmask = ids.to(px.device), tmask.to(px.device)
         h = self.model(px, ids, tmask, n_images=2)  # (B, 2m + L, D)

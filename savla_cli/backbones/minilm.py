@@ -41,11 +41,13 @@ class MiniLM:
         self.params = {"language_model": PACKAGE, "max_lang": max_tokens}
 
     def encode(self, text: str) -> tuple[torch.Tensor, torch.Tensor]:
-        enc = self.tokenizer(text, padding="max_length", truncation=True, max_length=self.max_tokens,
-                             return_tensors="pt")
+        enc = self.tokenizer(
+            text, padding="max_length", truncation=True, max_length=self.max_tokens, return_tensors="pt"
+        )
         dev = self.model.device  # the ids go where the model is; the tokens come back as CPU float32
         with torch.inference_mode():
-            h = self.model(input_ids=enc["input_ids"].to(dev),
-                           attention_mask=enc["attention_mask"].to(dev)).last_hidden_state
+            h = self.model(
+                input_ids=enc["input_ids"].to(dev), attention_mask=enc["attention_mask"].to(dev)
+            ).last_hidden_state
         mask = enc["attention_mask"][0].bool()
         return h[0].float().cpu() * mask[:, None], mask  # padded positions zeroed

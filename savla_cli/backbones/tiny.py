@@ -31,15 +31,22 @@ class TinyBackbone(Backbone):
         H, W = image_hw
         n = self.grid * self.grid
         kinds = np.array([THIRD_PERSON] * n + [WRIST] * n + [LANGUAGE] * self.max_words, dtype=np.int8)
+
         # adaptive_avg_pool2d bins: rows [floor(i H/g), ceil((i+1) H/g)); centres from those bins
         def bins(L):
             lo = np.floor(np.arange(self.grid) * L / self.grid)
             hi = np.ceil((np.arange(self.grid) + 1) * L / self.grid)
             return (lo + hi - 1) / 2.0
+
         v, u = np.meshgrid(bins(H), bins(W), indexing="ij")
         centers = np.stack([u.ravel(), v.ravel()], -1)
-        return TokenLayout(kinds=kinds, patch_centers=centers, patch_size=np.array([W / self.grid, H / self.grid]),
-                           image_size=(int(H), int(W)), n_frame=2 * n)
+        return TokenLayout(
+            kinds=kinds,
+            patch_centers=centers,
+            patch_size=np.array([W / self.grid, H / self.grid]),
+            image_size=(int(H), int(W)),
+            n_frame=2 * n,
+        )
 
     def _move(self):  # from the float32 draws, so a round trip through bfloat16 loses nothing
         self.proj = self._proj32.to(self.device, self.dtype)

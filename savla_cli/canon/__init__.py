@@ -6,7 +6,12 @@ artifact's kind and folder).
 """
 
 from savla_cli.canon.geometry import (
-    PlaneCamera, patch_centres, reference_points, rotate_reference_points, warp, warp_torch,
+    PlaneCamera,
+    patch_centres,
+    reference_points,
+    rotate_reference_points,
+    warp,
+    warp_torch,
 )
 from savla_cli.canon.scorer import CanonConfig, Canonicalizer, circular_mean, count_params, load
 
@@ -26,11 +31,24 @@ def require_canonicalizer(art, flag: str = "--canon"):
 
     if not is_canonicalizer(art):
         why = f"a {art.kind} artifact" if art.kind != KIND else f"no {META}"
-        raise UserError(f"{flag}: {art.stage}/{art.id[:12]} is not a canonicalizer ({why}); give a fit-canon "
-                        f"artifact")
+        raise UserError(f"{flag}: {art.stage}/{art.id[:12]} is not a canonicalizer ({why}); give a fit-canon artifact")
     return art
 
 
-__all__ = ["PlaneCamera", "patch_centres", "reference_points", "rotate_reference_points", "warp", "warp_torch",
-           "CanonConfig", "Canonicalizer", "circular_mean", "count_params", "load",
-           "KIND", "META", "is_canonicalizer", "require_canonicalizer"]
+__all__ = [
+    "PlaneCamera",
+    "patch_centres",
+    "reference_points",
+    "rotate_reference_points",
+    "warp",
+    "warp_torch",
+    "CanonConfig",
+    "Canonicalizer",
+    "circular_mean",
+    "count_params",
+    "load",
+    "KIND",
+    "META",
+    "is_canonicalizer",
+    "require_canonicalizer",
+]

@@ -50,17 +50,30 @@ class PlaneCamera:
     @classmethod
     def from_geometry(cls, g) -> PlaneCamera:
         """From anything with K, R_wc, position, plane_z, c_ws, width, height (the sim's CameraGeometry)."""
-        return cls(K=np.asarray(g.K, float), R_wc=np.asarray(g.R_wc, float), position=np.asarray(g.position, float),
-                   plane_z=float(g.plane_z), c_ws=np.asarray(g.c_ws, float), width=int(g.width), height=int(g.height))
+        return cls(
+            K=np.asarray(g.K, float),
+            R_wc=np.asarray(g.R_wc, float),
+            position=np.asarray(g.position, float),
+            plane_z=float(g.plane_z),
+            c_ws=np.asarray(g.c_ws, float),
+            width=int(g.width),
+            height=int(g.height),
+        )
 
     def to_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> PlaneCamera:
-        return cls(K=np.asarray(d["K"], float), R_wc=np.asarray(d["R_wc"], float),
-                   position=np.asarray(d["position"], float), plane_z=float(d["plane_z"]),
-                   c_ws=np.asarray(d["c_ws"], float), width=int(d["width"]), height=int(d["height"]))
+        return cls(
+            K=np.asarray(d["K"], float),
+            R_wc=np.asarray(d["R_wc"], float),
+            position=np.asarray(d["position"], float),
+            plane_z=float(d["plane_z"]),
+            c_ws=np.asarray(d["c_ws"], float),
+            width=int(d["width"]),
+            height=int(d["height"]),
+        )
 
     def resized(self, width: int, height: int | None = None) -> PlaneCamera:
         """The same camera for the image resized to width x height: u' = s (u + 1/2) - 1/2."""
@@ -107,14 +120,19 @@ class PlaneCamera:
 
     def pixel_grid(self) -> np.ndarray:
         """(H, W, 2) integer pixel centres (u, v)."""
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(float)
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(float)
         return np.stack([u, v], -1)
 
 
 # --- reference points (Eq. anchors) -----------------------------------------------------------
 
-def patch_centres(image_size: tuple[int, int], input_size: int | tuple[int, int], patch_size: int,
-                  crop: tuple[float, float, float, float] | None = None) -> np.ndarray:
+
+def patch_centres(
+    image_size: tuple[int, int],
+    input_size: int | tuple[int, int],
+    patch_size: int,
+    crop: tuple[float, float, float, float] | None = None,
+) -> np.ndarray:
     """Pixel centres (N, 2) of the backbone's ViT patches in the upright image, row-major (the
     order a ViT flattens its tokens in).
 
@@ -149,6 +167,7 @@ def rotate_reference_points(xi0, theta_hat) -> np.ndarray:
 
 # --- warps -------------------------------------------------------------------------------------
 
+
 def warp(x: np.ndarray, H: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
     """warp(x, H)(u) = x(H u) for one (h, w, C) image (bilinear, zeros outside and where H u is
     behind the camera). size: (W, H) of the output, default the input's; H maps output pixels to
@@ -157,8 +176,14 @@ def warp(x: np.ndarray, H: np.ndarray, size: tuple[int, int] | None = None) -> n
 
     h, w = x.shape[:2]
     W, Hh = size or (w, h)
-    out = cv2.warpPerspective(x, np.asarray(H, float), (W, Hh), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.warpPerspective(
+        x,
+        np.asarray(H, float),
+        (W, Hh),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     v, u = np.mgrid[0:Hh, 0:W]
     behind = (H[2, 0] * u + H[2, 1] * v + H[2, 2]) <= _EPS_W
     if behind.any():
@@ -170,8 +195,11 @@ def _to_grid(H, height: int, width: int, src_height: int, src_width: int):
     """grid_sample grid (B, h, w, 2) that samples the source at H u for every output pixel u."""
     import torch
 
-    v, u = torch.meshgrid(torch.arange(height, dtype=H.dtype, device=H.device),
-                          torch.arange(width, dtype=H.dtype, device=H.device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=H.dtype, device=H.device),
+        torch.arange(width, dtype=H.dtype, device=H.device),
+        indexing="ij",
+    )
     uv1 = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # (h*w, 3)
     src = uv1 @ H.transpose(-1, -2)  # (B, h*w, 3)
     w = src[..., 2:3]
@@ -211,7 +239,11 @@ def max_disk_radius(camera: PlaneCamera, margin_px: float = 1.0) -> float:
         X = camera.c_ws + r * np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], -1)
         z = ((X - camera.position) @ camera.R_wc)[:, 2]
         uv = camera.project(X)
-        inside = (z > 0).all() and (uv >= margin_px - 0.5).all() and \
-            (uv[:, 0] <= camera.width - 0.5 - margin_px).all() and (uv[:, 1] <= camera.height - 0.5 - margin_px).all()
+        inside = (
+            (z > 0).all()
+            and (uv >= margin_px - 0.5).all()
+            and (uv[:, 0] <= camera.width - 0.5 - margin_px).all()
+            and (uv[:, 1] <= camera.height - 0.5 - margin_px).all()
+        )
         lo, hi = (r, hi) if inside else (lo, r)
     return lo

@@ -44,7 +44,11 @@ class CanonConfig:
 
     image_size: int = 48  # candidate views are image_size^2 (equi_gr00t uses 64 px; 48 fits a 2-core CPU)
     M: int = 8  # candidates theta_k = 2 pi k / M (paper)
-    widths: tuple[int, int, int] = (32, 64, 128)  # 3 strided 3x3 convs, 0.09 M (docs/facts.md, "Equivariant canonicalizer")
+    widths: tuple[int, int, int] = (
+        32,
+        64,
+        128,
+    )  # 3 strided 3x3 convs, 0.09 M (docs/facts.md, "Equivariant canonicalizer")
     lam: float = 1.0  # lambda of L_canon (the paper gives no value)
     steps: int = 3000  # paper Sec. V
     lr: float = 1e-4  # paper Sec. V
@@ -62,7 +66,7 @@ class CanonConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CanonConfig":
+    def from_dict(cls, d: dict) -> CanonConfig:
         d = dict(d)
         d["widths"] = tuple(d["widths"])
         return cls(**d)
@@ -201,8 +205,9 @@ class Canonicalizer(nn.Module):
             out = self.scorer(views)
         return out.float().reshape(B, K)
 
-    def raw_theta(self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None,
-                  passes: int | None = None) -> torch.Tensor:
+    def raw_theta(
+        self, x: torch.Tensor, cameras: list[PlaneCamera], centre: np.ndarray | None = None, passes: int | None = None
+    ) -> torch.Tensor:
         """Ungained theta_hat (B,) of prepared images x (B, 3, H, W) in [0, 1] (Eq. canon-mean). `centre`
         (B,) shifts the candidates to centre + theta_k; each extra pass re-centres on the estimate.
         x is moved to the scorer's device; the result stays there (float32, with its graph)."""
@@ -232,8 +237,9 @@ class Canonicalizer(nn.Module):
         return theta[0] if single else theta
 
     @torch.no_grad()
-    def estimate(self, images: np.ndarray, camera, *, passes: int | None = None, gained: bool = True,
-                 batch: int | None = None) -> np.ndarray:
+    def estimate(
+        self, images: np.ndarray, camera, *, passes: int | None = None, gained: bool = True, batch: int | None = None
+    ) -> np.ndarray:
         """theta_hat (B,) float64 radians of upright uint8 images (B, H, W, 3): `camera` one
         PlaneCamera for all or a list of B; passes: override config.passes; gained=False gives
         the raw estimate (what calibration fits the gain on); batch: images per forward pass (None:
@@ -244,16 +250,18 @@ class Canonicalizer(nn.Module):
             raise ValueError(f"{len(cameras)} cameras for {len(images)} images")
         for cam in {id(c): c for c in cameras}.values():
             if images.shape[1:3] != (cam.height, cam.width):
-                raise ValueError(f"images are {images.shape[2]}x{images.shape[1]} but the camera is "
-                                 f"{cam.width}x{cam.height}; pass camera.resized(...)")
+                raise ValueError(
+                    f"images are {images.shape[2]}x{images.shape[1]} but the camera is "
+                    f"{cam.width}x{cam.height}; pass camera.resized(...)"
+                )
         was = self.training
         self.eval()
         try:
             step = batch or max(len(images), 1)
             out = []
             for lo in range(0, len(images), step):
-                x = to_tensor(prepare(images[lo:lo + step], self.config.image_size))
-                out.append(self.raw_theta(x, cameras[lo:lo + step], passes=passes).double().cpu().numpy())
+                x = to_tensor(prepare(images[lo : lo + step], self.config.image_size))
+                out.append(self.raw_theta(x, cameras[lo : lo + step], passes=passes).double().cpu().numpy())
             raw = np.concatenate(out) if out else np.zeros(0)
         finally:
             self.train(was)
@@ -265,8 +273,9 @@ class Canonicalizer(nn.Module):
         return warp(image, camera.homography(float(theta_hat)))
 
     # --- training -----------------------------------------------------------------------------
-    def loss(self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray,
-             x_delta: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+    def loss(
+        self, x: torch.Tensor, cameras: list[PlaneCamera], delta: np.ndarray, x_delta: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict]:
         """L_canon on prepared canonical frames x (B, 3, H, W) with offsets delta (B,) radians.
         x_delta: the frames at scene rotation delta (e.g. re-rendered by the simulator); default the
         paper's synthetic view warp(x, H(delta)^-1).
@@ -282,8 +291,10 @@ class Canonicalizer(nn.Module):
         l1 = 1 - torch.cos(thD - th0.detach() - d)
         loss = (l0 + self.config.lam * l1).mean()
         with torch.no_grad():
-            stats = {"err0_deg": float(torch.rad2deg(wrap(th0).abs()).mean()),
-                     "errD_deg": float(torch.rad2deg(wrap(thD - d).abs()).mean())}
+            stats = {
+                "err0_deg": float(torch.rad2deg(wrap(th0).abs()).mean()),
+                "errD_deg": float(torch.rad2deg(wrap(thD - d).abs()).mean()),
+            }
         return loss, stats
 
 
@@ -310,9 +321,20 @@ def init_weights(model: Canonicalizer, seed: int) -> None:
                 m.reset_parameters()  # ones, zeros and fresh running statistics: no randomness
 
 
-def train(model: Canonicalizer, frames: np.ndarray, cameras: list[PlaneCamera], camera_index: np.ndarray, *,
-          seed: int = 0, on_step=None, pairs: dict | None = None, pair_frac: float = 0.5,
-          reinit: bool = True, device=None, dtype=None) -> list[float]:
+def train(
+    model: Canonicalizer,
+    frames: np.ndarray,
+    cameras: list[PlaneCamera],
+    camera_index: np.ndarray,
+    *,
+    seed: int = 0,
+    on_step=None,
+    pairs: dict | None = None,
+    pair_frac: float = 0.5,
+    reinit: bool = True,
+    device=None,
+    dtype=None,
+) -> list[float]:
     """Self-supervised training on canonical frames (N, H, W, 3) uint8, already `prepare`d.
 
     camera_index (N,) picks each frame's camera. on_step(step, loss, stats) is called every step.
@@ -377,15 +399,24 @@ def save(model: Canonicalizer, folder, cameras: dict[str, PlaneCamera], gains: d
     from safetensors.torch import save_file
 
     folder = Path(folder)
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.scorer.state_dict().items()},
-              folder / "weights.safetensors")
-    (folder / "canon.json").write_text(json.dumps(
-        {"config": model.config.to_dict(), "gain": model.gain, "gains": gains or {str(model.config.passes): model.gain},
-         "cameras": {k: c.to_dict() for k, c in cameras.items()}}, indent=2) + "\n")
+    save_file(
+        {k: v.detach().cpu().contiguous() for k, v in model.scorer.state_dict().items()}, folder / "weights.safetensors"
+    )
+    (folder / "canon.json").write_text(
+        json.dumps(
+            {
+                "config": model.config.to_dict(),
+                "gain": model.gain,
+                "gains": gains or {str(model.config.passes): model.gain},
+                "cameras": {k: c.to_dict() for k, c in cameras.items()},
+            },
+            indent=2,
+        )
+        + "\n"
+    )
 
 
-def load(folder, passes: int | None = None, *, device=None,
-         dtype=None) -> tuple[Canonicalizer, dict[str, PlaneCamera]]:
+def load(folder, passes: int | None = None, *, device=None, dtype=None) -> tuple[Canonicalizer, dict[str, PlaneCamera]]:
     """The trained Canonicalizer (eval mode) and its cameras by "suite/task_index", from a fit-canon
     artifact folder. passes: override the artifact's pass count (1 = the paper's recipe) and its gain.
     device / dtype: `Canonicalizer.set_device` (None: cpu, float32)."""
@@ -400,7 +431,9 @@ def load(folder, passes: int | None = None, *, device=None,
     gain = meta["gain"]
     if passes is not None:
         if str(passes) not in meta.get("gains", {}):
-            raise ValueError(f"no gain calibrated for passes={passes} in {folder} (have {sorted(meta.get('gains', {}))})")
+            raise ValueError(
+                f"no gain calibrated for passes={passes} in {folder} (have {sorted(meta.get('gains', {}))})"
+            )
         config.passes, gain = int(passes), meta["gains"][str(passes)]
     model = Canonicalizer(config, gain=gain)
     model.scorer.load_state_dict(load_file(folder / "weights.safetensors"))
@@ -409,5 +442,19 @@ def load(folder, passes: int | None = None, *, device=None,
     return model, {k: PlaneCamera.from_dict(c) for k, c in meta["cameras"].items()}
 
 
-__all__ = ["CanonConfig", "Scorer", "Canonicalizer", "candidate_thetas", "circular_mean", "count_params",
-           "fit_gain", "init_weights", "train", "save", "load", "wrap", "prepare", "to_tensor"]
+__all__ = [
+    "CanonConfig",
+    "Scorer",
+    "Canonicalizer",
+    "candidate_thetas",
+    "circular_mean",
+    "count_params",
+    "fit_gain",
+    "init_weights",
+    "train",
+    "save",
+    "load",
+    "wrap",
+    "prepare",
+    "to_tensor",
+]

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib
 import sys
-from pathlib import Path
 
 import typer
 
@@ -20,8 +19,18 @@ from savla_cli.errors import UserError
 from savla_cli.threads import start_load
 
 # Command modules in the order `savla --help` lists them: the pipeline, then the store.
-COMMAND_MODULES = ("quickstart", "plan", "collect", "demos", "features", "canon", "head", "evaluate", "report",
-                   "store_cmds")
+COMMAND_MODULES = (
+    "quickstart",
+    "plan",
+    "collect",
+    "demos",
+    "features",
+    "canon",
+    "head",
+    "evaluate",
+    "report",
+    "store_cmds",
+)
 for _m in COMMAND_MODULES:
     importlib.import_module(f"savla_cli.cli.{_m}")
 

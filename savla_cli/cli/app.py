@@ -20,8 +20,8 @@ from savla_cli.store import Artifact, Store
 app = typer.Typer(
     name="savla",
     help="Symmetry-aware VLA policies (SAVLA): staged training and evaluation on LIBERO.\n\n"
-         "Stages pass artifacts through a content-hashed store (./data, --data-dir or SAVLA_DATA). "
-         "A rerun with the same inputs and parameters is a cache hit.",
+    "Stages pass artifacts through a content-hashed store (./data, --data-dir or SAVLA_DATA). "
+    "A rerun with the same inputs and parameters is a cache hit.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -35,14 +35,26 @@ err = ui.console  # logs and progress
 PIPELINE = "Pipeline stages (in order)"
 STORE = "Artifact store"
 
-DataDir = Annotated[Optional[Path], typer.Option(
-    "--data-dir", envvar="SAVLA_DATA", show_default=False,
-    help="Folder of the artifact store. Default: ./data (or $SAVLA_DATA).")]
-Name = Annotated[Optional[str], typer.Option(
-    "--name", show_default=False,
-    help="Also record the result under this name (data/refs/NAME), usable wherever an artifact is asked for.")]
-Force = Annotated[bool, typer.Option(
-    "--force", help="Recompute even if an identical artifact is already in the store.")]
+DataDir = Annotated[
+    Optional[Path],
+    typer.Option(
+        "--data-dir",
+        envvar="SAVLA_DATA",
+        show_default=False,
+        help="Folder of the artifact store. Default: ./data (or $SAVLA_DATA).",
+    ),
+]
+Name = Annotated[
+    Optional[str],
+    typer.Option(
+        "--name",
+        show_default=False,
+        help="Also record the result under this name (data/refs/NAME), usable wherever an artifact is asked for.",
+    ),
+]
+Force = Annotated[
+    bool, typer.Option("--force", help="Recompute even if an identical artifact is already in the store.")
+]
 
 
 def warn(msg: str) -> None:
@@ -79,8 +91,16 @@ def check_int(value: int | None, flag: str, lo: int, hi: int | None = None, hint
     return value
 
 
-def check_float(value: float | None, flag: str, lo: float, hi: float | None = None, *, lo_open: bool = False,
-                hi_open: bool = False, hint: str = "") -> float | None:
+def check_float(
+    value: float | None,
+    flag: str,
+    lo: float,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    hint: str = "",
+) -> float | None:
     """`value` if finite and in the interval from lo to hi (open ends as given); None passes."""
     if value is None:
         return None

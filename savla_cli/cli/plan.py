@@ -12,24 +12,54 @@ from savla_cli.cli.app import PIPELINE, DataDir, app, err, get_store, out
 
 @app.command("plan", rich_help_panel=PIPELINE)
 def plan_cmd(
-    plan_file: Annotated[Path, typer.Argument(help="Plan file (TOML), e.g. experiments/spatial.toml.",
-                                              show_default=False)],
-    scale: Annotated[Optional[str], typer.Option("--scale", help="Which [scales.NAME] table of the plan to use "
-                                                 "(its knobs: demos, steps, episodes). Default: the plan's "
-                                                 "default_scale.", show_default=False)] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one knob of the scale, KEY=VALUE "
-                                                      "(repeatable), e.g. --set head_steps=500.",
-                                                      show_default=False)] = None,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the expanded commands in order and run "
-                                          "nothing.")] = False,
-    jobs: Annotated[int, typer.Option("--jobs", help="Independent steps run at once; each gets "
-                                      "OMP_NUM_THREADS = free cores // jobs, at least 1 (free cores from the load "
-                                      "average when the plan starts, or $OMP_NUM_THREADS; 2 jobs on this 2-core "
-                                      "machine: two one-thread processes).")] = 1,
-    only: Annotated[Optional[str], typer.Option("--only", help="Comma list of step ids to run (with the steps "
-                                                "they need). Default: all.", show_default=False)] = None,
-    past_gate: Annotated[bool, typer.Option("--past-gate", help="Run the steps after a competence gate even when "
-                                            "the gate is not passed (the plan's default is to stop there).")] = False,
+    plan_file: Annotated[
+        Path, typer.Argument(help="Plan file (TOML), e.g. experiments/spatial.toml.", show_default=False)
+    ],
+    scale: Annotated[
+        Optional[str],
+        typer.Option(
+            "--scale",
+            help="Which [scales.NAME] table of the plan to use "
+            "(its knobs: demos, steps, episodes). Default: the plan's "
+            "default_scale.",
+            show_default=False,
+        ),
+    ] = None,
+    set_: Annotated[
+        Optional[list[str]],
+        typer.Option(
+            "--set",
+            help="Override one knob of the scale, KEY=VALUE (repeatable), e.g. --set head_steps=500.",
+            show_default=False,
+        ),
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the expanded commands in order and run nothing.")
+    ] = False,
+    jobs: Annotated[
+        int,
+        typer.Option(
+            "--jobs",
+            help="Independent steps run at once; each gets "
+            "OMP_NUM_THREADS = free cores // jobs, at least 1 (free cores from the load "
+            "average when the plan starts, or $OMP_NUM_THREADS; 2 jobs on this 2-core "
+            "machine: two one-thread processes).",
+        ),
+    ] = 1,
+    only: Annotated[
+        Optional[str],
+        typer.Option(
+            "--only", help="Comma list of step ids to run (with the steps they need). Default: all.", show_default=False
+        ),
+    ] = None,
+    past_gate: Annotated[
+        bool,
+        typer.Option(
+            "--past-gate",
+            help="Run the steps after a competence gate even when "
+            "the gate is not passed (the plan's default is to stop there).",
+        ),
+    ] = False,
     data_dir: DataDir = None,
 ) -> None:
     """Run a whole experiment from a plan file: every stage command, only what is missing, then the report."""
@@ -50,24 +80,45 @@ def plan_cmd(
         from savla_cli.plan import expand
 
         values = placeholder_values(plan)
-        out.print(f"# plan {plan.name}, scale {plan.scale}: {plan.description}", highlight=False, markup=False, soft_wrap=True)
-        out.print("# knobs: " + ", ".join(f"{k}={v}" for k, v in plan.knobs.items()), highlight=False, markup=False, soft_wrap=True)
+        out.print(
+            f"# plan {plan.name}, scale {plan.scale}: {plan.description}", highlight=False, markup=False, soft_wrap=True
+        )
+        out.print(
+            "# knobs: " + ", ".join(f"{k}={v}" for k, v in plan.knobs.items()),
+            highlight=False,
+            markup=False,
+            soft_wrap=True,
+        )
         for s in plan.steps:
             after = f"   # after {', '.join(s.deps)}" if s.deps else ""
             if s.kind == "run":
-                out.print(f"savla {shlex.join(expand(plan, s, values))}{after}", highlight=False, markup=False, soft_wrap=True)
+                out.print(
+                    f"savla {shlex.join(expand(plan, s, values))}{after}", highlight=False, markup=False, soft_wrap=True
+                )
             elif s.kind == "choose":
-                out.print(f"# {s.id}: best checkpoint of {', '.join(s.evals)}{after}", highlight=False, markup=False, soft_wrap=True)
+                out.print(
+                    f"# {s.id}: best checkpoint of {', '.join(s.evals)}{after}",
+                    highlight=False,
+                    markup=False,
+                    soft_wrap=True,
+                )
             else:
-                out.print(f"# {s.id}: gate, each of {', '.join(s.evals)} >= {100 * s.min_success:.0f} % "
-                          f"success{after}", highlight=False, markup=False, soft_wrap=True)
+                out.print(
+                    f"# {s.id}: gate, each of {', '.join(s.evals)} >= {100 * s.min_success:.0f} % success{after}",
+                    highlight=False,
+                    markup=False,
+                    soft_wrap=True,
+                )
         return
     store = get_store(data_dir)
     wanted = {x.strip() for x in only.split(",") if x.strip()} if only else None
     runner = Runner(plan, store, jobs=jobs, past_gate=past_gate, only=wanted, log=ui.log)
     complete = runner.run()
-    out.print(f"plan {plan.prefix}: {'complete' if complete else 'stopped'}; steps, artifacts and seconds in "
-              f"{runner.folder / 'summary.json'}; logs in {runner.folder / 'logs'}", highlight=False)
+    out.print(
+        f"plan {plan.prefix}: {'complete' if complete else 'stopped'}; steps, artifacts and seconds in "
+        f"{runner.folder / 'summary.json'}; logs in {runner.folder / 'logs'}",
+        highlight=False,
+    )
     if not complete:
         err.print("not every step ran (see above)")
         raise typer.Exit(1)

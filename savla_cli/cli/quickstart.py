@@ -21,20 +21,41 @@ def quickstart(
     suite: Annotated[str, typer.Option("--suite", help="LIBERO suite to run on.")] = "libero_object",
     tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0 or 0-9.")] = "0",
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Scripted demos collected per task.")] = 10,
-    canon_steps: Annotated[int, typer.Option("--canon-steps", help="Training steps of the canonicalizer's scorer "
-                                             "(paper: 3,000).")] = 300,
-    steps: Annotated[int, typer.Option("--steps", help="Training steps of each head (CPU-sized heads, batch 16); "
-                                       "a checkpoint is also kept at half of them.")] = 3000,
-    image_size: Annotated[int, typer.Option("--image-size", help="Input size (px) of the default backbone: 84 gives "
-                                            "6x6 patches per camera (fast on a CPU), 126 gives 9x9.")] = 84,
-    preset: Annotated[str, typer.Option("--preset", help="Head sizes for both heads: cpu-fair (SAVLA "
-                                        "~2.1 M, the baseline's action trunk matched to SAVLA's, ~3.9 M with its VL "
-                                        "encoder), cpu (~2.1 M each, totals matched) or paper (~100 M).")] = "cpu-fair",
-    rotations: Annotated[str, typer.Option("--rotations", help="Evaluation angles in degrees (spec as for eval).")] =
-    "-30,-15,0,15,30",
+    canon_steps: Annotated[
+        int, typer.Option("--canon-steps", help="Training steps of the canonicalizer's scorer (paper: 3,000).")
+    ] = 300,
+    steps: Annotated[
+        int,
+        typer.Option(
+            "--steps",
+            help="Training steps of each head (CPU-sized heads, batch 16); a checkpoint is also kept at half of them.",
+        ),
+    ] = 3000,
+    image_size: Annotated[
+        int,
+        typer.Option(
+            "--image-size",
+            help="Input size (px) of the default backbone: 84 gives "
+            "6x6 patches per camera (fast on a CPU), 126 gives 9x9.",
+        ),
+    ] = 84,
+    preset: Annotated[
+        str,
+        typer.Option(
+            "--preset",
+            help="Head sizes for both heads: cpu-fair (SAVLA "
+            "~2.1 M, the baseline's action trunk matched to SAVLA's, ~3.9 M with its VL "
+            "encoder), cpu (~2.1 M each, totals matched) or paper (~100 M).",
+        ),
+    ] = "cpu-fair",
+    rotations: Annotated[
+        str, typer.Option("--rotations", help="Evaluation angles in degrees (spec as for eval).")
+    ] = "-30,-15,0,15,30",
     episodes_per_angle: Annotated[int, typer.Option("--episodes-per-angle", help="Episodes per task and angle.")] = 2,
-    max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Step limit per episode (default: the "
-                                                     "suite's).", show_default=False)] = None,
+    max_steps: Annotated[
+        Optional[int],
+        typer.Option("--max-steps", help="Step limit per episode (default: the suite's).", show_default=False),
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of collection, training and evaluation.")] = 0,
     data_dir: DataDir = None,
 ) -> None:
@@ -64,16 +85,24 @@ def quickstart(
         return time.time()
 
     t = step(f"1/6 collect {demos_per_task} scripted demos per task ({suite}, tasks {tasks})")
-    demos = collect.run(store, collect.Options(suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed),
-                        name="quickstart-demos")
+    demos = collect.run(
+        store,
+        collect.Options(suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed),
+        name="quickstart-demos",
+    )
     timings["collect"] = time.time() - t
 
     t = step(f"2/6 fit-canon ({canon_steps} steps)")
     with ui.progress("fit-canon") as bar:
         tid = bar.add_task("train", total=canon_steps, info="")
-        canon = fit_canon.run(store, demos, fit_canon.Options(config=CanonConfig(steps=canon_steps), seed=seed),
-                              name="quickstart-canon", on_step=lambda k, loss, s: bar.update(tid, advance=1, info=f"loss {loss:.4f}"),
-                              log=ui.log)
+        canon = fit_canon.run(
+            store,
+            demos,
+            fit_canon.Options(config=CanonConfig(steps=canon_steps), seed=seed),
+            name="quickstart-canon",
+            on_step=lambda k, loss, s: bar.update(tid, advance=1, info=f"loss {loss:.4f}"),
+            log=ui.log,
+        )
     timings["fit-canon"] = time.time() - t
     cm = canon.metrics
     ui.log(f"canonicalizer: {canon.id[:12]}  {_canon_summary(cm)}")
@@ -89,20 +118,36 @@ def quickstart(
     heads = {}
     for kind in ("savla", "groot"):
         t = step(f"4/6 fit-head {kind} ({preset} preset, {steps} steps)")
-        tc = fit_head.TrainConfig(steps=steps, seed=seed, checkpoints=[steps // 2] if steps >= 2 else [],
-                                  save_every=max(1, min(500, steps // 10 or 1)))
-        heads[kind] = fit_head.run(store, feats[kind], fit_head.Options(head=kind, config=dict(PRESETS[preset]),
-                                                                        train_config=tc),
-                                   name=f"quickstart-{kind}")
+        tc = fit_head.TrainConfig(
+            steps=steps,
+            seed=seed,
+            checkpoints=[steps // 2] if steps >= 2 else [],
+            save_every=max(1, min(500, steps // 10 or 1)),
+        )
+        heads[kind] = fit_head.run(
+            store,
+            feats[kind],
+            fit_head.Options(head=kind, config=dict(PRESETS[preset]), train_config=tc),
+            name=f"quickstart-{kind}",
+        )
         timings[f"fit-head {kind}"] = time.time() - t
 
     evals = []
     for kind, mode in (("savla", "learned"), ("groot", "none"), ("groot", "learned")):
         t = step(f"5/6 eval {kind} head, canon {mode}, angles {rotations}, {episodes_per_angle} episodes each")
-        opts = evaluate.Options(suite=suite, tasks=task_list, rotations=angles, episodes_per_angle=episodes_per_angle,
-                                seeds=[seed], canon_mode=mode, max_steps=max_steps, videos=1)
-        ev = evaluate.run(store, heads[kind], opts, canon=canon if mode == "learned" else None,
-                          name=f"quickstart-eval-{kind}-{mode}")
+        opts = evaluate.Options(
+            suite=suite,
+            tasks=task_list,
+            rotations=angles,
+            episodes_per_angle=episodes_per_angle,
+            seeds=[seed],
+            canon_mode=mode,
+            max_steps=max_steps,
+            videos=1,
+        )
+        ev = evaluate.run(
+            store, heads[kind], opts, canon=canon if mode == "learned" else None, name=f"quickstart-eval-{kind}-{mode}"
+        )
         timings[f"eval {kind} {mode}"] = time.time() - t
         evals.append(ev)
         print_eval_table(ev.metrics, f"{kind} head, canon {mode}")
@@ -114,8 +159,10 @@ def quickstart(
     out.print(f"plot: {rep.path / 'success_vs_angle.png'}")
     out.print(f"videos: {', '.join(str(e.path / 'videos') for e in evals)}")
     out.print("time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
-    out.print(f"quickstart finished in {time.time() - t_start:.0f} s; every step is an artifact "
-              f"(savla ls), so a rerun is a chain of cache hits")
+    out.print(
+        f"quickstart finished in {time.time() - t_start:.0f} s; every step is an artifact "
+        f"(savla ls), so a rerun is a chain of cache hits"
+    )
 
 
 def _canon_summary(m: dict) -> str:

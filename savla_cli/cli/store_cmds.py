@@ -14,14 +14,16 @@ from savla_cli.cli.store_view import describe
 from savla_cli.errors import UserError
 from savla_cli.store import MIN_PREFIX
 
-Ref = Annotated[str, typer.Argument(help="Artifact: a name, a full id or an unambiguous id prefix.",
-                                    show_default=False)]
+Ref = Annotated[
+    str, typer.Argument(help="Artifact: a name, a full id or an unambiguous id prefix.", show_default=False)
+]
 
 
 @app.command("ls", rich_help_panel=STORE)
 def ls(
-    stage: Annotated[Optional[str], typer.Option("--stage", help="Only artifacts of this stage (e.g. collect).",
-                                                 show_default=False)] = None,
+    stage: Annotated[
+        Optional[str], typer.Option("--stage", help="Only artifacts of this stage (e.g. collect).", show_default=False)
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
     data_dir: DataDir = None,
 ) -> None:
@@ -54,15 +56,26 @@ def show(ref: Ref, data_dir: DataDir = None) -> None:
     out.print_json(json.dumps({"manifest": manifest, "metrics": art.metrics}, default=str))
     changed = provenance.differences(manifest.get("software"))
     if changed:
-        warn("made with " + ", ".join(f"{k} {was}" for k, (was, _) in changed.items()) + "; this environment has "
-             + ", ".join(f"{k} {now}" for k, (_, now) in changed.items()))
+        warn(
+            "made with "
+            + ", ".join(f"{k} {was}" for k, (was, _) in changed.items())
+            + "; this environment has "
+            + ", ".join(f"{k} {now}" for k, (_, now) in changed.items())
+        )
 
 
 @app.command("verify", rich_help_panel=STORE)
-def verify(ref: Annotated[Optional[str], typer.Argument(
-        help="Artifact: a name, a full id or an unambiguous id prefix. Default: every artifact in the store, "
-             "and every broken entry.", show_default=False)] = None,
-           data_dir: DataDir = None) -> None:
+def verify(
+    ref: Annotated[
+        Optional[str],
+        typer.Argument(
+            help="Artifact: a name, a full id or an unambiguous id prefix. Default: every artifact in the store, "
+            "and every broken entry.",
+            show_default=False,
+        ),
+    ] = None,
+    data_dir: DataDir = None,
+) -> None:
     """Re-hash an artifact's files against its manifest; exit 1 if any changed, is missing or is
     temporary, or if the artifact (or, without REF, any store entry) cannot be read."""
     store = get_store(data_dir)
@@ -72,9 +85,16 @@ def verify(ref: Annotated[Optional[str], typer.Argument(
             out.print(f"[red]{b.line()}[/red]", highlight=False)
         arts = store.artifacts()
     else:
-        broken = [b for b in store.broken() if b.path.name == ref.strip() or
-                  (b.what.startswith("artifact") and len(ref.strip()) >= MIN_PREFIX
-                   and b.path.name.startswith(ref.strip().lower()))]
+        broken = [
+            b
+            for b in store.broken()
+            if b.path.name == ref.strip()
+            or (
+                b.what.startswith("artifact")
+                and len(ref.strip()) >= MIN_PREFIX
+                and b.path.name.startswith(ref.strip().lower())
+            )
+        ]
         for b in broken:  # the ref itself cannot be read: that is what verify reports
             out.print(f"[red]{b.line()}[/red]", highlight=False)
         if broken:
@@ -107,11 +127,17 @@ def _problems(store, art) -> list[str]:
 
 @app.command("gc", rich_help_panel=STORE)
 def gc(
-    unreferenced: Annotated[bool, typer.Option("--unreferenced", help="Also remove artifacts that no name and no "
-                                               "other artifact refers to.")] = False,
-    broken: Annotated[bool, typer.Option("--broken", help="Also remove broken entries: artifacts whose manifest "
-                                         "and names whose ref file cannot be read (kept and listed otherwise).")]
-    = False,
+    unreferenced: Annotated[
+        bool, typer.Option("--unreferenced", help="Also remove artifacts that no name and no other artifact refers to.")
+    ] = False,
+    broken: Annotated[
+        bool,
+        typer.Option(
+            "--broken",
+            help="Also remove broken entries: artifacts whose manifest "
+            "and names whose ref file cannot be read (kept and listed otherwise).",
+        ),
+    ] = False,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="Delete without asking.")] = False,
     data_dir: DataDir = None,
 ) -> None:
@@ -124,15 +150,19 @@ def gc(
         if state == "orphan":
             final = store.restore_old(path)
             if final is not None:
-                out.print(f"  restored: {final} (from {path.name}, left by an interrupted --force build)",
-                          highlight=False)
+                out.print(
+                    f"  restored: {final} (from {path.name}, left by an interrupted --force build)", highlight=False
+                )
     doomed = [(p, "leftover") for p in store.leftovers()]
     for path, state in store.old_copies():
         if state == "superseded":
             doomed.append((path, "replaced copy"))
         else:
-            out.print(f"  kept: {path} (the copy a --force build replaced; the artifact beside it does not "
-                      f"verify: compare them, keep one, remove the other)", highlight=False)
+            out.print(
+                f"  kept: {path} (the copy a --force build replaced; the artifact beside it does not "
+                f"verify: compare them, keep one, remove the other)",
+                highlight=False,
+            )
     bad = store.broken()
     for b in bad:
         if broken:
@@ -141,8 +171,10 @@ def gc(
             out.print(f"  kept {b.line()} (--broken removes it)", highlight=False)
     if unreferenced:
         if bad and not broken:
-            warn(f"--unreferenced: nothing unreferenced removed while {len(bad)} broken entr"
-                 f"{'y' if len(bad) == 1 else 'ies'} may refer to artifacts; fix them or add --broken")
+            warn(
+                f"--unreferenced: nothing unreferenced removed while {len(bad)} broken entr"
+                f"{'y' if len(bad) == 1 else 'ies'} may refer to artifacts; fix them or add --broken"
+            )
         else:
             doomed += [(a.path, f"{a.stage} {a.id[:12]}") for a in store.unreferenced()]
     if not doomed:

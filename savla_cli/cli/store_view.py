@@ -41,7 +41,15 @@ def describe(store: Store, art: Artifact) -> dict:
     """One row of `savla ls`."""
     keys = {k: v for k, v in art.params.items() if not isinstance(v, (list, dict))}
     summary = ", ".join(f"{k}={v}" for k, v in list(keys.items())[:5])
-    return {"stage": art.stage, "kind": art.kind, "id": art.id, "names": store.names_of(art.id),
-            "created": art.manifest.get("created"), "age": age(art.manifest.get("created")),
-            "size": size_of(art), "size_h": human_size(size_of(art)),
-            "params": summary, "inputs": art.inputs}
+    return {
+        "stage": art.stage,
+        "kind": art.kind,
+        "id": art.id,
+        "names": store.names_of(art.id),
+        "created": art.manifest.get("created"),
+        "age": age(art.manifest.get("created")),
+        "size": size_of(art),
+        "size_h": human_size(size_of(art)),
+        "params": summary,
+        "inputs": art.inputs,
+    }

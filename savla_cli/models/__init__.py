@@ -23,9 +23,22 @@ def param_count(head_cls, cfg: HeadConfig) -> int:
         return sum(p.numel() for p in head_cls(cfg).parameters() if p.requires_grad)
 
 
-__all__ = ["HeadConfig", "SMALL_CPU", "SavlaHead", "GrootHead", "FlowHead", "HEADS", "euler_sample",
-           "flow_matching_loss", "sample_tau", "param_count", "param_split", "budget_matched",
-           "MATCH_SCOPES", "CONDITION_MODULES"]
+__all__ = [
+    "HeadConfig",
+    "SMALL_CPU",
+    "SavlaHead",
+    "GrootHead",
+    "FlowHead",
+    "HEADS",
+    "euler_sample",
+    "flow_matching_loss",
+    "sample_tau",
+    "param_count",
+    "param_split",
+    "budget_matched",
+    "MATCH_SCOPES",
+    "CONDITION_MODULES",
+]
 
 
 CONDITION_MODULES = {"SavlaHead": ("cond_ln", "cond_h", "cond_V"), "GrootHead": ("vl_ln", "vl_enc")}
@@ -42,8 +55,12 @@ def param_split(head_cls, cfg: HeadConfig) -> dict[str, int]:
     with torch.device("meta"):
         head = head_cls(cfg)
     total = sum(p.numel() for p in head.parameters() if p.requires_grad)
-    cond = sum(p.numel() for name in CONDITION_MODULES[head_cls.__name__]
-               for p in getattr(head, name).parameters() if p.requires_grad)
+    cond = sum(
+        p.numel()
+        for name in CONDITION_MODULES[head_cls.__name__]
+        for p in getattr(head, name).parameters()
+        if p.requires_grad
+    )
     return {"trunk": total - cond, "condition": cond, "total": total}
 
 

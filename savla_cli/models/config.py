@@ -70,5 +70,6 @@ class HeadConfig:
 
 # A CPU-sized config for benches and smoke runs (not from the paper): both heads ~1.6 M
 # parameters, the baseline's width (4 x 26) budget-matched as at the paper config.
-SMALL_CPU = HeadConfig(depth=4, c0=64, c1=64, heads=4, cond_dim=256, groot_heads=4,
-                       groot_head_dim=26, groot_mlp_hidden=256)
+SMALL_CPU = HeadConfig(
+    depth=4, c0=64, c1=64, heads=4, cond_dim=256, groot_heads=4, groot_head_dim=26, groot_mlp_hidden=256
+)

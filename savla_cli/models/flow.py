@@ -26,8 +26,15 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     return nn.functional.pad(emb, (0, dim - 2 * half))  # (B, dim)
 
 
-def sample_tau(batch: int, dist: str = "beta", alpha: float = 1.5, s: float = 0.999,
-               generator=None, dtype=torch.float32, device=None) -> torch.Tensor:
+def sample_tau(
+    batch: int,
+    dist: str = "beta",
+    alpha: float = 1.5,
+    s: float = 0.999,
+    generator=None,
+    dtype=torch.float32,
+    device=None,
+) -> torch.Tensor:
     """Training flow times (B,).
 
     "beta" is GR00T N1.5's rule (docs/facts.md, "GR00T N1.5 flow matching"): tau = (s - x) / s with
@@ -82,8 +89,10 @@ class FlowHead(nn.Module):
     @staticmethod
     def _check_mask(c_mask):
         if c_mask is not None and not bool(c_mask.any(-1).all()):
-            raise ValueError("c_mask keeps no condition token for some sample: every row of c_mask "
-                             "(True = keep) needs at least one True")
+            raise ValueError(
+                "c_mask keeps no condition token for some sample: every row of c_mask "
+                "(True = keep) needs at least one True"
+            )
 
     def forward(self, z_vec, z_sca, tau, s_vec, s_sca, c_sca, c_vec, c_mask=None):
         """The velocity v(Z_tau, S, tau, C) -> (v_vec (B, T_p, 2, 3), v_sca (B, T_p, 1))."""
@@ -96,18 +105,22 @@ class FlowHead(nn.Module):
         ctx = self.encode(s_vec, s_sca, c_sca, c_vec, c_mask)
         if noise is None:
             B, T, kw = s_vec.shape[0], self.cfg.horizon, dict(dtype=s_vec.dtype, device=s_vec.device)
-            noise = (torch.randn(B, T, 2, 3, generator=generator, **kw),
-                     torch.randn(B, T, 1, generator=generator, **kw))
-        return euler_sample(lambda zv, zs, tau: self.velocity(zv, zs, tau, ctx), noise,
-                            self.cfg.steps if steps is None else steps)
+            noise = (
+                torch.randn(B, T, 2, 3, generator=generator, **kw),
+                torch.randn(B, T, 1, generator=generator, **kw),
+            )
+        return euler_sample(
+            lambda zv, zs, tau: self.velocity(zv, zs, tau, ctx), noise, self.cfg.steps if steps is None else steps
+        )
 
     def loss(self, a_vec, a_sca, s_vec, s_sca, c_sca, c_vec, c_mask=None, generator=None):
         """The training loss of Eq. (1): the flow-matching MSE for one batch of ground-truth chunks."""
         return flow_matching_loss(self, a_vec, a_sca, s_vec, s_sca, c_sca, c_vec, c_mask, generator)
 
 
-def flow_matching_loss(head: FlowHead, a_vec, a_sca, s_vec, s_sca, c_sca, c_vec, c_mask=None,
-                       generator=None) -> torch.Tensor:
+def flow_matching_loss(
+    head: FlowHead, a_vec, a_sca, s_vec, s_sca, c_sca, c_vec, c_mask=None, generator=None
+) -> torch.Tensor:
     """Eq. (1): mean over all 7 action numbers per step of |v(Z_tau, S, tau, C) - (A - eps)|^2.
 
     eps ~ N(0, I) and tau ~ head.cfg.tau_dist are drawn from `generator` (reproducible batches).
@@ -118,7 +131,8 @@ def flow_matching_loss(head: FlowHead, a_vec, a_sca, s_vec, s_sca, c_sca, c_vec,
     tau = sample_tau(B, cfg.tau_dist, cfg.tau_alpha, cfg.tau_s, generator, **kw)  # (B,)
     e_vec = torch.randn(a_vec.shape, generator=generator, **kw)  # (B, T_p, 2, 3)
     e_sca = torch.randn(a_sca.shape, generator=generator, **kw)  # (B, T_p, 1)
-    v_vec, v_sca = head(interpolate(a_vec, e_vec, tau), interpolate(a_sca, e_sca, tau), tau,
-                        s_vec, s_sca, c_sca, c_vec, c_mask)
+    v_vec, v_sca = head(
+        interpolate(a_vec, e_vec, tau), interpolate(a_sca, e_sca, tau), tau, s_vec, s_sca, c_sca, c_vec, c_mask
+    )
     sq = (v_vec - (a_vec - e_vec)).square().sum() + (v_sca - (a_sca - e_sca)).square().sum()
     return sq / (a_vec.numel() + a_sca.numel())

@@ -51,8 +51,9 @@ class Attention(nn.Module):
 
 def _ff(dim: int, dropout: float) -> nn.Sequential:
     """GELU feed-forward, 4x wide (diffusers' FeedForward, gelu-approximate as in GR00T)."""
-    return nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"),
-                         nn.Linear(4 * dim, dim), nn.Dropout(dropout))
+    return nn.Sequential(
+        nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"), nn.Linear(4 * dim, dim), nn.Dropout(dropout)
+    )
 
 
 class VLBlock(nn.Module):
@@ -109,11 +110,11 @@ class GrootHead(FlowHead):
         self.pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)  # (T_p, D) learned positions
         self.time = nn.Sequential(nn.Linear(TIME_FREQS, D), nn.SiLU(), nn.Linear(D, D))
         self.vl_ln = nn.LayerNorm(cfg.cond_dim)
-        self.vl_enc = nn.ModuleList(VLBlock(cfg.cond_dim, cfg.groot_vl_head_dim, p)
-                                    for _ in range(cfg.groot_vl_layers))
+        self.vl_enc = nn.ModuleList(VLBlock(cfg.cond_dim, cfg.groot_vl_head_dim, p) for _ in range(cfg.groot_vl_layers))
         self.blocks = nn.ModuleList(
             DiTBlock(D, cfg.cond_dim, cfg.groot_heads, cfg.groot_head_dim, p, cross=(i % 2 == 0))
-            for i in range(cfg.depth))
+            for i in range(cfg.depth)
+        )
         self.norm_out = nn.LayerNorm(D, elementwise_affine=False)
         self.ada_out = nn.Linear(D, 2 * D)
         self.out = nn.Linear(D, D)
@@ -125,9 +126,11 @@ class GrootHead(FlowHead):
         for block in self.vl_enc:
             c = block(c, c_mask)
         state = torch.cat([s_vec.flatten(1), s_sca], -1)  # (B, 14) untyped
-        return dict(s=self.state_enc(state).unsqueeze(1),  # (B, 1, D)
-                    c_kv=[b.attn.keys_values(c) if b.cross else None for b in self.blocks],
-                    c_mask=c_mask)
+        return dict(
+            s=self.state_enc(state).unsqueeze(1),  # (B, 1, D)
+            c_kv=[b.attn.keys_values(c) if b.cross else None for b in self.blocks],
+            c_mask=c_mask,
+        )
 
     def velocity(self, z_vec, z_sca, tau, ctx):
         B, T = z_vec.shape[:2]

@@ -25,7 +25,7 @@ class VNLinear(nn.Module):
     def __init__(self, c_in: int, c_out: int):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(c_out, c_in))  # (C_out, C_in)
-        nn.init.kaiming_uniform_(self.weight, a=5 ** 0.5)  # as nn.Linear
+        nn.init.kaiming_uniform_(self.weight, a=5**0.5)  # as nn.Linear
 
     def forward(self, V: torch.Tensor) -> torch.Tensor:
         return F.linear(V, self.weight)
@@ -107,8 +107,10 @@ class EqAttention(nn.Module):
         # h (B, T, C0), V (B, T, 3, C1); kv = keys_values(...); mask (B, N) True = keep
         B, T, _ = h.shape
         d_s, d_v = self.d_s, self.d_v
-        q = self._split(self.q_s(h) * d_s ** -0.5,  # (B, H, T, d_s + 3 d_v), pre-scaled parts
-                        self.q_V(V) * (self.lam.repeat_interleave(d_v) * (3 * d_v) ** -0.5))
+        q = self._split(
+            self.q_s(h) * d_s**-0.5,  # (B, H, T, d_s + 3 d_v), pre-scaled parts
+            self.q_V(V) * (self.lam.repeat_interleave(d_v) * (3 * d_v) ** -0.5),
+        )
         k, v = kv  # (B, H, N, d_s + 3 d_v) each
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, N)
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=1.0)

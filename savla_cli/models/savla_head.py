@@ -43,8 +43,8 @@ class SavlaHead(FlowHead):
         self.cond_ln = nn.LayerNorm(cfg.cond_dim)
         self.cond_h, self.cond_V = nn.Linear(cfg.cond_dim, C0), VNLinear(1, C1)
         self.blocks = nn.ModuleList(
-            EqBlock(C0, C1, cfg.heads, cfg.f0, cfg.f1, cfg.norm_eps, cross=(i % 2 == 0))
-            for i in range(cfg.depth))
+            EqBlock(C0, C1, cfg.heads, cfg.f0, cfg.f1, cfg.norm_eps, cross=(i % 2 == 0)) for i in range(cfg.depth)
+        )
         self.norm_out = EqNormModulation(C0, C1, cfg.norm_eps)
         self.out_h, self.out_V = nn.Linear(C0, 1), VNLinear(C1, 2)
 
@@ -58,7 +58,8 @@ class SavlaHead(FlowHead):
             s_h=self.state_h(s_sca).unsqueeze(1),  # (B, 1, C0)
             s_V=self.state_V(s_vec.transpose(-1, -2)).unsqueeze(1),  # (B, 1, 3, C1)
             c_kv=[b.attn.keys_values(c_h, c_V) if b.cross else None for b in self.blocks],
-            c_mask=c_mask)
+            c_mask=c_mask,
+        )
 
     def velocity(self, z_vec, z_sca, tau, ctx):
         t_emb = self.time(sinusoidal_embedding(tau * self.cfg.time_scale, self.cfg.c0))  # (B, C0)

@@ -13,8 +13,11 @@ import tempfile
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LIBERO_CONFIG_PATH", os.path.join(tempfile.gettempdir(), "savla-libero-config"))
 
-_MACRO_WARNINGS = ("No private macro file found", "It is recommended to use a private macro file",
-                   "To setup, run: python ")
+_MACRO_WARNINGS = (
+    "No private macro file found",
+    "It is recommended to use a private macro file",
+    "To setup, run: python ",
+)
 
 
 class _NoMacroWarnings(logging.Filter):
@@ -27,7 +30,13 @@ if not any(isinstance(f, _NoMacroWarnings) for f in _robosuite_logger.filters):
     _robosuite_logger.addFilter(_NoMacroWarnings())
 
 from savla_cli.sim.env import (  # noqa: E402
-    CAMERAS, SUITES, CameraGeometry, LiberoEnv, Observation, make_env, task_info,
+    CAMERAS,
+    SUITES,
+    CameraGeometry,
+    LiberoEnv,
+    Observation,
+    make_env,
+    task_info,
 )
 
 __all__ = ["CAMERAS", "SUITES", "CameraGeometry", "LiberoEnv", "Observation", "make_env", "task_info"]

@@ -25,12 +25,19 @@ from savla_cli.sim.skills.scene import Body
 
 # Tasks `collect` accepts: every task of every suite has a plan; how often each succeeds is in
 # docs/expert_skills.md (several LIBERO-10 tasks do not succeed yet: collect then keeps no demo).
-COVERED = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
-           "libero_goal": tuple(range(10)), "libero_10": tuple(range(10))}
+COVERED = {
+    "libero_object": tuple(range(10)),
+    "libero_spatial": tuple(range(10)),
+    "libero_goal": tuple(range(10)),
+    "libero_10": tuple(range(10)),
+}
 # Tasks the single pick-and-place expert made before the skills: their demos are unchanged
 # (bench/expert_equality.py), so `collect` keeps their artifact ids (its "expert" tag).
-PICK_PLACE_V2 = {"libero_object": tuple(range(10)), "libero_spatial": tuple(range(10)),
-                 "libero_goal": (1, 2, 4, 6, 8, 9)}
+PICK_PLACE_V2 = {
+    "libero_object": tuple(range(10)),
+    "libero_spatial": tuple(range(10)),
+    "libero_goal": (1, 2, 4, 6, 8, 9),
+}
 # Steps a skill may record past its stage's budget (its closing holds), kept clear of the horizon.
 HORIZON_SLACK = 60
 
@@ -68,8 +75,7 @@ class Stage:
 
 
 SKILLS = {
-    "pick_place": lambda ctl, atom, done, avoid=(): pick_place.pick_place(ctl, atom[1], atom[0], atom[2], done,
-                                                                          avoid),
+    "pick_place": lambda ctl, atom, done, avoid=(): pick_place.pick_place(ctl, atom[1], atom[0], atom[2], done, avoid),
     "push": lambda ctl, atom, done: push.push_to_region(ctl, atom[1], atom[2], done),
     "open_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "open", done),
     "close_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "close", done),
@@ -95,8 +101,11 @@ def _ordered(atoms: list[tuple[str, ...]], env: LiberoEnv) -> list[tuple[str, ..
     closes = [a for a in atoms if a[0] == "close" and len(a) == 2]
     out = [a for a in atoms if a not in closes]
     for c in closes:
-        into = [i for i, a in enumerate(out) if a[0] in ("in", "on") and len(a) == 3
-                and c[1] in (a[2], _container(a[2], env))]
+        into = [
+            i
+            for i, a in enumerate(out)
+            if a[0] in ("in", "on") and len(a) == 3 and c[1] in (a[2], _container(a[2], env))
+        ]
         out.insert(into[-1] + 1 if into else len(out), c)
     return out
 
@@ -121,8 +130,10 @@ def plan(env: LiberoEnv) -> list[Stage]:
         elif pred == "turnon" and len(atom) == 2 and knob.is_knob(env, atom[1]):
             stages.append(Stage(atom, "turn_on"))
         else:
-            raise NotCovered(f"{env.info.suite} task {env.info.task_index}: no skill reaches {atom} "
-                             f"(goal {raw.parsed_problem['goal_state']})")
+            raise NotCovered(
+                f"{env.info.suite} task {env.info.task_index}: no skill reaches {atom} "
+                f"(goal {raw.parsed_problem['goal_state']})"
+            )
     return stages
 
 
@@ -154,11 +165,22 @@ class ScriptedExpert:
                 out = SKILLS[stage.skill](ctl, stage.atom, done)
             ok = out.ok and env.check_predicate(stage.atom)
             reason = out.reason if ok or not out.ok else "sub-goal undone"
-            trace.append({"atom": list(stage.atom), "skill": stage.skill, "steps": len(ctl.actions) - start,
-                          "reason": reason, **(out.info or {})})
+            trace.append(
+                {
+                    "atom": list(stage.atom),
+                    "skill": stage.skill,
+                    "steps": len(ctl.actions) - start,
+                    "reason": reason,
+                    **(out.info or {}),
+                }
+            )
             if not ok:
-                return self._episode(ctl, False, reason if len(stages) == 1 else
-                                     f"stage {i + 1}/{len(stages)} {stage.skill}: {reason}", trace)
+                return self._episode(
+                    ctl,
+                    False,
+                    reason if len(stages) == 1 else f"stage {i + 1}/{len(stages)} {stage.skill}: {reason}",
+                    trace,
+                )
         if not env.check_success():
             return self._episode(ctl, False, "goal undone by a later stage", trace)
         return self._episode(ctl, True, "ok", trace)

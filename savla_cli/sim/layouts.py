@@ -16,6 +16,7 @@ import numpy as np
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.scene import Body
 
+
 def _free_xy_addresses(env: LiberoEnv) -> dict[str, int]:
     out = {}
     for name, obj in env.raw.env.objects_dict.items():
@@ -54,8 +55,15 @@ def _interpenetrating(env: LiberoEnv, bodies: set[int], baseline: dict, tol: flo
     return any(dist < min(-tol, baseline.get(k, 0.0) - 0.001) for k, dist in _penetrations(env, bodies).items())
 
 
-def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 0.03,
-                   min_distance: float = 0.01, tries: int = 50, max_base_distance: float = 0.08) -> float:
+def perturb_layout(
+    env: LiberoEnv,
+    rng: np.random.Generator,
+    *,
+    radius: float = 0.03,
+    min_distance: float = 0.01,
+    tries: int = 50,
+    max_base_distance: float = 0.08,
+) -> float:
     """Shift the current (just reset) layout as described above; returns its distance to the
     nearest fixed init state. Raises RuntimeError if no valid layout is found, and if LIBERO's
     sampled layout itself lies more than `max_base_distance` from every fixed init state: the
@@ -64,8 +72,10 @@ def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 
     fixed = env.init_states
     base = min(layout_distance(env, env.get_state(), f) for f in fixed)
     if base > max_base_distance:
-        raise RuntimeError(f"{env.info.name}: the sampled layout lies {base:.3f} m from every fixed init "
-                           "state; reset with hard_reset=True")
+        raise RuntimeError(
+            f"{env.info.name}: the sampled layout lies {base:.3f} m from every fixed init "
+            "state; reset with hard_reset=True"
+        )
     sim = env.sim
     plane = env.plane_z
     adr = _free_xy_addresses(env)
@@ -93,7 +103,7 @@ def perturb_layout(env: LiberoEnv, rng: np.random.Generator, *, radius: float = 
     for _ in range(tries):
         sim.data.qpos[:] = qpos0
         for n in movable:
-            sim.data.qpos[adr[n]:adr[n] + 2] += rng.uniform(-radius, radius, 2)
+            sim.data.qpos[adr[n] : adr[n] + 2] += rng.uniform(-radius, radius, 2)
         sim.forward()
         if _interpenetrating(env, root_ids, baseline):
             continue

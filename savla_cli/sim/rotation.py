@@ -76,10 +76,17 @@ class RotatedScene:
     def _rotate_obs(self, obs: Observation) -> Observation:
         if self._identity:
             return obs
-        objects = {k: (self.point_to_policy(p), matrix_to_quat_xyzw(self.R @ quat_xyzw_to_matrix(q)))
-                   for k, (p, q) in obs.objects.items()}
-        return Observation(state=self.state_to_policy(obs.state), instruction=obs.instruction,
-                           images=obs.images, objects=objects, robot=obs.robot)
+        objects = {
+            k: (self.point_to_policy(p), matrix_to_quat_xyzw(self.R @ quat_xyzw_to_matrix(q)))
+            for k, (p, q) in obs.objects.items()
+        }
+        return Observation(
+            state=self.state_to_policy(obs.state),
+            instruction=obs.instruction,
+            images=obs.images,
+            objects=objects,
+            robot=obs.robot,
+        )
 
     # --- episode --------------------------------------------------------------------------
     def reset(self, init_state=None, *, images=False, seed: int | None = None) -> Observation:

@@ -72,8 +72,14 @@ class Controller:
     def out_of_steps(self) -> bool:
         return len(self.actions) >= self.limit
 
-    def act(self, goal_pos: np.ndarray, grip_cmd: float, gain: float = POS_GAIN, noise: float | None = None,
-            speed: float = 1.0) -> float:
+    def act(
+        self,
+        goal_pos: np.ndarray,
+        grip_cmd: float,
+        gain: float = POS_GAIN,
+        noise: float | None = None,
+        speed: float = 1.0,
+    ) -> float:
         """One recorded step, the position action clipped to +-`speed`; returns the position
         error (m) before it."""
         r = self.env.robot_arrays()
@@ -88,8 +94,16 @@ class Controller:
         self.env.step(a)
         return float(np.linalg.norm(err))
 
-    def move(self, goal_fn, grip_cmd: float, tol: float = 0.006, max_steps: int = 80, stall: int = 8,
-             noise: float | None = None, speed: float = 1.0) -> bool:
+    def move(
+        self,
+        goal_fn,
+        grip_cmd: float,
+        tol: float = 0.006,
+        max_steps: int = 80,
+        stall: int = 8,
+        noise: float | None = None,
+        speed: float = 1.0,
+    ) -> bool:
         """Step towards `goal_fn()` (re-read each step) until within `tol`, stalled for `stall`
         steps or `max_steps` spent; False if the stage's budget ran out first."""
         best, since = np.inf, 0

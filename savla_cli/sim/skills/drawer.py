@@ -63,13 +63,16 @@ class Drawer:
         art = raw.get_object(raw.object_sites_dict[name].parent_name).object_properties["articulation"]
         m = env.sim.model._model
         body = int(m.jnt_bodyid[j])
-        probe = cls(env, j, body, -1, float(np.mean(art["default_open_ranges"])),
-                    float(max(art["default_close_ranges"])))
+        probe = cls(
+            env, j, body, -1, float(np.mean(art["default_open_ranges"])), float(max(art["default_close_ranges"]))
+        )
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body and (m.geom_contype[g] or m.geom_conaffinity[g])]
         d = env.sim.data._data
         probe.box = Body(env, name, body=m.body(body).name)
-        probe.bar = max(geoms, key=lambda g: float((d.geom_xpos[g] + d.geom_xmat[g].reshape(3, 3) @ m.geom_aabb[g][:3])
-                                                    @ probe.opening))
+        probe.bar = max(
+            geoms,
+            key=lambda g: float((d.geom_xpos[g] + d.geom_xmat[g].reshape(3, 3) @ m.geom_aabb[g][:3]) @ probe.opening),
+        )
         return probe
 
     @property
@@ -184,8 +187,14 @@ def move_drawer(ctl: Controller, region: str, to: str, done) -> Outcome:
         reached = ctl.eef
         ctl.hold(GRIP_CLOSE, 12)
         touch = touching(env, fingers, drawer_geoms)
-        trace.append({"grasp": np.round(g, 4).tolist(), "reached": np.round(reached, 4).tolist(),
-                      "touch": touch, "q": round(dr.q, 4)})
+        trace.append(
+            {
+                "grasp": np.round(g, 4).tolist(),
+                "reached": np.round(reached, 4).tolist(),
+                "touch": touch,
+                "q": round(dr.q, 4),
+            }
+        )
         if all(touch):
             held = True
             break

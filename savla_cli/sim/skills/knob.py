@@ -119,8 +119,15 @@ def turn_knob(ctl: Controller, name: str, to: str, done) -> Outcome:
         reached = ctl.eef
         ctl.hold(GRIP_CLOSE, 12)
         touch = touching(env, fingers, kn.geoms())
-        trace.append({"phi_deg": round(float(np.degrees(phi)), 1), "grasp": np.round(g, 4).tolist(),
-                      "reached": np.round(reached, 4).tolist(), "touch": touch, "q": round(kn.q, 4)})
+        trace.append(
+            {
+                "phi_deg": round(float(np.degrees(phi)), 1),
+                "grasp": np.round(g, 4).tolist(),
+                "reached": np.round(reached, 4).tolist(),
+                "touch": touch,
+                "q": round(kn.q, 4),
+            }
+        )
         if all(touch):
             held = True
             break

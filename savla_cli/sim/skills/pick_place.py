@@ -131,8 +131,8 @@ def _grasp_candidates(obj: Body, others: list[Body], eef: np.ndarray, hand: Hand
         if rim and (np.ptp(pts[:, :2] @ w) <= OPENING or size[2] < RIM_MIN_HEIGHT):
             continue  # turning the hand would fit it, or too flat to have a rim to pinch
         R_site = rz(phi) @ hand.R_site  # the hand turns with R_hold = Rz(phi) R_start
-        for side in ((1.0, -1.0) if rim else (0.0,)):
-            for opening in ((None, RIM_OPENING) if rim else (None,)):
+        for side in (1.0, -1.0) if rim else (0.0,):
+            for opening in (None, RIM_OPENING) if rim else (None,):
                 g = centre.copy()
                 if rim:
                     g[:2] += side * (width / 2 - 0.012) * u
@@ -197,10 +197,19 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
         lift = ctl.eef + np.array([0, 0, 0.08])
         ctl.move(lambda: lift, grip, tol=0.01, max_steps=30)
         rose = obj.aabb()[0][2] - z0
-        trace.append({"phi_deg": round(float(np.degrees(phi)), 1), "rim": bool(rim), "opening": opening,
-                      "hits": score[0],
-                      "grasp": np.round(g, 4).tolist(), "reached": np.round(reached, 4).tolist(),
-                      "touch": touch, "touch_lifted": touching(env, fingers, obj), "rose": round(float(rose), 4)})
+        trace.append(
+            {
+                "phi_deg": round(float(np.degrees(phi)), 1),
+                "rim": bool(rim),
+                "opening": opening,
+                "hits": score[0],
+                "grasp": np.round(g, 4).tolist(),
+                "reached": np.round(reached, 4).tolist(),
+                "touch": touch,
+                "touch_lifted": touching(env, fingers, obj),
+                "rose": round(float(rose), 4),
+            }
+        )
         if all(touch) and all(touching(env, fingers, obj)) and rose > 0.03:
             return Outcome(True, "ok", {"grasp_tries": trace})
         grip = GRIP_OPEN
@@ -306,8 +315,9 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: 
     return Outcome(True)
 
 
-def pick_place(ctl: Controller, obj_name: str, pred: str, target_name: str, done,
-               avoid: tuple[str, ...] = ()) -> Outcome:
+def pick_place(
+    ctl: Controller, obj_name: str, pred: str, target_name: str, done, avoid: tuple[str, ...] = ()
+) -> Outcome:
     """The whole skill: `grasp`, then `place`; info carries the grasp trace."""
     obj = Body(ctl.env, obj_name)
     got = grasp(ctl, obj)

@@ -64,8 +64,9 @@ def _path(env: LiberoEnv, obj: Body, goal_xy: np.ndarray) -> list[np.ndarray]:
     fixtures = [b for b in others if b.name not in env.raw.env.objects_dict]
     p = obj.pos[:2]
     lo, hi = np.minimum(p, goal_xy) - 0.12, np.maximum(p, goal_xy) + 0.12
-    grid = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.03), np.arange(lo[1], hi[1], 0.03), indexing="ij"),
-                    -1).reshape(-1, 2)
+    grid = np.stack(
+        np.meshgrid(np.arange(lo[0], hi[0], 0.03), np.arange(lo[1], hi[1], 0.03), indexing="ij"), -1
+    ).reshape(-1, 2)
     paths = []
     for via in [None, *grid]:
         legs = [(p, goal_xy)] if via is None else [(p, via), (via, goal_xy)]
@@ -151,9 +152,11 @@ def push(ctl: Controller, obj: Body, goal_xy: np.ndarray, *, tol: float, max_ste
     ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
     dist = float(np.linalg.norm(goal_xy - obj.pos[:2]))
     ok = dist < tol
-    return Outcome(ok, "ok" if ok else "not pushed there",
-                   {"rim_tries": trace, "push_path": [np.round(w, 3).tolist() for w in waypoints],
-                    "push_left_m": round(dist, 4)})
+    return Outcome(
+        ok,
+        "ok" if ok else "not pushed there",
+        {"rim_tries": trace, "push_path": [np.round(w, 3).tolist() for w in waypoints], "push_left_m": round(dist, 4)},
+    )
 
 
 def _aim(env: LiberoEnv, obj: Body, region: str) -> np.ndarray:

@@ -126,7 +126,7 @@ def hand_volume(env: LiberoEnv, *, opening: float | None = None, step: float = 0
         R = d.geom_xmat[g].reshape(3, 3)
         if m.geom_type[g] == 7:  # mesh
             mid = m.geom_dataid[g]
-            v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+            v = m.mesh_vert[m.mesh_vertadr[mid] : m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
         else:
             h = m.geom_aabb[g][3:]
             v = m.geom_aabb[g][:3] + np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]) * h
