@@ -14,6 +14,7 @@ from conftest import ok_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SPATIAL = ROOT / "experiments" / "spatial.toml"
+QUICKSTART = ROOT / "savla_cli" / "plans" / "quickstart.toml"
 
 
 def _cli_error(args, capsys, *, logged: bool = False) -> str:
@@ -174,14 +175,16 @@ run = "eval --head h @ck"
     assert Runner(plan, store, past_gate=True, log=lambda s: None).gate(plan.step("gate"))
 
 
-@pytest.mark.parametrize("scale", ["full", "small", "smoke"])
-def test_spatial_plan_uses_only_real_flags(scale):
+@pytest.mark.parametrize(
+    "path, scale", [(SPATIAL, "full"), (SPATIAL, "small"), (SPATIAL, "smoke"), (QUICKSTART, "default")]
+)
+def test_plans_use_only_real_flags(path, scale):
     """Every flag of every expanded command is an option of that savla command."""
     from savla_cli.cli import typer_command
     from savla_cli.plan import expand, load, placeholder_values
 
     group = typer_command()
-    plan = load(SPATIAL, scale)
+    plan = load(path, scale, {"eval_flags": "--max-steps 9"} if path == QUICKSTART else None)
     values = {k: ("--checkpoint 5" if v.startswith("<") else v) for k, v in placeholder_values(plan).items()}
     for step in plan.steps:
         if step.kind != "run":
@@ -232,3 +235,71 @@ def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
         assert not [p for p in _pids_with(marker) if p != runner.pid]
     finally:
         runner.kill()
+
+
+def test_quickstart_plan_runs_both_lanes_side_by_side():
+    """The quickstart's plan: its knobs are the quickstart's flags, each head trains on the front end
+    it is evaluated with, and after the demos the SAVLA lane (rr -> canon -> feats -> savla) and the
+    baseline's lane (feats-raw -> groot) share no step, so two jobs run them at once."""
+    from savla_cli.plan import load
+
+    plan = load(QUICKSTART)
+    assert plan.prefix == "quickstart-default"
+
+    def upstream(sid):
+        seen, todo = set(), [sid]
+        while todo:
+            for d in plan.step(todo.pop()).deps:
+                if d not in seen:
+                    seen.add(d)
+                    todo.append(d)
+        return seen
+
+    assert upstream("savla") - {"demos"} == {"rr", "canon", "feats"}
+    assert upstream("groot") - {"demos"} == {"feats-raw"}
+    assert "--canon-mode none" in plan.step("eval-groot").text and "@feats-raw" in plan.step("groot").text
+    assert "--canon " not in plan.step("eval-savla").text  # SAVLA's eval uses its features' canonicalizer
+    assert upstream("report") >= {"eval-savla", "eval-groot", "eval-groot-wrap"}
+
+
+def _eval_metrics(per_angle: dict[str, tuple[int, int]]) -> dict:
+    from savla_cli.stats import cell
+
+    k, n = sum(v[0] for v in per_angle.values()), sum(v[1] for v in per_angle.values())
+    return {"success": cell(k, n), "per_angle": {a: cell(*v) for a, v in per_angle.items()}}
+
+
+def test_quickstart_verdict_states_sample_size_and_separation():
+    from savla_cli.cli.quickstart import verdict
+
+    close = {
+        "eval-savla": _eval_metrics({"-30": (1, 2), "0": (2, 2), "30": (1, 2)}),
+        "eval-groot": _eval_metrics({"-30": (0, 2), "0": (2, 2), "30": (0, 2)}),
+        "eval-groot-wrap": _eval_metrics({"-30": (1, 2), "0": (1, 2), "30": (1, 2)}),
+    }
+    line = verdict(close, "-30,0,30")
+    assert line.startswith("verdict:") and "\n" not in line
+    assert "SAVLA 66.7 [" in line and "(n=6)" in line and "baseline 33.3 [" in line
+    assert "do not separate" in line or "does not separate" in line
+    apart = {
+        "eval-savla": _eval_metrics({"-30": (40, 40), "0": (40, 40), "30": (40, 40)}),
+        "eval-groot": _eval_metrics({"-30": (0, 40), "0": (40, 40), "30": (0, 40)}),
+    }
+    assert "SAVLA is ahead beyond both 95 % intervals" in verdict(apart, "-30,0,30")
+    none = {k: _eval_metrics({"0": (0, 2), "30": (0, 2)}) for k in ("eval-savla", "eval-groot")}
+    assert "neither head succeeded at 0 deg" in verdict(none, "0,30")
+
+
+@pytest.mark.parametrize(
+    "args, flag",
+    [
+        (["--steps", "0"], "--steps"),
+        (["--preset", "huge"], "--preset"),
+        (["--jobs", "0"], "--jobs"),
+        (["--tasks", "x"], "--tasks"),
+        (["--max-steps", "0"], "--max-steps"),
+    ],
+)
+def test_quickstart_bad_flags_give_one_line(args, flag, tmp_path, capsys):
+    assert flag in _cli_error(["quickstart", "--data-dir", str(tmp_path), *args], capsys)
+    assert not list(tmp_path.iterdir())  # nothing ran, nothing written

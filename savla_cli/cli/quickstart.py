@@ -1,19 +1,29 @@
 """`quickstart`: the whole pipeline on the embedded default, with no flags (the README's command).
 
-collect scripted demos -> fit-canon -> cache-features (default backbone, canonical views) ->
-fit-head (SAVLA and the GR00T-style baseline, CPU-sized) -> eval both under rotations -> report.
-Every step is an artifact, so a second run is a chain of cache hits and finishes in seconds.
-This is orchestration only: each step is the same stage function its own command calls.
+It runs the packaged plan `savla_cli/plans/quickstart.toml` (collect -> rerender -> fit-canon ->
+cache-features -> fit-head, SAVLA and the GR00T-style baseline -> eval under rotations -> report)
+through the plan runner, two steps at a time by default, so the two heads' lanes share the two
+cores. Its flags are the plan's knobs. Every step is an artifact and the runner records what
+finished, so a rerun is a chain of skips that ends in seconds. It ends with the eval tables, the
+report, and a one-line verdict that states the sample size.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from savla_cli.cli.app import PIPELINE, DataDir, app, get_store, out
+
+PLAN = Path(__file__).resolve().parents[1] / "plans" / "quickstart.toml"
+EVALS = (  # plan step, the table's title, the verdict's name
+    ("eval-savla", "SAVLA head, learned canonicalizer", "SAVLA"),
+    ("eval-groot", "GR00T-style baseline, raw views", "the GR00T-style baseline"),
+    ("eval-groot-wrap", "GR00T-style baseline behind the canonicalizer", "the baseline behind the canonicalizer"),
+)
 
 
 @app.command("quickstart", rich_help_panel=PIPELINE)
@@ -22,7 +32,11 @@ def quickstart(
     tasks: Annotated[str, typer.Option("--tasks", help="Task indices, e.g. 0 or 0-9.")] = "0",
     demos_per_task: Annotated[int, typer.Option("--demos-per-task", help="Scripted demos collected per task.")] = 10,
     canon_steps: Annotated[
-        int, typer.Option("--canon-steps", help="Training steps of the canonicalizer's scorer (paper: 3,000).")
+        int,
+        typer.Option(
+            "--canon-steps",
+            help="Training steps of the canonicalizer's scorer, on rendered pairs (paper: 3,000, on warps only).",
+        ),
     ] = 300,
     steps: Annotated[
         int,
@@ -57,117 +71,117 @@ def quickstart(
         typer.Option("--max-steps", help="Step limit per episode (default: the suite's).", show_default=False),
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of collection, training and evaluation.")] = 0,
+    jobs: Annotated[
+        int,
+        typer.Option(
+            "--jobs",
+            help="Steps run at once (one thread each on a 2-core machine): 2 runs the SAVLA lane "
+            "beside the baseline's; 1 runs every step in turn.",
+        ),
+    ] = 2,
     data_dir: DataDir = None,
 ) -> None:
     """Run the whole pipeline end to end on one LIBERO task and print the SAVLA vs. baseline table."""
     from savla_cli import ui
-    from savla_cli.canon.scorer import CanonConfig
     from savla_cli.cli.evaluate import print_eval_table
     from savla_cli.cli.head import PRESETS
     from savla_cli.errors import UserError
+    from savla_cli.plan import Runner, load
     from savla_cli.specs import parse_indices, parse_rotations
-    from savla_cli.threads import set_threads
-    from stages import cache_features, collect, evaluate, fit_canon, fit_head, report
 
     if preset not in PRESETS:
         raise UserError(f"--preset: '{preset}' must be one of {', '.join(PRESETS)}")
-    if demos_per_task < 1 or steps < 1 or canon_steps < 1:
-        raise UserError("--demos-per-task, --steps and --canon-steps must be at least 1")
-    task_list = parse_indices(tasks, "--tasks")
-    angles = parse_rotations(rotations)
+    for flag, value in (
+        ("--demos-per-task", demos_per_task),
+        ("--steps", steps),
+        ("--canon-steps", canon_steps),
+        ("--episodes-per-angle", episodes_per_angle),
+        ("--jobs", jobs),
+    ):
+        if value < 1:
+            raise UserError(f"{flag}: must be at least 1 (got {value})")
+    if max_steps is not None and max_steps < 1:
+        raise UserError(f"--max-steps: must be at least 1 (got {max_steps})")
+    parse_indices(tasks, "--tasks")
+    parse_rotations(rotations)
+    knobs = {
+        "suite": suite,
+        "tasks": tasks,
+        "demos": demos_per_task,
+        "canon_steps": canon_steps,
+        "head_steps": steps,
+        "half_step": max(1, steps // 2),
+        "image_size": image_size,
+        "preset": preset,
+        "rotations": rotations,
+        "episodes": episodes_per_angle,
+        "seed": seed,
+        "eval_flags": f"--max-steps {max_steps}" if max_steps else "",
+    }
+    plan = load(PLAN, None, {k: str(v) for k, v in knobs.items()})
     store = get_store(data_dir)
-    set_threads()  # torch and OpenCV threads of the stages below (cache-features and eval pick theirs alike)
     t_start = time.time()
-    timings: dict[str, float] = {}
+    runner = Runner(plan, store, jobs=jobs, log=ui.log)
+    ui.log(f"quickstart: {len(plan.steps)} steps, {jobs} at a time; each step's output: {runner.folder / 'logs'}")
+    if not runner.run():  # only a gate stops a plan without an error, and this one has none
+        raise UserError(f"quickstart: the plan stopped early; logs in {runner.folder / 'logs'}")
 
-    def step(label: str):
-        ui.console.rule(f"[bold]{label}")
-        return time.time()
-
-    t = step(f"1/6 collect {demos_per_task} scripted demos per task ({suite}, tasks {tasks})")
-    demos = collect.run(
-        store,
-        collect.Options(suite=suite, tasks=task_list, demos_per_task=demos_per_task, seed=seed),
-        name="quickstart-demos",
-    )
-    timings["collect"] = time.time() - t
-
-    t = step(f"2/6 fit-canon ({canon_steps} steps)")
-    with ui.progress("fit-canon") as bar:
-        tid = bar.add_task("train", total=canon_steps, info="")
-        canon = fit_canon.run(
-            store,
-            demos,
-            fit_canon.Options(config=CanonConfig(steps=canon_steps), seed=seed),
-            name="quickstart-canon",
-            on_step=lambda k, loss, s: bar.update(tid, advance=1, info=f"loss {loss:.4f}"),
-            log=ui.log,
-        )
-    timings["fit-canon"] = time.time() - t
-    cm = canon.metrics
-    ui.log(f"canonicalizer: {canon.id[:12]}  {_canon_summary(cm)}")
-
-    t = step(f"3/6 cache-features (default backbone at {image_size} px, canonical views)")
-    feature_opts = cache_features.Options(backbone="default", backbone_options={"image_size": image_size})
-    feats = {"savla": cache_features.run(store, demos, feature_opts, canon=canon, name="quickstart-features")}
-    timings["cache-features"] = time.time() - t
-    t = step(f"3/6 cache-features (default backbone at {image_size} px, raw views: the baseline trains on them)")
-    feats["groot"] = cache_features.run(store, demos, feature_opts, name="quickstart-features-raw")
-    timings["cache-features raw"] = time.time() - t
-
-    heads = {}
-    for kind in ("savla", "groot"):
-        t = step(f"4/6 fit-head {kind} ({preset} preset, {steps} steps)")
-        tc = fit_head.TrainConfig(
-            steps=steps,
-            seed=seed,
-            checkpoints=[steps // 2] if steps >= 2 else [],
-            save_every=max(1, min(500, steps // 10 or 1)),
-        )
-        heads[kind] = fit_head.run(
-            store,
-            feats[kind],
-            fit_head.Options(head=kind, config=dict(PRESETS[preset]), train_config=tc),
-            name=f"quickstart-{kind}",
-        )
-        timings[f"fit-head {kind}"] = time.time() - t
-
-    evals = []
-    for kind, mode in (("savla", "learned"), ("groot", "none"), ("groot", "learned")):
-        t = step(f"5/6 eval {kind} head, canon {mode}, angles {rotations}, {episodes_per_angle} episodes each")
-        opts = evaluate.Options(
-            suite=suite,
-            tasks=task_list,
-            rotations=angles,
-            episodes_per_angle=episodes_per_angle,
-            seeds=[seed],
-            canon_mode=mode,
-            max_steps=max_steps,
-            videos=1,
-        )
-        ev = evaluate.run(
-            store, heads[kind], opts, canon=canon if mode == "learned" else None, name=f"quickstart-eval-{kind}-{mode}"
-        )
-        timings[f"eval {kind} {mode}"] = time.time() - t
-        evals.append(ev)
-        print_eval_table(ev.metrics, f"{kind} head, canon {mode}")
-
-    t = step("6/6 report")
-    rep = report.run(store, evals, name="quickstart-report")
-    timings["report"] = time.time() - t
+    metrics = {}
+    for sid, title, _ in EVALS:
+        ev = store.resolve(plan.artifact_name(sid), kind="eval")
+        metrics[sid] = ev.metrics
+        print_eval_table(ev.metrics, title)
+    rep = store.resolve(plan.artifact_name("report"), kind="report")
     out.print((rep.path / "report.md").read_text(), highlight=False, markup=False)
-    out.print(f"plot: {rep.path / 'success_vs_angle.png'}")
-    out.print(f"videos: {', '.join(str(e.path / 'videos') for e in evals)}")
-    out.print("time per step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
+    out.print(f"plot: {rep.path / 'success_vs_angle.png'}", highlight=False)
+    out.print(
+        f"videos: {', '.join(str(store.resolve(plan.artifact_name(s)).path / 'videos') for s, _, _ in EVALS)}",
+        highlight=False,
+        soft_wrap=True,
+    )
+    canon = store.resolve(plan.artifact_name("canon"), kind="fit-canon")
+    out.print(f"canonicalizer {canon.id[:12]}: {canon_summary(canon.metrics)}", highlight=False)
+    seconds = {r["step"]: r.get("seconds") for r in runner.summary if "artifact" in r}
+    out.print(
+        "time per step (s, 0 = done before): " + ", ".join(f"{k} {v or 0:.0f}" for k, v in seconds.items()),
+        highlight=False,
+        soft_wrap=True,
+    )
     out.print(
         f"quickstart finished in {time.time() - t_start:.0f} s; every step is an artifact "
-        f"(savla ls), so a rerun is a chain of cache hits"
+        f"(savla ls), so a rerun is a chain of cache hits",
+        highlight=False,
     )
+    out.print(verdict(metrics, rotations), highlight=False, soft_wrap=True)
 
 
-def _canon_summary(m: dict) -> str:
+def canon_summary(m: dict) -> str:
+    """The canonicalizer's held-out angle error over -30..30, from its fit-canon metrics."""
     try:
         s = m["report"]["passes"]["1"]["summary"]["pm30"]["cal"]
-        return f"mean abs angle error over -30..30 after gain: {s['mean_abs_deg']:.2f} deg"
+        return f"mean abs angle error over -30..30 after gain: {s['mean_abs_deg']:.2f} deg (held-out renders)"
     except (KeyError, TypeError):
-        return ""
+        return "no held-out report"
+
+
+def verdict(metrics: dict[str, dict], rotations: str) -> str:
+    """One line for a newcomer: each method's success over all angles with its Wilson interval and
+    sample size, and whether the intervals separate SAVLA from the baseline on raw views."""
+    from savla_cli.stats import pct
+
+    parts = []
+    for sid, _, name in EVALS:
+        if sid in metrics:
+            parts.append(f"{name} {pct(metrics[sid]['success'])}")
+    s, g = metrics["eval-savla"]["success"], metrics["eval-groot"]["success"]
+    zero = [m.get("per_angle", {}).get("0") for m in (metrics["eval-savla"], metrics["eval-groot"])]
+    if s["ci95"][0] > g["ci95"][1]:
+        call = "SAVLA is ahead beyond both 95 % intervals"
+    elif g["ci95"][0] > s["ci95"][1]:
+        call = "the baseline is ahead beyond both 95 % intervals"
+    else:
+        call = "the 95 % intervals overlap, so at this sample size the run does not separate the methods"
+    line = f"verdict: success % [Wilson 95 %] over angles {rotations} deg: {'; '.join(parts)}. {call}"
+    if all(z is not None and z["n"] and not z["successes"] for z in zero):
+        line += "; neither head succeeded at 0 deg, so neither has learned the task at this size"
+    return line + " (experiments/spatial.toml is the powered comparison)."
