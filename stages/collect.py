@@ -117,11 +117,50 @@ def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], image_size: int, progress=None) -> float:
-    """Pass 2: render every kept demo and write the task's HDF5 file; returns seconds spent."""
+_RENDER_ENV = None  # a render worker's env (`_render_init`)
+
+
+def _render_init(suite: str, task_index: int, image_size: int) -> None:
+    """A render worker process: one thread for llvmpipe and torch, its own env (closed at exit)."""
+    global _RENDER_ENV
+    os.environ["OMP_NUM_THREADS"] = os.environ["LP_NUM_THREADS"] = "1"
     from savla_cli.sim import make_env
 
-    with make_env(suite, task_index, image_size=image_size, render=True) as env:
+    _RENDER_ENV = make_env(suite, task_index, image_size=image_size, render=True)
+
+
+def _render_one(demo: dict) -> dict[str, np.ndarray]:
+    return render_demo(_RENDER_ENV, demo)
+
+
+def rendered_demos(env, kept: list[dict], suite: str, task_index: int, image_size: int, workers: int = 1):
+    """`render_demo` of each kept demo, in order: in this process, or split over `workers` processes
+    (each demo is rendered from its own saved states, so the frames are the same either way)."""
+    if workers <= 1 or len(kept) <= 1:
+        for demo in kept:
+            yield render_demo(env, demo)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    payload = [{"model_file": d["model_file"], "states": d["states"]} for d in kept]
+    with ProcessPoolExecutor(
+        min(workers, len(kept)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_render_init,
+        initargs=(suite, task_index, image_size),
+    ) as ex:
+        yield from ex.map(_render_one, payload)
+
+
+def write_task_file(
+    path: Path, suite: str, task_index: int, kept: list[dict], image_size: int, progress=None, workers: int = 1
+) -> float:
+    """Pass 2: render every kept demo (in `workers` processes when more than one) and write the
+    task's HDF5 file; returns seconds spent."""
+    from savla_cli.sim import make_env
+
+    with make_env(suite, task_index, image_size=image_size, render=workers <= 1) as env:
         info = env.info
         raw = env.raw
         t0 = time.time()
@@ -151,8 +190,9 @@ def write_task_file(path: Path, suite: str, task_index: int, kept: list[dict], i
             bddl_file_content=Path(info.bddl_file).read_text(),
             env_args=env_args,
         ) as w:
-            for i, demo in enumerate(kept):
-                obs = render_demo(env, demo)
+            for i, (demo, obs) in enumerate(
+                zip(kept, rendered_demos(env, kept, suite, task_index, image_size, workers))
+            ):
                 robot_states = obs.pop("robot_states")
                 n = len(demo["actions"])
                 dones = np.zeros(n, dtype=np.uint8)
@@ -185,6 +225,7 @@ def collect_task(
     radius: float,
     image_size: int,
     bar=None,
+    render_workers: int = 1,
 ) -> dict:
     """One task, both passes, into `tmp/tasks/<name>_demo.hdf5`; its metrics go to
     `tmp/progress/<task>.json` last, so a marker means the task file is whole."""
@@ -212,6 +253,7 @@ def collect_task(
         kept,
         image_size,
         progress=(lambda k: bar.update(b2, completed=k)) if bar else None,
+        workers=render_workers,
     )
     frames = int(sum(len(d["actions"]) for d in kept))
     m.update(
@@ -239,8 +281,9 @@ def _task_worker(args: tuple) -> dict:
 class Options:
     """collect's knobs, checked on construction: a bad value raises the one-line UserError naming
     its flag (the suite and task indices are looked up in LIBERO's task list, no simulator runs).
-    `workers` processes collect whole tasks side by side: an execution knob, not hashed (each
-    task's demos are a function of (seed, task) alone, so the artifact is the same at any count)."""
+    `workers` processes collect whole tasks side by side, or split the rendering pass of the one
+    task left: an execution knob, not hashed (each task's demos are a function of (seed, task)
+    alone, so the artifact is the same at any count)."""
 
     suite: str
     tasks: list[int]
@@ -324,8 +367,10 @@ def run(
                 todo.append(info)
         if workers <= 1 or len(todo) <= 1:
             with ui.progress() as bar:
-                for info in todo:
-                    per_task[info.task_index] = collect_task(suite, info.task_index, info.name, tmp, bar=bar, **kw)
+                for info in todo:  # one task left: its render pass is split over the workers
+                    per_task[info.task_index] = collect_task(
+                        suite, info.task_index, info.name, tmp, bar=bar, render_workers=workers, **kw
+                    )
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed

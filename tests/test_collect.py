@@ -223,7 +223,8 @@ def _fake_art(suite):
 @pytest.mark.slow
 def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
     """`--workers` is an execution knob: two processes collecting one task each write the same
-    states, actions and renders as one process doing both (and the same artifact id)."""
+    states, actions and renders as one process doing both (and the same artifact id), and so do
+    two processes splitting one task's rendering pass."""
     import h5py
 
     from stages import collect
@@ -236,3 +237,10 @@ def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
         with h5py.File(a.file) as fa, h5py.File(b.file) as fb:
             for k in ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb"):
                 np.testing.assert_array_equal(fa[f"data/demo_0/{k}"][()], fb[f"data/demo_0/{k}"][()])
+    # one task with two workers: its rendering pass is split over two processes, the same frames
+    single = collect.run(Store(tmp_path / "single"), workers=2, **dict(args, tasks=[3], demos_per_task=2))
+    a = D.load_demos(Store(tmp_path / "one"), one)[0]
+    (b,) = D.load_demos(Store(tmp_path / "single"), single)  # its demo_0 is the same rollout as above
+    with h5py.File(a.file) as fa, h5py.File(b.file) as fb:
+        for k in ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb", "robot_states"):
+            np.testing.assert_array_equal(fa[f"data/demo_0/{k}"][()], fb[f"data/demo_0/{k}"][()])
