@@ -259,7 +259,7 @@ def test_quickstart_plan_runs_both_lanes_side_by_side():
     assert upstream("groot") - {"demos"} == {"feats-raw"}
     assert "--canon-mode none" in plan.step("eval-groot").text and "@feats-raw" in plan.step("groot").text
     assert "--canon " not in plan.step("eval-savla").text  # SAVLA's eval uses its features' canonicalizer
-    assert upstream("report") >= {"eval-savla", "eval-groot", "eval-groot-wrap"}
+    assert upstream("report") >= {"eval-savla", "eval-groot"}
 
 
 def _eval_metrics(per_angle: dict[str, tuple[int, int]]) -> dict:
@@ -275,7 +275,6 @@ def test_quickstart_verdict_states_sample_size_and_separation():
     close = {
         "eval-savla": _eval_metrics({"-30": (1, 2), "0": (2, 2), "30": (1, 2)}),
         "eval-groot": _eval_metrics({"-30": (0, 2), "0": (2, 2), "30": (0, 2)}),
-        "eval-groot-wrap": _eval_metrics({"-30": (1, 2), "0": (1, 2), "30": (1, 2)}),
     }
     line = verdict(close, "-30,0,30")
     assert line.startswith("verdict:") and "\n" not in line
@@ -303,3 +302,53 @@ def test_quickstart_verdict_states_sample_size_and_separation():
 def test_quickstart_bad_flags_give_one_line(args, flag, tmp_path, capsys):
     assert flag in _cli_error(["quickstart", "--data-dir", str(tmp_path), *args], capsys)
     assert not list(tmp_path.iterdir())  # nothing ran, nothing written
+
+
+def test_quickstart_summary_reads_its_plans_artifacts(tmp_path, store, capsys):
+    """The quickstart's ending finds each artifact of its plan by name and kind (eval, report,
+    canon) and prints the tables, the plot path, the canonicalizer's error and the verdict."""
+    from savla_cli import stats
+    from savla_cli.cli.quickstart import print_summary
+    from savla_cli.plan import load
+
+    plan = load(QUICKSTART)
+    for sid, rate in (("eval-savla", (3, 4)), ("eval-groot", (1, 4))):
+        recs = [
+            {"task": 0, "angle": a, "seed": 0, "init": i, "success": i < rate[0]}
+            for a in (-30.0, 0.0)
+            for i in range(rate[1])
+        ]
+        store.build(
+            "eval",
+            version=1,
+            kind="eval",
+            params={"s": sid},
+            inputs={},
+            work=lambda t, c, r=recs: stats.summarize(r),
+            name=plan.artifact_name(sid),
+        )
+
+    def report(tmp, ctx):
+        (tmp / "report.md").write_text("### Table 1\n")
+        return {}
+
+    store.build(
+        "report", version=1, kind="report", params={}, inputs={}, work=report, name=plan.artifact_name("report")
+    )
+    canon_metrics = {"report": {"passes": {"1": {"summary": {"pm30": {"cal": {"mean_abs_deg": 3.8}}}}}}}
+    store.build(
+        "fit-canon",
+        version=1,
+        kind="canon",
+        params={},
+        inputs={},
+        work=lambda t, c: canon_metrics,
+        name=plan.artifact_name("canon"),
+    )
+    capsys.readouterr()
+    print_summary(store, plan, {"demos": 12.0, "groot": None}, "-30,0", 99.0)
+    text = capsys.readouterr().out
+    assert "### Table 1" in text and "success_vs_angle.png" in text
+    assert "3.80 deg" in text and "demos 12, groot 0" in text
+    verdict_line = [ln for ln in text.splitlines() if ln.startswith("verdict:")]
+    assert len(verdict_line) == 1 and "SAVLA 75.0" in verdict_line[0] and "(n=8)" in verdict_line[0]

@@ -22,7 +22,6 @@ PLAN = Path(__file__).resolve().parents[1] / "plans" / "quickstart.toml"
 EVALS = (  # plan step, the table's title, the verdict's name
     ("eval-savla", "SAVLA head, learned canonicalizer", "SAVLA"),
     ("eval-groot", "GR00T-style baseline, raw views", "the GR00T-style baseline"),
-    ("eval-groot-wrap", "GR00T-style baseline behind the canonicalizer", "the baseline behind the canonicalizer"),
 )
 
 
@@ -44,7 +43,7 @@ def quickstart(
             "--steps",
             help="Training steps of each head (CPU-sized heads, batch 16); a checkpoint is also kept at half of them.",
         ),
-    ] = 3000,
+    ] = 1500,
     image_size: Annotated[
         int,
         typer.Option(
@@ -83,7 +82,6 @@ def quickstart(
 ) -> None:
     """Run the whole pipeline end to end on one LIBERO task and print the SAVLA vs. baseline table."""
     from savla_cli import ui
-    from savla_cli.cli.evaluate import print_eval_table
     from savla_cli.cli.head import PRESETS
     from savla_cli.errors import UserError
     from savla_cli.plan import Runner, load
@@ -126,6 +124,15 @@ def quickstart(
     if not runner.run():  # only a gate stops a plan without an error, and this one has none
         raise UserError(f"quickstart: the plan stopped early; logs in {runner.folder / 'logs'}")
 
+    seconds = {r["step"]: r.get("seconds") for r in runner.summary if "artifact" in r}
+    print_summary(store, plan, seconds, rotations, time.time() - t_start)
+
+
+def print_summary(store, plan, seconds: dict[str, float | None], rotations: str, elapsed: float) -> None:
+    """The quickstart's ending: each eval's table, the report, where the plot and videos are, the
+    canonicalizer's error, the time per step, and the verdict."""
+    from savla_cli.cli.evaluate import print_eval_table
+
     metrics = {}
     for sid, title, _ in EVALS:
         ev = store.resolve(plan.artifact_name(sid), kind="eval")
@@ -133,23 +140,22 @@ def quickstart(
         print_eval_table(ev.metrics, title)
     rep = store.resolve(plan.artifact_name("report"), kind="report")
     out.print((rep.path / "report.md").read_text(), highlight=False, markup=False)
-    out.print(f"plot: {rep.path / 'success_vs_angle.png'}", highlight=False)
+    out.print(f"plot: {rep.path / 'success_vs_angle.png'}", highlight=False, soft_wrap=True)
     out.print(
         f"videos: {', '.join(str(store.resolve(plan.artifact_name(s)).path / 'videos') for s, _, _ in EVALS)}",
         highlight=False,
         soft_wrap=True,
     )
-    canon = store.resolve(plan.artifact_name("canon"), kind="fit-canon")
-    out.print(f"canonicalizer {canon.id[:12]}: {canon_summary(canon.metrics)}", highlight=False)
-    seconds = {r["step"]: r.get("seconds") for r in runner.summary if "artifact" in r}
+    canon = store.resolve(plan.artifact_name("canon"), kind="canon")
+    out.print(f"canonicalizer {canon.id[:12]}: {canon_summary(canon.metrics)}", highlight=False, soft_wrap=True)
     out.print(
-        "time per step (s, 0 = done before): " + ", ".join(f"{k} {v or 0:.0f}" for k, v in seconds.items()),
+        "time per step (s, when first built): " + ", ".join(f"{k} {v or 0:.0f}" for k, v in seconds.items()),
         highlight=False,
         soft_wrap=True,
     )
     out.print(
-        f"quickstart finished in {time.time() - t_start:.0f} s; every step is an artifact "
-        f"(savla ls), so a rerun is a chain of cache hits",
+        f"quickstart finished in {elapsed:.0f} s; every step is an artifact (savla ls), so a rerun is a "
+        f"chain of cache hits",
         highlight=False,
     )
     out.print(verdict(metrics, rotations), highlight=False, soft_wrap=True)
@@ -178,9 +184,9 @@ def verdict(metrics: dict[str, dict], rotations: str) -> str:
     if s["ci95"][0] > g["ci95"][1]:
         call = "SAVLA is ahead beyond both 95 % intervals"
     elif g["ci95"][0] > s["ci95"][1]:
-        call = "the baseline is ahead beyond both 95 % intervals"
+        call = "The baseline is ahead beyond both 95 % intervals"
     else:
-        call = "the 95 % intervals overlap, so at this sample size the run does not separate the methods"
+        call = "The 95 % intervals overlap, so at this sample size the run does not separate the methods"
     line = f"verdict: success % [Wilson 95 %] over angles {rotations} deg: {'; '.join(parts)}. {call}"
     if all(z is not None and z["n"] and not z["successes"] for z in zero):
         line += "; neither head succeeded at 0 deg, so neither has learned the task at this size"
