@@ -50,12 +50,19 @@ def run_head(label: str, cfg, compiled: bool, repeats: int) -> dict:
         t = time.perf_counter()
         step(2 + i)
         times.append(time.perf_counter() - t)
-    return {"warmup_s": warm, "step_ms": 1e3 * min(times), "median_ms": 1e3 * sorted(times)[len(times) // 2], "losses": losses}
+    return {
+        "warmup_s": warm,
+        "step_ms": 1e3 * min(times),
+        "median_ms": 1e3 * sorted(times)[len(times) // 2],
+        "losses": losses,
+    }
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=10, help="timed steps per head and mode (default 10; the best counts)")
+    ap.add_argument(
+        "--repeats", type=int, default=10, help="timed steps per head and mode (default 10; the best counts)"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here (default: print only)")
     args = ap.parse_args()
     torch.set_num_threads(1)
