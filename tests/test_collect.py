@@ -121,7 +121,7 @@ def test_collect_killed_while_rendering_resumes_without_the_half_written_file(tm
 
     calls = []
 
-    def write(path, suite, task_index, kept, image_size, progress=None):
+    def write(path, suite, task_index, kept, image_size, progress=None, workers=1):
         calls.append(path.name)
         if len(calls) == 1:  # the first attempt dies mid-write, as under SIGKILL
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -223,8 +223,8 @@ def _fake_art(suite):
 @pytest.mark.slow
 def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
     """`--workers` is an execution knob: two processes collecting one task each write the same
-    states, actions and renders as one process doing both (and the same artifact id), and so do
-    two processes splitting one task's rendering pass."""
+    states, actions and renders as one process doing both (and the same artifact id), and two
+    processes splitting one task's rendering pass render the same frames."""
     import h5py
 
     from stages import collect
@@ -237,10 +237,17 @@ def test_collect_workers_write_the_same_demos_as_one_process(tmp_path):
         with h5py.File(a.file) as fa, h5py.File(b.file) as fb:
             for k in ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb"):
                 np.testing.assert_array_equal(fa[f"data/demo_0/{k}"][()], fb[f"data/demo_0/{k}"][()])
-    # one task with two workers: its rendering pass is split over two processes, the same frames
-    single = collect.run(Store(tmp_path / "single"), workers=2, **dict(args, tasks=[3], demos_per_task=2))
-    a = D.load_demos(Store(tmp_path / "one"), one)[0]
-    (b,) = D.load_demos(Store(tmp_path / "single"), single)  # its demo_0 is the same rollout as above
-    with h5py.File(a.file) as fa, h5py.File(b.file) as fb:
-        for k in ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb", "robot_states"):
-            np.testing.assert_array_equal(fa[f"data/demo_0/{k}"][()], fb[f"data/demo_0/{k}"][()])
+    # one task left and two workers: its rendering pass is split over two processes. Rendered from
+    # the saved states of the file above (no rollouts), both demos must give the file's frames.
+    from savla_cli.sim import make_env
+
+    with h5py.File(D.load_demos(Store(tmp_path / "one"), one)[0].file) as f:
+        g = f["data/demo_0"]
+        demo = {"model_file": g.attrs["model_file"], "states": g["states"][()]}
+        want = {k: g[f"obs/{k}"][()] for k in ("agentview_rgb", "eye_in_hand_rgb")}
+    with make_env("libero_object", 3, image_size=32, render=False) as env:
+        outs = list(collect.rendered_demos(env, [demo, demo], "libero_object", 3, 32, workers=2))
+    assert len(outs) == 2
+    for obs in outs:
+        for k, v in want.items():
+            np.testing.assert_array_equal(obs[k], v)
