@@ -15,10 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `python bench/...` from anywhere: bench.* imports
 
 from bench.step_profile import configs, inputs
 from savla_cli.models import GrootHead, SavlaHead

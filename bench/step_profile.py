@@ -24,12 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `python bench/...` from anywhere: bench.* imports
 
 from bench.heads import flops, keep_freed_memory
 from savla_cli.models import GrootHead, HeadConfig, SavlaHead, budget_matched, param_count
