@@ -1,7 +1,7 @@
 """The scripted expert's skills in the real LIBERO scenes (slow: each runs the simulator).
 
 One scripted success per skill added after pick-and-place (drawer open, drawer then pick-place,
-push, knob, and the LIBERO-10 sequences), each on `collect`'s demo layout of its first measured
+push, knob, drawer push shut, and the LIBERO-10 sequences), each on `collect`'s demo layout of its first measured
 attempt and checked by LIBERO's own predicates, and the pick-and-place demos of the tasks covered
 before them pinned to the actions they had (same seed, same layout, same actions).
 """
@@ -51,6 +51,8 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
         ),
         ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
         ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
+        ("libero_10", 1, 0, ["pick_place", "pick_place"]),  # two flat boxes between tall cartons, into the basket
+        ("libero_10", 3, 0, ["pick_place", "close_drawer"]),  # the bowl in the bottom drawer, pushed shut
     ],
 )
 def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):

@@ -14,7 +14,7 @@ small Gaussian action noise and the waypoint jitter that make demonstrations div
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -40,6 +40,14 @@ PICK_PLACE_V2 = {
 }
 # Steps a skill may record past its stage's budget (its closing holds), kept clear of the horizon.
 HORIZON_SLACK = 60
+# Up to SETTLE_MORE unrecorded no-op steps after the settle while some object stands SETTLE_RISE
+# (m) above where it started or moves faster than SETTLE_SPEED (m/s): LIBERO-10's living room
+# starts the milk, juice and ketchup 2.7 cm inside the table; they fly up to 50 cm high and land
+# about 14 steps in, beside what the hand reaches for. (A bowl stacked on a ramekin still rocks
+# at 0.14 m/s after the settle: that is left alone.)
+SETTLE_MORE = 40
+SETTLE_RISE = 0.05
+SETTLE_SPEED = 0.3
 
 __all__ = ["COVERED", "Episode", "ExpertConfig", "ScriptedExpert", "Stage", "covered", "expert_tag", "plan"]
 
@@ -51,7 +59,7 @@ def covered(suite: str, task_index: int) -> bool:
 def expert_tag(suite: str, tasks) -> str:
     """`collect`'s "expert" param: the old tag while every task is one the pick-and-place
     expert made (same demos, same artifact ids), the skills' tag otherwise."""
-    return "pick-place-v2" if all(t in PICK_PLACE_V2.get(suite, ()) for t in tasks) else "skills-v1"
+    return "pick-place-v2" if all(t in PICK_PLACE_V2.get(suite, ()) for t in tasks) else "skills-v2"
 
 
 @dataclass
@@ -137,6 +145,19 @@ def plan(env: LiberoEnv) -> list[Stage]:
     return stages
 
 
+def _objects(env: LiberoEnv) -> np.ndarray:
+    """(n, 2) height (m) and linear speed (m/s) of each free-jointed object of the task."""
+    m, d = env.sim.model._model, env.sim.data
+    out = [(0.0, 0.0)]
+    for obj in env.raw.env.objects_dict.values():
+        if obj.joints:
+            j = env.sim.model.joint_name2id(obj.joints[-1])
+            if m.jnt_type[j] == 0:  # mjJNT_FREE: position, then linear velocity first
+                q, v = m.jnt_qposadr[j], m.jnt_dofadr[j]
+                out.append((float(d.qpos[q + 2]), float(np.linalg.norm(d.qvel[v : v + 3]))))
+    return np.array(out)
+
+
 class ScriptedExpert:
     """Run with `rollout(env, seed)` after the env is reset to the episode's initial state."""
 
@@ -145,18 +166,31 @@ class ScriptedExpert:
 
     def rollout(self, env: LiberoEnv, seed: int) -> Episode:
         """Settle the scene (`settle_steps` no-op steps, not recorded: init states can start
-        with objects slightly interpenetrating), then run the stages in order. Each stage has
+        with objects slightly interpenetrating; then up to `SETTLE_MORE` more while an object
+        thrown up by that has not landed), then run the stages in order. Each stage has
         `max_steps` recorded steps; a stage whose sub-goal does not hold after its skill ends
         the episode (reason names the stage when there are several)."""
+        noop = np.array([0, 0, 0, 0, 0, 0, GRIP_OPEN], dtype=np.float64)
+        z0 = _objects(env)[:, 0]
         for _ in range(self.cfg.settle_steps):
-            env.step(np.array([0, 0, 0, 0, 0, 0, GRIP_OPEN], dtype=np.float64))
+            env.step(noop)
+        settled = self.cfg.settle_steps
+        for _ in range(SETTLE_MORE):  # objects LIBERO sinks into the table are thrown up: let them land
+            z, speed = _objects(env).T
+            if np.all(z < z0 + SETTLE_RISE) and np.all(speed < SETTLE_SPEED):
+                break
+            env.step(noop)
+            settled += 1
         stages = plan(env)
-        ctl = Controller(env, np.random.default_rng(seed), self.cfg)
-        cap = env.raw.env.horizon - self.cfg.settle_steps - HORIZON_SLACK
+        cfg = self.cfg
+        if env.info.task_index in PICK_PLACE_V2.get(env.info.suite, ()):
+            cfg = replace(cfg, pick_place_v2=True)  # their demos stay as the pick-and-place expert made them
+        ctl = Controller(env, np.random.default_rng(seed), cfg)
+        cap = env.raw.env.horizon - settled - HORIZON_SLACK
         trace = []
         for i, stage in enumerate(stages):
             start = len(ctl.actions)
-            ctl.limit = min(start + self.cfg.max_steps, cap)
+            ctl.limit = min(start + cfg.max_steps, cap)
             done = lambda a=stage.atom: env.check_predicate(a)  # noqa: E731
             if stage.skill == "pick_place":  # what earlier stages put in the same region stays clear
                 avoid = tuple(s.atom[1] for s in stages[:i] if s.skill == "pick_place" and s.atom[2] == stage.atom[2])

@@ -28,6 +28,11 @@ class ExpertConfig:
     grasp_tries: int = 3  # grasp attempts (a detected miss opens, rises and tries the next candidate)
     settle_steps: int = 10  # like the 10 no-op wait steps of LIBERO evaluation
     settle_after_success: int = 5  # steps recorded after success with the gripper open
+    # grasp exactly as the pick-and-place expert did before the skills (set for the tasks it made,
+    # whose demos stay as they were); otherwise grasps are ranked with the gripper's convex hulls
+    # (not its boxes), also slide along a long object, and the hand first rises out of whatever
+    # it is in (a basket it just put something into)
+    pick_place_v2: bool = False
 
 
 class Controller:

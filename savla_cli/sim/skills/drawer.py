@@ -7,7 +7,7 @@ the hand turns horizontal, points at the front (pitched 10 degrees down so the l
 palm clears low objects in front of the cabinet, like the plate), straddles the bar with the
 fingers above and below it, closes, and moves along the slide axis, the goal following the bar
 a little ahead of it, until the joint reaches its target; then it opens and backs off. Shutting
-needs no grasp: the hand, pointing down, pushes the bar in (`push_shut`).
+needs no grasp: the hand, fingers closed and leaning in, pushes the bar in (`push_shut`).
 """
 
 from __future__ import annotations
@@ -18,13 +18,15 @@ import numpy as np
 
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
-from savla_cli.sim.skills.scene import Body, finger_geoms, touching
+from savla_cli.sim.skills.scene import Body, finger_geoms, hand_volume, touching
 
 PITCH_DEG = 10.0  # fingers pointing this much below horizontal, into the drawer front
 STANDOFF = 0.10  # (m) pre-grasp distance back along the approach axis
 LEAD = 0.012  # (m) how far ahead of the bar the hand's goal runs while it slides the drawer
 PUSH_OUT = 0.025  # (m) fingertips out from the bar's front as the hand sets down to push a drawer shut
 PUSH_LEAD = 0.03  # (m) how far past the bar the hand's goal runs while it pushes
+PUSH_TILT_DEG = 30.0  # the pushing hand's fingers lean this much from vertical towards the cabinet
+PUSH_BELOW = 0.004  # (m) the pushing hand's lowest point below the bar's middle
 
 
 def _region_joint(env: LiberoEnv, name: str) -> int | None:
@@ -123,29 +125,49 @@ def _grasp_frame(ctl: Controller, out: np.ndarray, along: np.ndarray) -> np.ndar
     return max(frames, key=lambda R: np.trace(R.T @ now))
 
 
+def _push_frame(out: np.ndarray, along: np.ndarray) -> np.ndarray:
+    """Grip-site frame (3, 3) for pushing a drawer shut: the fingers closing along the bar
+    (the palm's long side along the front) and pointing down, leaning `PUSH_TILT_DEG` towards
+    the cabinet, so that the palm stays out from the faces and handles above the drawer."""
+    t = np.radians(PUSH_TILT_DEG)
+    a = np.array([0.0, 0.0, -np.cos(t)]) - out * np.sin(t)
+    x = along / np.linalg.norm(along)
+    return np.stack([x, np.cross(a, x), a], 1)
+
+
 def push_shut(ctl: Controller, dr: Drawer, done) -> Outcome:
-    """Shut an open drawer by pushing its front: the hand, pointing down with its fingers
-    closed, sets its fingertips down `PUSH_OUT` m out from the handle bar at the bar's height
-    and moves in along the slide axis, its goal `PUSH_LEAD` m past the bar, until the joint is
-    shut. No grasp: a low drawer's bar (the bottom one, 4.6 cm over the table) leaves no room
-    for the lower finger of a horizontal hand."""
+    """Shut an open drawer by pushing its handle bar: the hand, fingers closed and leaning in
+    (`_push_frame`), sets its lowest part down `PUSH_OUT` m out from the bar, just below the
+    bar's middle, and moves in along the slide axis, its goal `PUSH_LEAD` m past the contact,
+    until the joint is shut. No grasp: a low drawer's bar (the bottom one, 4.6 cm over the
+    table) leaves no room for the lower finger of a horizontal hand; an upright hand's 20 cm
+    palm (or its 6 cm side) meets the handles above before the drawer is in."""
     q_goal = dr.q_shut
     out = dr.opening
+    along = np.array([-out[1], out[0], 0.0])
+    R_site = _push_frame(out, along)
+    pts = hand_volume(ctl.env, opening=0.0) @ R_site.T  # world offsets from the grip site, fingers shut
+    low = pts[pts[:, 2] < pts[:, 2].min() + 0.012]
+    reach_in = float(np.max(low @ -out))  # how far the hand's lowest part reaches in past the site
     centre, half = dr.bar_box()
-    ctl.R_hold = ctl.R_home
-    z = centre[2] + 0.0092  # grip site over the fingertips
-    start = centre + out * (float(half @ np.abs(out)) + PUSH_OUT)
-    start[2] = z
+    face = float(half @ np.abs(out))  # the bar's outer face out from its centre
+
+    def contact(gap: float) -> np.ndarray:
+        p = dr.bar_box()[0] + out * (face + reach_in + gap)
+        p[2] = centre[2] - PUSH_BELOW - float(pts[:, 2].min())
+        return p
+
+    ctl.hold_site(R_site)
+    start = contact(PUSH_OUT)
     above = start + np.array([0.0, 0.0, 0.10])
     ctl.hover(above, GRIP_CLOSE)
+    ctl.turn_at(above, GRIP_CLOSE, max_steps=40)
     ctl.move(lambda: start, GRIP_CLOSE, tol=0.006, max_steps=60)
     q0 = dr.q
     for _ in range(150):
         if ctl.out_of_steps or done():
             break
-        goal = dr.bar_box()[0] - out * PUSH_LEAD
-        goal[2] = z
-        ctl.act(goal, GRIP_CLOSE, speed=0.5)
+        ctl.act(contact(-PUSH_LEAD), GRIP_CLOSE, speed=0.5)
     info = {"pushed_from_q": round(q0, 4), "q": round(dr.q, 4), "q_goal": round(q_goal, 4)}
     ctl.retreat(out * 0.05)
     if not done():

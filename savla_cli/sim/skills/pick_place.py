@@ -6,7 +6,13 @@ by how much of the gripper's collision volume, swept down to the grasp, would en
 objects or fixtures (a bowl in an open drawer needs the fingers pre-closed to fit between the
 bowl and the drawer walls). A grasp counts when both fingers touch the object after closing and
 after a short lift that raised it; on a miss the hand opens, rises and tries the next candidate
-(`ExpertConfig.grasp_tries`).
+(`ExpertConfig.grasp_tries`). An object too wide for the opening and closed on top (a moka pot)
+is grasped by one of its parts (its handle) instead of a rim.
+
+Except for the tasks the pick-and-place expert made before the skills (`ExpertConfig.pick_place_v2`,
+which keeps their demos as they were), the candidates are ranked with the gripper's convex hulls
+rather than its boxes, may slide along a long object (a flat box between tall cartons), and the
+hand first rises clear of what it is over (the basket it just filled) before moving to a grasp.
 """
 
 from __future__ import annotations
@@ -16,12 +22,16 @@ import numpy as np
 from savla_cli.geometry import rz
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
-from savla_cli.sim.skills.drawer import Drawer, is_drawer
-from savla_cli.sim.skills.scene import Body, finger_geoms, obstacle_boxes, scene_bodies, touching
+from savla_cli.sim.skills.drawer import Drawer, is_drawer, move_drawer
+from savla_cli.sim.skills.scene import Body, finger_geoms, hand_volume, obstacle_boxes, scene_bodies, touching
 
 OPENING = 0.066  # widest object (m) the 7.7 cm Panda opening grasps with margin
 RIM_OPENING = 0.045  # pad-to-pad opening (m) a rim grasp pre-shapes to, for tight spots
 RIM_MIN_HEIGHT = 0.035  # an object flatter than this (m) has no rim to pinch
+SLIDES = (0.0, 0.015, -0.015, 0.025, -0.025)  # (m) grasp points along a long object (unless ExpertConfig.pick_place_v2)
+SLIDE_END = 0.012  # (m) a slid grasp keeps the fingers this far in from the object's end
+OUT_OF = 0.05  # (m) grip site above the top of what the hand is over before it moves to a grasp
+PART_WIDTH = 0.03  # widest part (m) of an object a part grasp closes across (a moka pot's handle: 1.3 cm)
 
 
 def _box_points(lo: np.ndarray, hi: np.ndarray, step: float = 0.012) -> np.ndarray:
@@ -37,7 +47,8 @@ class HandModel:
     from the sim: the hand box and the two finger boxes, the latter movable along the closing
     axis (site x) for a pre-shaped opening."""
 
-    def __init__(self, env: LiberoEnv, R_site_home: np.ndarray):
+    def __init__(self, env: LiberoEnv, R_site_home: np.ndarray, fine: bool = False):
+        self.env, self.fine, self._fine = env, fine, {}
         m, d = env.sim.model._model, env.sim.data._data
         robot = env.raw.env.robots[0]
         site = robot.eef_site_id
@@ -65,7 +76,14 @@ class HandModel:
 
     def points(self, opening: float | None, sweep: float) -> np.ndarray:
         """Site-frame points of the hand and fingers (closed to `opening`, None = open), each box
-        swept up by `sweep` (m; site -z is world up) to cover the vertical descent."""
+        swept up by `sweep` (m; site -z is world up) to cover the vertical descent. With `fine`,
+        the collision geoms' convex hulls instead (`scene.hand_volume`), swept in 1 cm steps."""
+        if self.fine:
+            if (opening, sweep) not in self._fine:
+                v = hand_volume(self.env, opening=opening, step=0.01)
+                lifts = np.arange(0.0, sweep + 1e-9, 0.01)
+                self._fine[opening, sweep] = np.concatenate([v - np.array([0.0, 0.0, dz]) for dz in lifts])
+            return self._fine[opening, sweep]
         shift = 0.0 if opening is None else max(0.0, (self.opening - opening) / 2)
         out = []
         for boxes, sign in ((self.hand, 0.0), (self.fingers[0], None), (self.fingers[1], None)):
@@ -102,13 +120,66 @@ def graspable(obj: Body) -> bool:
     return narrowest <= OPENING or hi[2] - lo[2] >= RIM_MIN_HEIGHT
 
 
-def _grasp_candidates(obj: Body, others: list[Body], eef: np.ndarray, hand: HandModel) -> list[tuple]:
+def _geom_corners(obj: Body) -> list[np.ndarray]:
+    """(8, 3) world corners of each of the object's collision geoms' local bounding boxes."""
+    pts = obj.corners()
+    return [pts[8 * k : 8 * k + 8] for k in range(len(obj.geoms))]
+
+
+def _hollow(obj: Body) -> bool:
+    """Whether the object is open on top (a bowl, a mug): what of it stands over its centre
+    stays below half its height (a moka pot's body fills it to the top)."""
+    lo, hi = obj.aabb()
+    c = (lo[:2] + hi[:2]) / 2
+    over = [p[:, 2].max() for p in _geom_corners(obj) if np.all(p[:, :2].min(0) <= c) and np.all(c <= p[:, :2].max(0))]
+    return max(over, default=lo[2]) < lo[2] + 0.5 * (hi[2] - lo[2])
+
+
+def _part_candidates(obj: Body, boxes, cloud: np.ndarray, hand: HandModel, phis: np.ndarray) -> list[tuple]:
+    """Grasps of one collision geom of an object too wide for the opening and closed on top (a
+    moka pot: its handle), as (score, phi, grip-site point, False, None): the grip site at the
+    geom's centre, the fingers closing across it where it is at most PART_WIDTH wide. The score
+    counts the open hand's swept points inside the other objects' and fixtures' boxes and the
+    object's own other geoms (the palm must stay above the rest of it), then prefers small
+    turns and higher parts."""
+    parts = _geom_corners(obj)
+    out = []
+    for k, part in enumerate(parts):
+        rest = obstacle_boxes([_Geoms(obj, [g for j, g in enumerate(obj.geoms) if j != k])])
+        g = part.mean(0)
+        for phi in phis:
+            if np.ptp(part[:, :2] @ rz(phi)[:2, 1]) > PART_WIDTH:
+                continue
+            pts = g + cloud @ (rz(phi) @ hand.R_site).T
+            hits = _collisions(pts, boxes) + _collisions(pts, rest)
+            out.append(((hits, False, False, abs(phi), -float(g[2])), phi, g, False, None))
+    return out
+
+
+class _Geoms:
+    """Some of a body's collision geoms, for `obstacle_boxes`."""
+
+    def __init__(self, body: Body, geoms: list[int]):
+        self.env, self.geoms = body.env, geoms
+
+
+def _top_under(bodies: list[Body], p: np.ndarray) -> float:
+    """The highest top (m) of the bodies whose footprint holds the point `p` (3,), or -inf."""
+    tops = [hi[2] for lo, hi in (b.aabb() for b in bodies) if np.all(lo[:2] <= p[:2]) and np.all(p[:2] <= hi[:2])]
+    return max(tops, default=-np.inf)
+
+
+def _grasp_candidates(
+    obj: Body, others: list[Body], eef: np.ndarray, hand: HandModel, refined: bool = False
+) -> list[tuple]:
     """Grasp candidates (score, phi, grip-site point, rim?, opening) best first: the fingers
     close along u = Rz(phi) y; an object that fits the opening is grasped across its middle,
     otherwise by its rim on either side, open or pre-shaped to RIM_OPENING. The score counts
     points of the hand's volume, swept 8 cm up from the grasp, inside other objects' and
     fixtures' collision boxes, then prefers whole-object grasps, the open hand, small turns and
-    the rim side nearer the hand."""
+    the rim side nearer the hand. `refined` (every task but the pick-and-place expert's, see
+    ExpertConfig.pick_place_v2): grasps may slide along a long object, objects closed on top get no
+    rim pinch, and one too wide to grasp whole is grasped by a part; False keeps the old candidates."""
     lo, hi = obj.aabb()
     size = hi - lo
     centre = obj.pos.copy()
@@ -122,26 +193,34 @@ def _grasp_candidates(obj: Body, others: list[Body], eef: np.ndarray, hand: Hand
     phis = np.radians([0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75, 90])
     if np.min(np.abs(np.angle(np.exp(2j * (phis - narrow))))) > np.radians(10):
         phis = np.append(phis, narrow)
+    hollow = _hollow(obj) or not refined
     out = []
     for phi in phis:
         u = rz(phi)[:2, 1]
         w = np.array([-u[1], u[0]])
         width = np.ptp(pts[:, :2] @ u)
         rim = width > OPENING
-        if rim and (np.ptp(pts[:, :2] @ w) <= OPENING or size[2] < RIM_MIN_HEIGHT):
-            continue  # turning the hand would fit it, or too flat to have a rim to pinch
+        if rim and (np.ptp(pts[:, :2] @ w) <= OPENING or size[2] < RIM_MIN_HEIGHT or not hollow):
+            continue  # turning the hand would fit it, or too flat or closed on top to have a rim to pinch
         R_site = rz(phi) @ hand.R_site  # the hand turns with R_hold = Rz(phi) R_start
+        # a long object's grasp may slide along it (clear of tall neighbours at one end)
+        reach = np.ptp(pts[:, :2] @ w) / 2 - SLIDE_END
+        slides = [t for t in SLIDES if abs(t) <= reach] if refined and not rim else [0.0]
         for side in (1.0, -1.0) if rim else (0.0,):
             for opening in (None, RIM_OPENING) if rim else (None,):
-                g = centre.copy()
-                if rim:
-                    g[:2] += side * (width / 2 - 0.012) * u
-                    g[2] = hi[2] - 0.02
-                else:
-                    g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
-                hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
-                score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]))
-                out.append((score, phi, g, rim, opening))
+                for t in slides:
+                    g = centre.copy()
+                    if rim:
+                        g[:2] += side * (width / 2 - 0.012) * u
+                        g[2] = hi[2] - 0.02
+                    else:
+                        g[:2] += t * w
+                        g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
+                    hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
+                    score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]) + abs(t))
+                    out.append((score, phi, g, rim, opening))
+    if not out and not hollow:  # too wide and closed on top: grasp a part of it (a moka pot's handle)
+        out = _part_candidates(obj, boxes, clouds[None], hand, phis)
     if not out:  # nothing fits and nothing has a rim: pinch it across the narrowest width
         g = centre.copy()
         g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
@@ -161,7 +240,7 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
     env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
     others = [b for b in scene_bodies(env) if b.name != obj.name]
     fingers = finger_geoms(env)
-    hand = HandModel(env, ctl.R_site_home)
+    hand = HandModel(env, ctl.R_site_home, fine=not cfg.pick_place_v2)
     R_start = ctl.R_home
     trace = []
     for attempt in range(cfg.grasp_tries):
@@ -169,7 +248,7 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
             break
         eef = ctl.eef
         lo, hi = obj.aabb()
-        cands = _grasp_candidates(obj, others, eef, hand)
+        cands = _grasp_candidates(obj, others, eef, hand, refined=not cfg.pick_place_v2)
         score, phi, g, rim, opening = cands[min(attempt, len(cands) - 1)]
         ctl.R_hold = rz(phi) @ R_start
         g = g.copy()
@@ -179,7 +258,11 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
         grip = GRIP_OPEN
         if attempt:
             ctl.hold(grip, 6)
-        ctl.move(lambda: np.array([eef[0], eef[1], max(eef[2], above()[2])]), grip, max_steps=30)
+        rise = above()[2] if cfg.pick_place_v2 else max(above()[2], _top_under(others, eef) + OUT_OF)
+        ctl.move(lambda: np.array([eef[0], eef[1], max(eef[2], rise)]), grip, max_steps=30)
+        if not cfg.pick_place_v2:  # over to the grasp at that height, then down
+            high = ctl.eef[2]
+            ctl.move(lambda: np.array([*above()[:2], max(high, above()[2])]), grip, tol=0.01, max_steps=60)
         ctl.move(above, grip, tol=0.008)
         if opening is not None:  # pre-shape: close to the opening, then hold the fingers
             for _ in range(8):
@@ -315,12 +398,46 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: 
     return Outcome(True)
 
 
+def set_aside(ctl: Controller, obj: Body, dr: Drawer, clearance: float = 0.03) -> None:
+    """Set the held `obj` down on the support plane just out of the way of drawer `dr` pulled
+    open: moved along the drawer's opening direction until it lies `clearance` (m) beyond the
+    open drawer's front, then released; the hand rises 8 cm."""
+    d = dr.opening
+    eef = ctl.eef
+    obj_lo, _ = obj.aabb()
+    grip_to_bottom = eef[2] - obj_lo[2]
+    front_open = dr.reach_out() + abs(dr.q_open - dr.q)
+    shift = max(0.0, front_open + clearance - float(np.min(obj.corners() @ d)))
+    out = eef + shift * np.array([d[0], d[1], 0.0])
+    ctl.move(lambda: out, GRIP_CLOSE, tol=0.01, max_steps=60)
+    down = np.array([out[0], out[1], ctl.env.plane_z + 0.01 + grip_to_bottom])
+    ctl.move(lambda: down, GRIP_CLOSE, tol=0.006, max_steps=60)
+    ctl.hold(GRIP_OPEN, 8)
+    up = ctl.eef + np.array([0.0, 0.0, 0.08])
+    ctl.move(lambda: up, GRIP_OPEN, tol=0.01, max_steps=30)
+
+
 def pick_place(
     ctl: Controller, obj_name: str, pred: str, target_name: str, done, avoid: tuple[str, ...] = ()
 ) -> Outcome:
-    """The whole skill: `grasp`, then `place`; info carries the grasp trace."""
-    obj = Body(ctl.env, obj_name)
+    """The whole skill: `grasp`, then `place`; info carries the grasp trace. Into a drawer, an
+    object that lay under the open drawer may be grasped only by pushing the drawer out of its
+    open range: it is then set down clear of the open drawer (`set_aside`), the drawer pulled
+    open again and the object grasped anew."""
+    env = ctl.env
+    obj = Body(env, obj_name)
     got = grasp(ctl, obj)
+    if got.ok and pred == "in" and is_drawer(env, target_name):
+        is_open = lambda: env.check_predicate(("open", target_name))  # noqa: E731
+        if not is_open():
+            dr = Drawer.of_region(env, target_name)
+            got.info["set_aside_at_q"] = round(dr.q, 4)
+            set_aside(ctl, obj, dr)
+            opened = move_drawer(ctl, target_name, "open", is_open)
+            if not opened.ok:
+                return Outcome(False, f"drawer re-opening: {opened.reason}", {**got.info, **(opened.info or {})})
+            again = grasp(ctl, obj)
+            got = Outcome(again.ok, again.reason, {**got.info, "regrasp_tries": again.info["grasp_tries"]})
     if not got.ok:
         return got
     put = place(ctl, obj, pred, target_name, done, avoid)
