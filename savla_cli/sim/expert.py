@@ -175,16 +175,15 @@ class ScriptedExpert:
         for _ in range(self.cfg.settle_steps):
             env.step(noop)
         settled = self.cfg.settle_steps
-        for _ in range(SETTLE_MORE):  # objects LIBERO sinks into the table are thrown up: let them land
+        legacy = env.info.task_index in PICK_PLACE_V2.get(env.info.suite, ())  # pick-and-place expert's tasks
+        for _ in range(0 if legacy else SETTLE_MORE):  # objects LIBERO sinks into the table are thrown up
             z, speed = _objects(env).T
             if np.all(z < z0 + SETTLE_RISE) and np.all(speed < SETTLE_SPEED):
                 break
             env.step(noop)
             settled += 1
         stages = plan(env)
-        cfg = self.cfg
-        if env.info.task_index in PICK_PLACE_V2.get(env.info.suite, ()):
-            cfg = replace(cfg, pick_place_v2=True)  # their demos stay as the pick-and-place expert made them
+        cfg = replace(self.cfg, pick_place_v2=True) if legacy else self.cfg  # their demos stay as that expert made them
         ctl = Controller(env, np.random.default_rng(seed), cfg)
         cap = env.raw.env.horizon - settled - HORIZON_SLACK
         trace = []
