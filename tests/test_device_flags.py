@@ -17,7 +17,8 @@ from conftest import make_official_file, plane_camera
 from savla_cli.cli import main
 from savla_cli.store import Store, artifact_id
 
-C_WS = [0.0, 0.0, 0.9]
+from evalkit import C_WS, TINY  # the tiny head config and scene origin the test stages share
+
 no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 HEAD = [
     "--preset",
@@ -97,18 +98,7 @@ def kit(tmp_path_factory):
         train_config=tc,
         progress=False,
         name="head",
-        config={
-            "depth": 1,
-            "c0": 16,
-            "c1": 16,
-            "heads": 2,
-            "horizon": 4,
-            "ffn_mult": 1.0,
-            "groot_heads": 2,
-            "groot_head_dim": 8,
-            "groot_mlp_hidden": 16,
-            "groot_future_tokens": 2,
-        },
+        config=dict(TINY),
     )
     return {"root": root, "store": store, "demos": demos, "feats": feats, "head": head}
 

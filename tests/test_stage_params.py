@@ -18,19 +18,7 @@ from savla_cli.errors import UserError
 from savla_cli.store import sha256_file
 from stages import cache_features, collect, evaluate, fit_canon, fit_head, import_demos, report, rerender, subset
 
-C_WS = [0.0, 0.0, 0.9]
-TINY = {
-    "depth": 1,
-    "c0": 16,
-    "c1": 16,
-    "heads": 2,
-    "horizon": 4,
-    "ffn_mult": 1.0,
-    "groot_heads": 2,
-    "groot_head_dim": 8,
-    "groot_mlp_hidden": 16,
-    "groot_future_tokens": 2,
-}
+from evalkit import C_WS, TINY  # the tiny head config and scene origin the test stages share
 
 
 class Captured(Exception):
