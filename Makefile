@@ -27,11 +27,15 @@ lint: venv
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# The suite runs in TEST_JOBS processes (pytest-xdist), one test file per process at a time so a
+# file's module fixtures are built once; every test process uses one torch thread (conftest.py).
+TEST_JOBS ?= 2
+
 test: venv lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 test-fast: venv
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow"
 
 clean-venv:
 	rm -rf $(VENV)

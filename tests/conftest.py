@@ -11,6 +11,13 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs two workers: each writes its own LIBERO config
+    import tempfile
+
+    os.environ.setdefault(
+        "LIBERO_CONFIG_PATH",
+        os.path.join(tempfile.gettempdir(), f"savla-libero-config-{os.environ['PYTEST_XDIST_WORKER']}"),
+    )
 
 from pathlib import Path  # noqa: E402
 
