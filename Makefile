@@ -32,7 +32,7 @@ lint: venv
 TEST_JOBS ?= 2
 
 test: venv lint
-	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --durations=15
 
 test-fast: venv
 	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow"
