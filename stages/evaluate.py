@@ -41,7 +41,9 @@ episodes): robosuite's camera observations are off, so env.step never renders.
 
 Profile (always on; two clock reads per phase): each episode's record holds `phases_s`, its wall
 time split into PHASES: physics (env.step, no rendering), reset (the scene reset: LIBERO rebuilds
-the model and its render context), rendering (the two cameras at query steps), canonicalizer
+the model and its render context the first time an env sees an init state's scene; a repeat, e.g.
+the same init state at another angle, replays that rebuild without rebuilding, `LiberoEnv.reset`),
+rendering (the two cameras at query steps), canonicalizer
 (theta_hat and the warp), backbone, head (normalization and sampling) and other (the rest: python,
 bookkeeping, video files). metrics.json's `profile` sums them over the episodes, with each
 phase's fraction and `non_physics_fraction` (1 - physics). Env creation per task and loading the

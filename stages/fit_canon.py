@@ -5,6 +5,8 @@ known scene rotations serve twice: N_cal calibration frames from layouts sampled
 (not LIBERO's fixed init states, which evaluation uses), and the held-out accuracy report on fixed
 init states at -45..45 (5 deg) and the full circle (30 deg). Writes weights.safetensors,
 canon.json (config, gains, canonical cameras per task), metrics.json and accuracy.png.
+An interrupted build resumes: training saves its whole state every SAVE_EVERY steps, and the resumed
+build's weights are the uninterrupted build's.
 The renders come from a `Views` object (default `SimViews`, one rendering env per process).
 """
 
@@ -31,6 +33,8 @@ from savla_cli.options import options_from
 STAGE = "fit-canon"
 KIND = CANON_KIND  # the kind `savla_cli.canon.require_canonicalizer` checks
 VERSION = 4  # 2: candidates from the anti-aliased source; 3: calibration range a parameter; 4: seeded init, one-thread backward
+RESUME = "resume.pt"  # the training state an interrupted build resumes from (removed before the build lands)
+SAVE_EVERY = 250  # steps between saves of that state (~5 min at 3,000 steps on one loaded core)
 CAL_DEG = 30.0  # calibration angles ~ U(-CAL_DEG, CAL_DEG): the paper's evaluation range -30..30
 SWEEP_DEG = [float(a) for a in range(-45, 50, 5)]  # the held-out sweep of the report
 CIRCLE_DEG = [float(a) for a in range(-180, 180, 30)]
@@ -411,7 +415,10 @@ def run(
                 pair_frac=rendered_frac,
                 device=device,
                 dtype=opts.dtype,
+                resume_path=tmp / RESUME,
+                save_every=SAVE_EVERY,
             )  # leaves the model there
+            (tmp / RESUME).unlink(missing_ok=True)
             report = accuracy_report(
                 model,
                 v,
@@ -446,5 +453,13 @@ def run(
         }
 
     return store.build(
-        STAGE, version=VERSION, kind=KIND, params=params, inputs=inputs, work=work, name=name, force=force
+        STAGE,
+        version=VERSION,
+        kind=KIND,
+        params=params,
+        inputs=inputs,
+        work=work,
+        name=name,
+        force=force,
+        resumable=True,
     )

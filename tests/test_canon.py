@@ -261,6 +261,39 @@ def test_short_training_on_synthetic_warps_beats_chance(cam):
     assert err_deg() < 25.0
 
 
+def test_training_interrupted_and_resumed_gives_the_uninterrupted_weights(cam, tmp_path):
+    """fit-canon's resume: a run stopped after its step-4 save and resumed from the file ends with
+    the uninterrupted run's weights, BatchNorm statistics and per-step losses, and with pairs in
+    the batches (both generators' draws resume where they stopped)."""
+    cfg = S.CanonConfig(image_size=32, steps=6, batch=4, lr=1e-3)
+    rng = np.random.default_rng(7)
+    delta = rng.uniform(-math.pi, math.pi, 6)
+    x0, _ = _synthetic_frames(cam, 6, 32)
+    xd, _ = _synthetic_frames(cam, 6, 32, thetas=delta)
+    pairs = {"x0": x0, "xd": xd, "delta": delta, "camera": np.zeros(6, int)}
+    args = (x0, [cam], np.zeros(6, int))
+
+    whole = S.Canonicalizer(cfg)
+    want = S.train(whole, *args, seed=3, pairs=pairs)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_5(step, loss, stats):
+        if step == 4:
+            raise Stop
+
+    path = tmp_path / "resume.pt"
+    with pytest.raises(Stop):
+        S.train(S.Canonicalizer(cfg), *args, seed=3, pairs=pairs, resume_path=path, save_every=2, on_step=stop_at_5)
+    assert torch.load(path, weights_only=False)["step"] == 4
+    resumed = S.Canonicalizer(cfg)
+    got = S.train(resumed, *args, seed=3, pairs=pairs, resume_path=path, save_every=2)
+    assert got == want
+    for k, v in whole.scorer.state_dict().items():
+        torch.testing.assert_close(resumed.scorer.state_dict()[k], v, rtol=0, atol=0)
+
+
 def test_training_on_rendered_pairs_needs_no_disk(cam):
     """Not the paper: pairs (canonical frame, its render at a known rotation) in place of warps.
     Renders have no black wedges, so the unmasked scorer learns the scene, not the border, and
@@ -402,6 +435,34 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
     assert model.gain == rep["passes"]["1"]["gain"] and "libero_object/0" in cams
     again = fit_canon.run(store, demos, config=cfg, n_cal=6, n_eval=1, views=views)
     assert again.cached and again.id == art.id
+
+
+def test_fit_canon_killed_mid_training_resumes_to_the_uninterrupted_weights(store, tmp_path, cam, monkeypatch):
+    """The stage saves its training state every SAVE_EVERY steps (here 5): a build stopped at
+    step 7 resumes at 5 and lands the uninterrupted build's id and weights, without the state file."""
+    from savla_cli.store import Store
+    from stages import fit_canon
+
+    monkeypatch.setattr(fit_canon, "SAVE_EVERY", 5)
+    cfg = S.CanonConfig(image_size=32, steps=8, batch=2)
+    kw = dict(config=cfg, n_cal=2, n_eval=1, views=SyntheticViews(cam))
+    whole = fit_canon.run(Store(tmp_path / "whole"), _tiny_demos(Store(tmp_path / "whole"), tmp_path / "w", cam), **kw)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_7(step, loss, stats):
+        if step == 7:
+            raise Killed
+
+    demos = _tiny_demos(store, tmp_path, cam)
+    with pytest.raises(Killed):
+        fit_canon.run(store, demos, on_step=kill_at_7, **kw)
+    seen = []
+    art = fit_canon.run(store, demos, on_step=lambda s, loss, st: seen.append(s), **kw)
+    assert seen == [5, 6, 7] and art.id == whole.id
+    assert not art.file(fit_canon.RESUME).exists() and fit_canon.RESUME not in art.manifest["files"]
+    assert art.file("weights.safetensors").read_bytes() == whole.file("weights.safetensors").read_bytes()
 
 
 def _tiny_rerender(store, demos, cam, max_deg=40.0):

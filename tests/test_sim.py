@@ -201,3 +201,52 @@ def test_demo_layouts_stay_away_from_the_fixed_init_states():
         env.reset()
         with pytest.raises(RuntimeError, match="hard_reset=True"):
             perturb_layout(env, np.random.default_rng(3))
+
+
+def _model_arrays(env) -> dict[str, np.ndarray]:
+    m = env.sim.model._model
+    out = {}
+    for k in dir(m):
+        v = getattr(m, k, None) if not k.startswith("_") else None
+        if isinstance(v, np.ndarray):
+            out[k] = v.copy()
+    return out
+
+
+def test_a_repeated_seeded_reset_gives_the_rebuilds_scene_without_rebuilding():
+    """LiberoEnv.reset(init, seed=s) a second time replays the first rebuild's draws on the model
+    it has (a soft reset) instead of rebuilding: after another seed's scene, orbit and gripper
+    motion ran in between, every model array, the simulation state after four steps and the rotated render
+    equal those of a rebuild with seed s."""
+    from savla_cli.sim import make_env
+    from savla_cli.sim.rotation import RotatedScene
+
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(4, 7))
+
+    def episode(env):
+        scene = RotatedScene(env, 15.0)
+        scene.reset(0, seed=11)
+        for a in actions:
+            scene.step(a)
+        return _model_arrays(env), env.get_state(), scene.render()
+
+    with make_env("libero_spatial", 0, image_size=32) as env:  # cabinet and stove: fixtures
+        first = episode(env)
+        scene = RotatedScene(env, -30.0)  # another scene, another orbit, the gripper closing
+        scene.reset(3, seed=22)
+        for _ in range(3):
+            scene.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+        other = _model_arrays(env)
+        model = env.sim.model._model
+        soft = episode(env)
+        assert env.sim.model._model is model  # no rebuild
+        env._fixtures.clear()
+        hard = episode(env)
+        assert env.sim.model._model is not model  # a rebuild
+    changed = {k for k in other if not np.array_equal(first[0][k], other[k])}
+    assert "body_pos" in changed and changed <= {"body_pos", "body_quat", "cam_pos", "cam_quat"}
+    assert hard[0].keys() == soft[0].keys()
+    for k in hard[0]:
+        np.testing.assert_array_equal(soft[0][k], hard[0][k], err_msg=k)
+    np.testing.assert_array_equal(soft[1], hard[1])
+    np.testing.assert_array_equal(soft[2], hard[2])

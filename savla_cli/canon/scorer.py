@@ -27,7 +27,9 @@ default, CPU float32, is the code path of before, bit for bit.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -334,6 +336,8 @@ def train(
     reinit: bool = True,
     device=None,
     dtype=None,
+    resume_path=None,
+    save_every: int = 250,
 ) -> list[float]:
     """Self-supervised training on canonical frames (N, H, W, 3) uint8, already `prepare`d.
 
@@ -346,8 +350,11 @@ def train(
     False continues from the model's current weights. device / dtype (`Canonicalizer.set_device`;
     None: the model's own, cpu and float32 unless moved): where the steps run and the scorer's
     autocast dtype (bfloat16 mixed precision keeps float32 weights, optimizer state and loss); the
-    initial weights are drawn on the CPU, so every device starts from the same ones. Returns the
-    loss per step."""
+    initial weights are drawn on the CPU, so every device starts from the same ones.
+    resume_path (a file, or None): every save_every steps the whole training state (weights,
+    BatchNorm statistics, optimizer, the batch generator's state, the losses so far) is written
+    there (a temporary name, then a rename); when the file exists, training continues from it, and
+    the resumed run's weights and losses are the uninterrupted run's. Returns the loss per step."""
     cfg = model.config
     from savla_cli.device import as_device
 
@@ -360,9 +367,22 @@ def train(
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     model.train()
-    losses = []
+    losses, start = [], 0
+    if resume_path is not None and Path(resume_path).exists():
+        saved = torch.load(resume_path, map_location="cpu", weights_only=False)
+        model.scorer.load_state_dict(saved["scorer"])
+        opt.load_state_dict(saved["opt"])
+        rng.bit_generator.state = saved["rng"]
+        losses, start = list(saved["losses"]), int(saved["step"])
+
+    def save_resume(step: int) -> None:
+        tmp = Path(resume_path).with_name(f".{Path(resume_path).name}.tmp")
+        state = {"scorer": model.scorer.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state}
+        torch.save({**state, "losses": losses, "step": step}, tmp)
+        os.replace(tmp, resume_path)
+
     n_pair = int(round(pair_frac * cfg.batch)) if pairs is not None else 0
-    for step in range(cfg.steps):
+    for step in range(start, cfg.steps):
         idx = rng.integers(0, len(frames), cfg.batch - n_pair)
         x = to_tensor(frames[idx]).to(dev)
         delta = rng.uniform(-math.pi, math.pi, cfg.batch - n_pair)
@@ -386,6 +406,8 @@ def train(
         losses.append(loss.item())
         if on_step is not None:
             on_step(step, losses[-1], stats)
+        if resume_path is not None and (step + 1) % save_every == 0 and step + 1 < cfg.steps:
+            save_resume(step + 1)
     model.eval()
     return losses
 
@@ -394,7 +416,6 @@ def save(model: Canonicalizer, folder, cameras: dict[str, PlaneCamera], gains: d
     """weights.safetensors + canon.json: config, gain (for config.passes), gains per pass count,
     and the canonical camera of each task by key ("suite/task_index")."""
     import json
-    from pathlib import Path
 
     from safetensors.torch import save_file
 
@@ -421,7 +442,6 @@ def load(folder, passes: int | None = None, *, device=None, dtype=None) -> tuple
     artifact folder. passes: override the artifact's pass count (1 = the paper's recipe) and its gain.
     device / dtype: `Canonicalizer.set_device` (None: cpu, float32)."""
     import json
-    from pathlib import Path
 
     from safetensors.torch import load_file
 

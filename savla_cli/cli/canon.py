@@ -174,7 +174,7 @@ def fit_canon(
         def on_step(step: int, loss: float, stats: dict) -> None:
             run["avg"] = loss if run["avg"] is None else 0.98 * run["avg"] + 0.02 * loss
             info = f"loss {run['avg']:.4f}  err0 {stats['err0_deg']:.1f} deg  errD {stats['errD_deg']:.1f} deg"
-            bar.update(task, advance=1, info=info)
+            bar.update(task, completed=step + 1, info=info)  # a resumed build starts part-way
 
         art = stage.run(store, art_in, opts, rendered=rendered_art, name=name, force=force, on_step=on_step, log=ui.log)
     m = art.metrics

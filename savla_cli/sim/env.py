@@ -222,6 +222,12 @@ class Observation:
     robot: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+def _grippers(robot) -> list:
+    """The gripper models of a robosuite robot (one for an arm, a dict of them for two)."""
+    g = getattr(robot, "gripper", None)
+    return list(g.values()) if isinstance(g, dict) else [] if g is None else [g]
+
+
 class LiberoEnv:
     """One LIBERO task. Create with `make_env`; `reset`, `step`, `render`, `camera_geometry`.
 
@@ -275,6 +281,7 @@ class LiberoEnv:
         self._init_states: np.ndarray | None = None
         self._rendered_ok = False
         self._camera_home: dict[str, tuple[object, np.ndarray, np.ndarray]] = {}
+        self._fixtures: dict[int, tuple] = {}  # seed -> (RNG states, body poses) of its rebuild (`_reset_scene`)
 
     # --- plumbing -------------------------------------------------------------------------
     @property
@@ -322,12 +329,18 @@ class LiberoEnv:
         optionally set an init state: an index into the 50 fixed states, or a flattened sim state.
         `seed` seeds every RNG the reset draws from (numpy's global RNG and python's `random`)
         right before it, so one seed gives one scene whatever ran before (set_init_state alone
-        does not place the fixtures)."""
+        does not place the fixtures).
+
+        Repeated scenes skip the rebuild. A hard reset rebuilds the MuJoCo model and its render
+        context (about a fifth of an eval episode's wall time). With both `seed` and `init_state`
+        given, a second reset with the same seed replays the first one's draws on the model it
+        has (`_reset_scene`): every model array, the simulation state, the renders and the steps
+        that follow are the rebuild's, bit for bit (tests/test_sim.py, tests/test_eval.py)."""
         if seed is not None:
             random.seed(int(seed))
             np.random.seed(int(seed) % 2**32)
-        with contextlib.redirect_stdout(io.StringIO()):
-            self._env.reset()
+        key = int(seed) if seed is not None and init_state is not None and self._env.env.hard_reset else None
+        self._reset_scene(key)
         self._configure_renderer()
         if init_state is not None:
             if isinstance(init_state, (int, np.integer)):
@@ -337,6 +350,54 @@ class LiberoEnv:
                 init_state = self.init_states[int(init_state)]
             self.set_state(init_state)
         return self.observe(images=images)
+
+    def _reset_scene(self, key: int | None) -> None:
+        """LIBERO's reset, rebuilding the model unless scene `key` (a seed) was rebuilt before.
+
+        What a rebuild leaves that an init state does not set: the fixtures' poses (model numbers)
+        and what robosuite's `_reset_internal` draws after the model is built (the robot's initial
+        joint noise, which the arm controller keeps as its posture target). A rebuild records both:
+        the poses after it, and numpy's and python's RNG states as `_reset_internal` starts. A
+        repeat soft-resets from those RNG states, so it draws the same numbers, and puts the poses
+        back, and the gripper's action state returns to rest. Should LIBERO's placement retry inside the soft reset (it then draws more), the scene
+        is rebuilt instead."""
+        robo = self._env.env
+        saved = self._fixtures.get(key) if key is not None else None
+        calls: list[tuple] = []
+        inner = robo._reset_internal
+
+        def record() -> None:
+            calls.append((np.random.get_state(), random.getstate()))
+            inner()
+
+        robo._reset_internal = record  # an instance attribute: removed below
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                if saved is not None:
+                    (np_state, py_state), pose, quat = saved
+                    np.random.set_state(np_state)
+                    random.setstate(py_state)
+                    robo.hard_reset = False
+                    try:
+                        self._env.reset()
+                    finally:
+                        robo.hard_reset = True
+                    if len(calls) == 1:
+                        model = self.sim.model._model
+                        model.body_pos[:], model.body_quat[:] = pose, quat
+                        for robot in robo.robots:  # a rebuild's new gripper model starts at rest
+                            for g in _grippers(robot):
+                                g.current_action = np.zeros(g.dof)
+                        return
+                    np.random.set_state(np_state)  # a retry drew more: rebuild from the same draws
+                    random.setstate(py_state)
+                    calls.clear()
+                self._env.reset()
+        finally:
+            del robo._reset_internal
+        if key is not None and calls:
+            model = self.sim.model._model
+            self._fixtures[key] = (calls[-1], model.body_pos.copy(), model.body_quat.copy())
 
     def set_state(self, state: np.ndarray) -> None:
         """Set a flattened sim state (LIBERO's `set_init_state`: forward, refresh observables)."""
@@ -356,6 +417,7 @@ class LiberoEnv:
 
         with contextlib.redirect_stdout(io.StringIO()):
             self._env.reset_from_xml_string(postprocess_model_xml(model_xml, {}))
+        self._fixtures.clear()  # a model from another XML: the next seeded reset rebuilds
         self._configure_renderer()
 
     def get_state(self) -> np.ndarray:
