@@ -374,12 +374,15 @@ def train(
     canonical_frame: bool = False,
     action_norm: str | None = None,
     dtype: str = "float32",
+    compile: bool = False,
 ) -> dict:
     """The training loop; rank 0 writes checkpoints and the resume state into `out`.
     `on_step(step, loss)` is called after every step (and may raise to interrupt). Raises
     NonFiniteLoss (a UserError) when the loss becomes NaN or inf. dtype "bfloat16" autocasts the
     loss's forward pass (weights, gradients and optimizer state stay float32; validation samples in
-    float32); "float32" is the plain code path."""
+    float32); "float32" is the plain code path. compile: the loss's forward pass runs through
+    `torch.compile` (inductor fuses the pointwise operations and copies; one process only;
+    validation stays eager). Its losses agree with eager ones to ~1e-7 relative, not bit for bit."""
     import torch
 
     from savla_cli.device import autocast
@@ -423,6 +426,7 @@ def train(
         from torch.nn.parallel import DistributedDataParallel
 
         model = DistributedDataParallel(head, device_ids=[device] if device.startswith("cuda") else None)
+    fwd = torch.compile(head, dynamic=False) if compile else None  # compiles at its first step
     meta_common = {"features": None, "train": asdict(tc)}
     keep = sorted(set(tc.checkpoints) | {tc.steps})
 
@@ -457,8 +461,10 @@ def train(
             torch.manual_seed(_seed(tc.seed, "dropout", k, rank))
             gen = torch.Generator(device=device).manual_seed(_seed(tc.seed, "noise", k, rank))
             with autocast(device, dtype):  # a no-op for float32
-                loss = (
-                    head.loss(
+                if fwd is not None:
+                    loss = _compiled_loss(fwd, b, gen)
+                elif world == 1:
+                    loss = head.loss(
                         b["a_vec"],
                         b["a_sca"],
                         b["s_vec"],
@@ -468,9 +474,8 @@ def train(
                         b["c_mask"],
                         generator=gen,
                     )
-                    if world == 1
-                    else _ddp_loss(model, head, b, gen)
-                )
+                else:
+                    loss = _ddp_loss(model, head, b, gen)
             loss = loss.float()
             value = float(loss.detach())
             if not math.isfinite(value):
@@ -523,6 +528,15 @@ def train(
         "split": split if held else None,
         "val_rows": int(len(validate.rows)) if validate is not None else 0,
     }
+
+
+def _compiled_loss(fwd, b, gen):
+    """The flow-matching loss through the compiled module (its attributes are the head's)."""
+    from savla_cli.models.flow import flow_matching_loss
+
+    return flow_matching_loss(
+        fwd, b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], gen
+    )
 
 
 def _ddp_loss(model, head, b, gen):
@@ -598,7 +612,8 @@ class Options:
     consistent-training features); `action_norm`: "rms" or "minmax" for the action vectors (None =
     the head's default, `normalize`). `device` and `progress` are execution knobs, not hashed;
     `dtype` ("float32" or "bfloat16": autocast of the training forward pass) is hashed only when
-    not float32, so existing ids stay as they were."""
+    not float32, and `compile` (torch.compile of that pass) only when on, so existing ids stay as
+    they were."""
 
     head: str = "savla"
     config: dict | None = None
@@ -609,12 +624,15 @@ class Options:
     device: str | None = None  # cpu, cuda, cuda:<index>, auto (`resolve_device`; None: cuda if available). Not hashed
     progress: bool = True  # not hashed
     dtype: str = "float32"  # float32 or bfloat16; hashed only when not float32
+    compile: bool = False  # torch.compile the training forward pass; hashed only when on
 
     def __post_init__(self):
         from savla_cli.device import resolve_dtype
 
         resolve_device(self.device)
         resolve_dtype(self.dtype)
+        if self.compile and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            raise UserError("--compile: works in one process; run without torchrun, or without --compile")
         if self.train_config is None:
             object.__setattr__(self, "train_config", TrainConfig())
         check_run_args(self.head, self.state_frame, self.action_norm, self.budget())
@@ -656,6 +674,8 @@ class Options:
             p["state_frame"] = self.state_frame
         if self.action_norm is not None and self.action_norm != default_action_norm(self.head):
             p["action_norm"] = self.action_norm
+        if self.compile:  # other numbers (~1e-7 relative per step), so another artifact
+            p["compile"] = True
         from savla_cli.device import hash_dtype
 
         return hash_dtype(p, self.dtype)
@@ -762,6 +782,7 @@ def _run(
                 canonical_frame=state_frame == "canonical",
                 action_norm=action_norm,
                 dtype=dtype,
+                compile=opts.compile,
             )
         except NonFiniteLoss:  # a resume would only diverge again: leave nothing of this build behind
             for p in tmp.iterdir():
@@ -828,6 +849,7 @@ def _run(
             "wall_s_this_run": round(wall, 2),
             "device": device,
             "dtype": dtype,
+            "compiled": opts.compile,
             "world_size": world,
             "threads": 1 if device == "cpu" else torch.get_num_threads(),
             "checkpoints": sorted(p.name for p in (tmp / "checkpoints").glob("step_*")),

@@ -187,6 +187,26 @@ def test_fit_head_device_and_dtype(kit, capsys):
     assert "trainable parameters" in out
 
 
+@pytest.mark.slow  # inductor's code generation: about a minute
+def test_fit_head_compile_is_another_artifact_whose_losses_follow_eager(kit, capsys, monkeypatch):
+    """--compile runs the training forward pass through torch.compile: a hashed knob (its numbers
+    differ from eager ones at round-off), the same losses step for step to 1e-4, recorded in the
+    metrics; with torchrun's WORLD_SIZE > 1 it is refused in one line."""
+    store, root = kit["store"], kit["store"].root
+    args = ["fit-head", "--features", "feats", "--head", "savla", *HEAD]
+    ok([*args, "--name", "c-eager"], capsys, root)
+    ok([*args, "--compile", "--name", "c-comp"], capsys, root)
+    eager, comp = _art(store, "c-eager"), _art(store, "c-comp")
+    assert comp.id != eager.id and comp.params["compile"] is True and "compile" not in eager.params
+    assert comp.metrics["compiled"] is True and eager.metrics["compiled"] is False
+    la, lb = eager.metrics["loss_curve"], comp.metrics["loss_curve"]
+    assert len(la) == len(lb) > 0
+    for (sa, a), (sb, b) in zip(la, lb):
+        assert sa == sb and abs(a - b) <= 1e-4 * max(1.0, abs(a))
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    assert "--compile" in one_line_error([*args, "--compile"], capsys, root)
+
+
 # ------------------------------------------------------------------ eval (backbone, canonicalizer, head)
 
 EVAL = [

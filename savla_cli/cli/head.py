@@ -225,6 +225,16 @@ def fit_head(
             f"artifact id.",
         ),
     ] = "float32",
+    compile_: Annotated[
+        bool,
+        typer.Option(
+            "--compile",
+            help="Run the training forward pass through torch.compile (one process; "
+            "the first steps compile, ~1-1.5 min on one CPU core). Measured on this project's "
+            "CPU: SAVLA's step 1.5x faster, the baseline's unchanged (docs/bench/README.md). "
+            "Losses agree with eager ones to ~1e-7, so it changes the artifact id. Default: off.",
+        ),
+    ] = False,
     dry_run: Annotated[
         bool,
         typer.Option(
@@ -290,6 +300,7 @@ def fit_head(
         action_norm=action_norm,
         device=None if dry_run else device,
         dtype="float32" if dry_run else dtype,
+        compile=compile_ and not dry_run,
     )
     store = get_store(data_dir)
     feats = store.resolve(features, kind="features", flag="--features") if features else None
