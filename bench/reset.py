@@ -47,7 +47,7 @@ def main() -> None:
             for init in range(args.inits):
                 seed = scene_seed(args.suite, args.task, init)
                 angle = angles[r % len(angles)]
-                env._fixtures.clear()  # forget every scene: a rebuild
+                env.forget_scenes()  # forget every scene: a rebuild
                 t = time.perf_counter()
                 RotatedScene(env, angle).reset(init, seed=seed)
                 times["rebuild"].append(time.perf_counter() - t)

@@ -388,6 +388,7 @@ def train(
     from savla_cli.device import autocast
     from savla_cli.heads_io import save_head
     from savla_cli.models import HEADS
+    from savla_cli.models.flow import flow_matching_loss
 
     split = holdout(reader, tc.val_frac, tc.val_seed) if tc.val_frac > 0 else None
     held = split is not None and len(split["val_rows"]) > 0
@@ -426,7 +427,7 @@ def train(
         from torch.nn.parallel import DistributedDataParallel
 
         model = DistributedDataParallel(head, device_ids=[device] if device.startswith("cuda") else None)
-    fwd = torch.compile(head, dynamic=False) if compile else None  # compiles at its first step
+    net = _loss_net(model, head, compile)  # what the loss calls: the head, compiled, or through DDP
     meta_common = {"features": None, "train": asdict(tc)}
     keep = sorted(set(tc.checkpoints) | {tc.steps})
 
@@ -461,21 +462,9 @@ def train(
             torch.manual_seed(_seed(tc.seed, "dropout", k, rank))
             gen = torch.Generator(device=device).manual_seed(_seed(tc.seed, "noise", k, rank))
             with autocast(device, dtype):  # a no-op for float32
-                if fwd is not None:
-                    loss = _compiled_loss(fwd, b, gen)
-                elif world == 1:
-                    loss = head.loss(
-                        b["a_vec"],
-                        b["a_sca"],
-                        b["s_vec"],
-                        b["s_sca"],
-                        b["c_sca"],
-                        b["c_vec"],
-                        b["c_mask"],
-                        generator=gen,
-                    )
-                else:
-                    loss = _ddp_loss(model, head, b, gen)
+                loss = flow_matching_loss(
+                    net, b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], gen
+                )
             loss = loss.float()
             value = float(loss.detach())
             if not math.isfinite(value):
@@ -530,18 +519,17 @@ def train(
     }
 
 
-def _compiled_loss(fwd, b, gen):
-    """The flow-matching loss through the compiled module (its attributes are the head's)."""
-    from savla_cli.models.flow import flow_matching_loss
+def _loss_net(model, head, compile: bool):
+    """The module the flow-matching loss calls (it reads `.cfg` and calls it): the head itself
+    (`head.loss` is that loss on the head), the head through `torch.compile` (its attributes are
+    the head's; it compiles at its first step), or the DDP wrapper, so its gradient hooks
+    all-reduce."""
+    import torch
 
-    return flow_matching_loss(
-        fwd, b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], gen
-    )
-
-
-def _ddp_loss(model, head, b, gen):
-    """The flow-matching loss through the DDP wrapper (so its gradient hooks all-reduce)."""
-    from savla_cli.models.flow import flow_matching_loss
+    if compile:
+        return torch.compile(head, dynamic=False)
+    if model is head:
+        return head
 
     class _Through:
         cfg = head.cfg
@@ -549,9 +537,7 @@ def _ddp_loss(model, head, b, gen):
         def __call__(self, *args):
             return model(*args)
 
-    return flow_matching_loss(
-        _Through(), b["a_vec"], b["a_sca"], b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], gen
-    )
+    return _Through()
 
 
 def head_config(reader, overrides: dict, match_budget: bool | str = False):

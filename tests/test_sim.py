@@ -240,7 +240,7 @@ def test_a_repeated_seeded_reset_gives_the_rebuilds_scene_without_rebuilding():
         model = env.sim.model._model
         soft = episode(env)
         assert env.sim.model._model is model  # no rebuild
-        env._fixtures.clear()
+        env.forget_scenes()
         hard = episode(env)
         assert env.sim.model._model is not model  # a rebuild
     changed = {k for k in other if not np.array_equal(first[0][k], other[k])}

@@ -281,7 +281,7 @@ class LiberoEnv:
         self._init_states: np.ndarray | None = None
         self._rendered_ok = False
         self._camera_home: dict[str, tuple[object, np.ndarray, np.ndarray]] = {}
-        self._fixtures: dict[int, tuple] = {}  # seed -> (RNG states, body poses) of its rebuild (`_reset_scene`)
+        self._scenes: dict[int, tuple] = {}  # seed -> (RNG states, body poses) of its rebuild (`_reset_scene`)
 
     # --- plumbing -------------------------------------------------------------------------
     @property
@@ -359,10 +359,10 @@ class LiberoEnv:
         joint noise, which the arm controller keeps as its posture target). A rebuild records both:
         the poses after it, and numpy's and python's RNG states as `_reset_internal` starts. A
         repeat soft-resets from those RNG states, so it draws the same numbers, and puts the poses
-        back, and the gripper's action state returns to rest. Should LIBERO's placement retry inside the soft reset (it then draws more), the scene
-        is rebuilt instead."""
+        back, and the gripper's action state returns to rest. Should LIBERO's placement retry
+        inside the soft reset (it then draws more), the scene is rebuilt instead."""
         robo = self._env.env
-        saved = self._fixtures.get(key) if key is not None else None
+        saved = self._scenes.get(key) if key is not None else None
         calls: list[tuple] = []
         inner = robo._reset_internal
 
@@ -397,7 +397,7 @@ class LiberoEnv:
             del robo._reset_internal
         if key is not None and calls:
             model = self.sim.model._model
-            self._fixtures[key] = (calls[-1], model.body_pos.copy(), model.body_quat.copy())
+            self._scenes[key] = (calls[-1], model.body_pos.copy(), model.body_quat.copy())
 
     def set_state(self, state: np.ndarray) -> None:
         """Set a flattened sim state (LIBERO's `set_init_state`: forward, refresh observables)."""
@@ -417,8 +417,12 @@ class LiberoEnv:
 
         with contextlib.redirect_stdout(io.StringIO()):
             self._env.reset_from_xml_string(postprocess_model_xml(model_xml, {}))
-        self._fixtures.clear()  # a model from another XML: the next seeded reset rebuilds
+        self.forget_scenes()  # a model from another XML: the next seeded reset rebuilds
         self._configure_renderer()
+
+    def forget_scenes(self) -> None:
+        """Drop the recorded rebuilds (`_reset_scene`): the next seeded reset of any scene rebuilds."""
+        self._scenes.clear()
 
     def get_state(self) -> np.ndarray:
         return np.array(self.sim.get_state().flatten(), dtype=np.float64)
