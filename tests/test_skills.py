@@ -53,6 +53,10 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
         ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
         ("libero_10", 1, 0, ["pick_place", "pick_place"]),  # two flat boxes between tall cartons, into the basket
         ("libero_10", 3, 0, ["pick_place", "close_drawer"]),  # the bowl in the bottom drawer, pushed shut
+        ("libero_10", 2, 0, ["turn_on", "pick_place"]),  # the moka pot by its handle, across the bar
+        ("libero_10", 4, 0, ["pick_place", "pick_place"]),  # two mugs, each pinched at the rim away from its handle
+        ("libero_10", 5, 0, ["pick_place"]),  # the book turned and leaning into the caddy's back compartment
+        ("libero_10", 8, 0, ["pick_place", "pick_place", "turn_on"]),  # both moka pots spread on the stove, on already
     ],
 )
 def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):

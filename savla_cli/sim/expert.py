@@ -169,7 +169,8 @@ class ScriptedExpert:
         with objects slightly interpenetrating; then up to `SETTLE_MORE` more while an object
         thrown up by that has not landed), then run the stages in order. Each stage has
         `max_steps` recorded steps; a stage whose sub-goal does not hold after its skill ends
-        the episode (reason names the stage when there are several)."""
+        the episode (reason names the stage when there are several), one whose sub-goal holds
+        already is skipped (except for the pick-and-place expert's tasks)."""
         noop = np.array([0, 0, 0, 0, 0, 0, GRIP_OPEN], dtype=np.float64)
         z0 = _objects(env)[:, 0]
         for _ in range(self.cfg.settle_steps):
@@ -191,6 +192,9 @@ class ScriptedExpert:
             start = len(ctl.actions)
             ctl.limit = min(start + cfg.max_steps, cap)
             done = lambda a=stage.atom: env.check_predicate(a)  # noqa: E731
+            if not legacy and done():  # holds already (LIBERO-10 8 starts with the stove on): no reaching in
+                trace.append({"atom": list(stage.atom), "skill": stage.skill, "steps": 0, "reason": "held already"})
+                continue
             if stage.skill == "pick_place":  # what earlier stages put in the same region stays clear
                 avoid = tuple(s.atom[1] for s in stages[:i] if s.skill == "pick_place" and s.atom[2] == stage.atom[2])
                 out = SKILLS[stage.skill](ctl, stage.atom, done, avoid)

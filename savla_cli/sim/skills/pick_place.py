@@ -13,13 +13,18 @@ Except for the tasks the pick-and-place expert made before the skills (`ExpertCo
 which keeps their demos as they were), the candidates are ranked with the gripper's convex hulls
 rather than its boxes, may slide along a long object (a flat box between tall cartons), and the
 hand first rises clear of what it is over (the basket it just filled) before moving to a grasp.
+There, too, a rim beside another part of the object (a mug's handle) ranks after the other rims,
+a part grasp closes across the part's narrowest width, a grasp counts once both fingers touch
+after the lift, several objects put On one surface region are spread over it, and an object that
+fits a tight compartment only turned (a book, the caddy's back compartment) is turned to fit and
+goes in leaning.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.geometry import rz
+from savla_cli.geometry import axis_angle_to_matrix, rz
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
 from savla_cli.sim.skills.drawer import Drawer, is_drawer, move_drawer
@@ -31,6 +36,7 @@ RIM_MIN_HEIGHT = 0.035  # an object flatter than this (m) has no rim to pinch
 SLIDES = (0.0, 0.015, -0.015, 0.025, -0.025)  # (m) grasp points along a long object (unless ExpertConfig.pick_place_v2)
 SLIDE_END = 0.012  # (m) a slid grasp keeps the fingers this far in from the object's end
 OUT_OF = 0.05  # (m) grip site above the top of what the hand is over before it moves to a grasp
+LEAN = np.radians(22)  # an object put in a tight compartment goes in leaning this much over its lower wall
 PART_WIDTH = 0.03  # widest part (m) of an object a part grasp closes across (a moka pot's handle: 1.3 cm)
 
 
@@ -140,19 +146,21 @@ def _part_candidates(obj: Body, boxes, cloud: np.ndarray, hand: HandModel, phis:
     moka pot: its handle), as (score, phi, grip-site point, False, None): the grip site at the
     geom's centre, the fingers closing across it where it is at most PART_WIDTH wide. The score
     counts the open hand's swept points inside the other objects' and fixtures' boxes and the
-    object's own other geoms (the palm must stay above the rest of it), then prefers small
-    turns and higher parts."""
+    object's own other geoms (the palm must stay above the rest of it), then prefers closing
+    across the part's narrowest width (pinched along its length, a handle bar slips out of the
+    fingers as the hand starts to carry), then higher parts."""
     parts = _geom_corners(obj)
     out = []
     for k, part in enumerate(parts):
         rest = obstacle_boxes([_Geoms(obj, [g for j, g in enumerate(obj.geoms) if j != k])])
         g = part.mean(0)
         for phi in phis:
-            if np.ptp(part[:, :2] @ rz(phi)[:2, 1]) > PART_WIDTH:
+            width = np.ptp(part[:, :2] @ rz(phi)[:2, 1])
+            if width > PART_WIDTH:
                 continue
             pts = g + cloud @ (rz(phi) @ hand.R_site).T
             hits = _collisions(pts, boxes) + _collisions(pts, rest)
-            out.append(((hits, False, False, abs(phi), -float(g[2])), phi, g, False, None))
+            out.append(((hits, False, False, round(float(width), 3), -float(g[2])), phi, g, False, None))
     return out
 
 
@@ -187,6 +195,8 @@ def _grasp_candidates(
     pts = obj.corners()
     boxes = obstacle_boxes(others)
     clouds = {o: hand.points(o, 0.08) for o in (None, RIM_OPENING)}
+    own = obstacle_boxes([obj]) if refined else None  # the object's own parts, for rim grasps
+    shaped = hand.points(RIM_OPENING, 0.0) if refined else None
     # the listed turns, plus the one that closes the fingers across the object's narrowest width
     scan = np.radians(np.arange(-90, 90, 5))
     narrow = scan[int(np.argmin([np.ptp(pts[:, :2] @ rz(a)[:2, 1]) for a in scan]))]
@@ -217,7 +227,11 @@ def _grasp_candidates(
                         g[:2] += t * w
                         g[2] = max(hi[2] - 0.035, lo[2] + 0.6 * size[2] - 0.01, lo[2] + 0.012)
                     hits = _collisions(g + clouds[opening] @ R_site.T, boxes)
-                    score = (hits, rim, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]) + abs(t))
+                    # a "rim" the pre-shaped fingers would close on with another part of the object
+                    # (a mug's handle juts out there: the pinch slips in the carry) ranks last
+                    part = rim and own is not None and _collisions(g + shaped @ R_site.T, own) > 0
+                    rank = int(rim) + int(part)  # whole, rim, rim beside another part
+                    score = (hits, rank, opening is not None, abs(phi), -side * np.sign(eef[1] - g[1]) + abs(t))
                     out.append((score, phi, g, rim, opening))
     if not out and not hollow:  # too wide and closed on top: grasp a part of it (a moka pot's handle)
         out = _part_candidates(obj, boxes, clouds[None], hand, phis)
@@ -293,7 +307,8 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
                 "rose": round(float(rose), 4),
             }
         )
-        if all(touch) and all(touching(env, fingers, obj)) and rose > 0.03:
+        # (a rim pinch may touch with its inner finger only once the lift tilts the object into it)
+        if (all(touch) or not cfg.pick_place_v2) and all(touching(env, fingers, obj)) and rose > 0.03:
             return Outcome(True, "ok", {"grasp_tries": trace})
         grip = GRIP_OPEN
         ctl.hold(grip, 6)
@@ -302,12 +317,16 @@ def grasp(ctl: Controller, obj: Body) -> Outcome:
     return Outcome(False, "grasp missed", {"grasp_tries": trace})
 
 
-def _clear_point(env: LiberoEnv, region: str, avoid: list[Body], radius: float) -> np.ndarray:
-    """(2,) the point of region site `region` (within 60 % of its half sizes) farthest from the
-    `avoid` objects' origins (up to `radius` m), nearest the centre among equals."""
+def _clear_point(
+    env: LiberoEnv, region: str, avoid: list[Body], radius: float, inset: np.ndarray | None = None
+) -> np.ndarray:
+    """(2,) the point of region site `region` (within 60 % of its half sizes, or `inset` (2,) m
+    in from its edges) farthest from the `avoid` objects' origins (up to `radius` m), nearest
+    the centre among equals."""
     site = env.raw.env.object_sites_dict[region]
     R = env.sim.data.site_xmat[env.sim.model.site_name2id(region)].reshape(3, 3)
-    half = (np.abs(R) @ np.asarray(site.size, dtype=float))[:2] * 0.6
+    half = (np.abs(R) @ np.asarray(site.size, dtype=float))[:2]
+    half = half * 0.6 if inset is None else np.maximum(half - inset, 0.0)
     c = env.site_pos(region)[:2]
     best = None
     for fx in np.linspace(-1, 1, 7):
@@ -320,11 +339,64 @@ def _clear_point(env: LiberoEnv, region: str, avoid: list[Body], radius: float) 
     return best[1]
 
 
+def _region_half(env: LiberoEnv, region: str) -> np.ndarray:
+    """(3,) half sizes (m) of region site `region` along the world axes, as LIBERO's In checks it."""
+    R = env.sim.data.site_xmat[env.sim.model.site_name2id(region)].reshape(3, 3)
+    return np.abs(R @ np.asarray(env.raw.env.object_sites_dict[region].size, dtype=float))
+
+
+def _fit_turn(env: LiberoEnv, obj: Body, region: str) -> float | None:
+    """The yaw (rad) that turns the object's footprint to lie along region site `region`
+    (its narrowest width across the region's short side) when it does not fit the region as it
+    is but fits it so (a book over a caddy's compartment), or None."""
+    half = _region_half(env, region)[:2]
+    xy = obj.corners()[:, :2]
+    if np.all(np.ptp(xy, 0) <= 2 * half):
+        return None
+    scan = np.radians(np.arange(-90, 90, 1))  # finely: the compartment leaves a few mm
+    narrow = scan[int(np.argmin([np.ptp(xy @ rz(a)[:2, 1]) for a in scan]))]  # across Rz(narrow) y
+    R = rz(narrow)[:2, :2]
+    if np.ptp(xy @ R[:, 1]) > 2 * half.min() or np.ptp(xy @ R[:, 0]) > 2 * half.max():
+        return None
+    short = 0.0 if half[1] < half[0] else np.pi / 2  # the region's short side: across Rz(short) y
+    return float((short - narrow + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def _lower_side(holder: Body, env: LiberoEnv, region: str) -> np.ndarray:
+    """(2,) unit vector across region site `region` towards the lower of its two long walls
+    (the holder's geoms just beyond its short sides; a caddy's divider is lower than its rim)."""
+    half = _region_half(env, region)[:2]
+    k = int(np.argmin(half))  # the short axis
+    c = env.site_pos(region)[:2]
+    tops = []
+    for sign in (1.0, -1.0):
+        p = c.copy()
+        p[k] += sign * (half[k] + 0.005)
+        on = [
+            q[:, 2].max()
+            for q in _geom_corners(holder)
+            if np.all(q[:, :2].min(0) <= p) and np.all(p <= q[:, :2].max(0))
+        ]
+        tops.append(max(on, default=-np.inf))
+    out = np.zeros(2)
+    out[k] = 1.0 if tops[0] <= tops[1] else -1.0
+    return out
+
+
+def _to_come(env: LiberoEnv, name: str, region: str) -> list[str]:
+    """The other objects the task's goal puts On `region` (BDDL atoms) that are not on it yet."""
+    atoms = [a for a in env.goal_atoms() if len(a) == 3 and a[0] == "on" and a[2] == region and a[1] != name]
+    return [a[1] for a in atoms if not env.check_predicate(a)]
+
+
 def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: tuple[str, ...] = ()) -> Outcome:
     """Carry the held `obj` (its origin over the target, its bottom above the holder), lower it
     and release. `done()` is the sub-goal's predicate ("in"/"on" `pred` of obj and target).
     `avoid`: objects an earlier stage put in the same region site; the drop point is then the
-    region's point clearest of them instead of its centre."""
+    region's point clearest of them instead of its centre. Unless `ExpertConfig.pick_place_v2`:
+    On a surface region that the goal gives several objects, each is set down wholly inside it
+    (the first farthest from the others); In a region the object fits only turned, the hand
+    turns it, tilts it `LEAN` over the region's lower long wall and sets it down on the floor."""
     env, rng, cfg = ctl.env, ctl.rng, ctl.cfg
     raw = env.raw.env
     site_target = target_name in raw.object_sites_dict
@@ -337,9 +409,19 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: 
     into_drawer = Drawer.of_region(env, target_name) if pred == "in" and is_drawer(env, target_name) else None
 
     clear = None
-    if avoid and site_target and into_drawer is None:
-        lo, hi = obj.aabb()
-        clear = _clear_point(env, target_name, [Body(env, n) for n in avoid], float(np.max(hi[:2] - lo[:2])))
+    lo, hi = obj.aabb()
+    size = float(np.max(hi[:2] - lo[:2]))
+    shared = pred == "on" and site_target and not cfg.pick_place_v2
+    later = _to_come(env, obj.name, target_name) if shared and not avoid else []
+    if shared and (avoid or later):
+        # several objects on one surface region (both moka pots on the stove): each lies wholly
+        # inside it, the first at its point farthest from the others still to come (room for
+        # them, and their carry stays clear of it), a later one farthest from those placed;
+        # into a container they may share its centre (its walls keep them in)
+        near = [Body(env, n) for n in avoid or later]
+        clear = _clear_point(env, target_name, near, size if avoid else np.inf, inset=(hi[:2] - lo[:2]) / 2)
+    elif avoid and site_target and into_drawer is None:
+        clear = _clear_point(env, target_name, [Body(env, n) for n in avoid], size)
 
     def target_xy() -> np.ndarray:
         if into_drawer is not None:
@@ -355,6 +437,14 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: 
     eef_now = ctl.eef
     grip_to_bottom = eef_now[2] - obj_lo[2]
     offset = eef_now[:2] - obj.pos[:2]  # grip site relative to the object's origin
+    turn = None
+    if pred == "in" and site_target and into_drawer is None and not cfg.pick_place_v2:
+        turn = _fit_turn(env, obj, target_name)
+    if turn is not None:  # the object turns with the hand about the grip site; its footprint's
+        # centre (not its origin, which may lie off it: a book's at its spine) goes over the region's
+        offset = rz(turn)[:2, :2] @ offset
+        xy = obj.corners()[:, :2]
+        clear = env.site_pos(target_name)[:2] - rz(turn)[:2, :2] @ ((xy.min(0) + xy.max(0)) / 2 - obj.pos[:2])
     jit = rng.normal(0, cfg.jitter, 2)
     carry_z = max(target_top, obj_lo[2]) + 0.04 + grip_to_bottom
     carry_z = max(carry_z, eef_now[2])
@@ -368,9 +458,25 @@ def place(ctl: Controller, obj: Body, pred: str, target_name: str, done, avoid: 
         eef_now = eef_now + shift * np.array([d[0], d[1], 0.0])
         ctl.move(lambda: eef_now, grip, tol=0.01, max_steps=40)
     ctl.move(lambda: np.array([eef_now[0], eef_now[1], carry_z]), grip, tol=0.01, max_steps=40)
+    if turn is not None:
+        ctl.R_hold = rz(turn) @ ctl.R_hold
     ctl.move(over_target(carry_z), grip, tol=0.006, max_steps=100)
+    if turn is not None:
+        ctl.turn_at(over_target(carry_z)(), grip, tol=0.02)
+        if holder is not None:  # it goes in leaning over the lower long wall, its base at the other
+            # (LIBERO's In measures a book's origin at its base: standing upright it is 3 mm
+            # below the region's box); the hand tilts it about the grip site
+            n = _lower_side(holder, env, target_name)
+            width = float(np.ptp(obj.corners()[:, :2] @ n))
+            inset = float(_region_half(env, target_name)[:2] @ np.abs(n)) - width / 2 - 0.004
+            clear = clear + n * (grip_to_bottom * np.sin(LEAN) - inset)
+            ctl.R_hold = axis_angle_to_matrix(np.cross([0.0, 0.0, 1.0], [*n, 0.0]) * LEAN) @ ctl.R_hold
+            ctl.turn_at(over_target(carry_z)(), grip)
+            grip_to_bottom = grip_to_bottom * np.cos(LEAN) + width / 2 * np.sin(LEAN)
     if into_drawer is not None:  # its region's centre lies 3 cm above the drawer's floor
         release_bottom = into_drawer.drop_point(target_name)[2] + 0.015
+    elif turn is not None:  # a tight compartment: down onto its floor (LIBERO's box ends 1 cm above it)
+        release_bottom = env.site_pos(target_name)[2] - _region_half(env, target_name)[2] - 0.008
     elif pred == "in" and site_target:
         release_bottom = max(env.site_pos(target_name)[2], (t_lo[2] if holder is not None else -1)) + 0.03
     elif site_target:  # a region on a fixture (a stove plate, a rack's cradle): its own height
