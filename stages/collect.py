@@ -316,7 +316,7 @@ class Options:
 
     def params(self) -> dict:
         """The artifact's hashed params ("expert": pick-place-v2 where the old pick-and-place
-        expert made every task, so those ids stay as they were; skills-v2 otherwise)."""
+        expert made every task, so those ids stay as they were; skills-v3 otherwise)."""
         from savla_cli.sim.expert import expert_tag
 
         return {

@@ -30,7 +30,7 @@ def test_the_expert_tag_keeps_the_pick_place_artifact_ids():
 
     assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [3]) == "pick-place-v2"
     assert expert_tag("libero_goal", [1, 2, 4, 6, 8, 9]) == "pick-place-v2"
-    assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v2"
+    assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v3"
     assert all(
         covered(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in range(10)
     )

@@ -1,7 +1,8 @@
 """The scripted expert's skills in the real LIBERO scenes (slow: each runs the simulator).
 
 One scripted success per skill added after pick-and-place (drawer open, drawer then pick-place,
-push, knob, drawer push shut, and the LIBERO-10 sequences), each on `collect`'s demo layout of its first measured
+push, knob, drawer push shut, insertion through a microwave's side and its door pushed shut, and
+the LIBERO-10 sequences), each on `collect`'s demo layout of its first measured
 attempt and checked by LIBERO's own predicates, and the pick-and-place demos of the tasks covered
 before them pinned to the actions they had (same seed, same layout, same actions).
 """
@@ -40,15 +41,7 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
     [
         ("libero_goal", 0, 0, ["open_drawer"]),  # open the middle drawer of the cabinet
         ("libero_goal", 3, 0, ["open_drawer", "pick_place"]),  # open the top drawer and put the bowl inside
-        pytest.param(
-            "libero_goal",
-            5,
-            0,
-            ["push"],
-            marks=pytest.mark.xfail(
-                reason="push the plate to the front of the stove: the plate slips out of the rim pinch", run=False
-            ),
-        ),
+        ("libero_goal", 5, 0, ["push"]),  # push the plate to the front of the stove: straight legs, pinched anew
         ("libero_goal", 7, 0, ["turn_on"]),  # turn on the stove
         ("libero_10", 0, 0, ["pick_place", "pick_place"]),  # both the alphabet soup and the tomato sauce in the basket
         ("libero_10", 1, 0, ["pick_place", "pick_place"]),  # two flat boxes between tall cartons, into the basket
@@ -57,6 +50,7 @@ def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: i
         ("libero_10", 4, 0, ["pick_place", "pick_place"]),  # two mugs, each pinched at the rim away from its handle
         ("libero_10", 5, 0, ["pick_place"]),  # the book turned and leaning into the caddy's back compartment
         ("libero_10", 8, 0, ["pick_place", "pick_place", "turn_on"]),  # both moka pots spread on the stove, on already
+        ("libero_10", 9, 0, ["insert", "close_door"]),  # the mug into the microwave by its handle, door pushed shut
     ],
 )
 def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):

@@ -5,8 +5,9 @@ whole goal. It must not look at images; it is only for making demonstrations.
 
 Stages: every goal atom in BDDL order, each preceded by what it needs that the goal does not
 say: putting something into a closed drawer first opens the drawer. Skills: pick-and-place for
-In/On of an object the hand can grasp, a push for one it cannot (a plate), a drawer pulled
-open by its handle (or pushed shut), a stove knob turned on, a hinged door pushed shut.
+In/On of an object the hand can grasp, a push for one it cannot (a plate), an insertion through
+the open side for In of a region behind a door (the microwave), a drawer pulled open by its
+handle (or pushed shut), a stove knob turned on, a hinged door pushed shut.
 
 Deterministic given (seed, init state): the only randomness is one seeded generator for the
 small Gaussian action noise and the waypoint jitter that make demonstrations diverse.
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from savla_cli.sim.env import LiberoEnv
-from savla_cli.sim.skills import door, drawer, knob, pick_place, push
+from savla_cli.sim.skills import door, drawer, insert, knob, pick_place, push
 from savla_cli.sim.skills.control import GRIP_OPEN, Controller, ExpertConfig
 from savla_cli.sim.skills.scene import Body
 
@@ -59,7 +60,7 @@ def covered(suite: str, task_index: int) -> bool:
 def expert_tag(suite: str, tasks) -> str:
     """`collect`'s "expert" param: the old tag while every task is one the pick-and-place
     expert made (same demos, same artifact ids), the skills' tag otherwise."""
-    return "pick-place-v2" if all(t in PICK_PLACE_V2.get(suite, ()) for t in tasks) else "skills-v2"
+    return "pick-place-v2" if all(t in PICK_PLACE_V2.get(suite, ()) for t in tasks) else "skills-v3"
 
 
 @dataclass
@@ -89,6 +90,7 @@ SKILLS = {
     "close_drawer": lambda ctl, atom, done: drawer.move_drawer(ctl, atom[1], "close", done),
     "turn_on": lambda ctl, atom, done: knob.turn_knob(ctl, atom[1], "on", done),
     "close_door": lambda ctl, atom, done: door.close_door(ctl, atom[1], done),
+    "insert": lambda ctl, atom, done: insert.insert(ctl, atom[1], atom[2], done),
 }
 
 
@@ -128,6 +130,8 @@ def plan(env: LiberoEnv) -> list[Stage]:
             if drawer.is_drawer(env, atom[2]) and not env.check_predicate(("open", atom[2])):
                 stages.append(Stage(("open", atom[2]), "open_drawer"))
             skill = "pick_place" if pick_place.graspable(Body(env, atom[1])) else "push"
+            if pred == "in" and door.is_door(env, _container(atom[2], env)):
+                skill = "insert"  # into an enclosure behind a door (a microwave): through its open side
             if skill == "push" and not push.pushable_to(env, atom[2]):
                 raise NotCovered(f"{atom}: the object cannot be grasped and the target is not a table region")
             stages.append(Stage(atom, skill))
