@@ -28,7 +28,9 @@ def test_the_expert_tag_keeps_the_pick_place_artifact_ids():
     bench/expert_equality.py); any other task gets the skills' tag."""
     from savla_cli.sim.expert import covered, expert_tag
 
-    assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [3]) == "pick-place-v2"
+    assert expert_tag("libero_spatial", [0, 4, 9]) == expert_tag("libero_object", [3]) == "pick-place-v2"
+    # Object 1 and Spatial 5 moved to the skills' grasping: any collection with them is skills-v3
+    assert expert_tag("libero_spatial", range(10)) == expert_tag("libero_object", [1]) == "skills-v3"
     assert expert_tag("libero_goal", [1, 2, 4, 6, 8, 9]) == "pick-place-v2"
     assert expert_tag("libero_goal", [0, 1]) == expert_tag("libero_10", [0]) == "skills-v3"
     assert all(

@@ -33,10 +33,13 @@ COVERED = {
     "libero_10": tuple(range(10)),
 }
 # Tasks the single pick-and-place expert made before the skills: their demos are unchanged
-# (bench/expert_equality.py), so `collect` keeps their artifact ids (its "expert" tag).
+# (bench/expert_equality.py), so `collect` keeps their artifact ids (its "expert" tag). Object 1
+# and Spatial 5 left it for the skills' grasping: its grasps of the flat cream cheese and of the
+# bowl on the ramekin missed (8/10 and 17/20 on collect's demo layouts; 10/10 and 19/20 with the
+# skills, docs/expert_skills.md).
 PICK_PLACE_V2 = {
-    "libero_object": tuple(range(10)),
-    "libero_spatial": tuple(range(10)),
+    "libero_object": (0, 2, 3, 4, 5, 6, 7, 8, 9),
+    "libero_spatial": (0, 1, 2, 3, 4, 6, 7, 8, 9),
     "libero_goal": (1, 2, 4, 6, 8, 9),
 }
 # Steps a skill may record past its stage's budget (its closing holds), kept clear of the horizon.
