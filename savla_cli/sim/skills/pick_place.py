@@ -323,9 +323,7 @@ def _clear_point(
     """(2,) the point of region site `region` (within 60 % of its half sizes, or `inset` (2,) m
     in from its edges) farthest from the `avoid` objects' origins (up to `radius` m), nearest
     the centre among equals."""
-    site = env.raw.env.object_sites_dict[region]
-    R = env.sim.data.site_xmat[env.sim.model.site_name2id(region)].reshape(3, 3)
-    half = (np.abs(R) @ np.asarray(site.size, dtype=float))[:2]
+    half = _region_half(env, region)[:2]
     half = half * 0.6 if inset is None else np.maximum(half - inset, 0.0)
     c = env.site_pos(region)[:2]
     best = None
@@ -340,9 +338,9 @@ def _clear_point(
 
 
 def _region_half(env: LiberoEnv, region: str) -> np.ndarray:
-    """(3,) half sizes (m) of region site `region` along the world axes, as LIBERO's In checks it."""
+    """(3,) half sizes (m) of region site `region`'s box along the world axes."""
     R = env.sim.data.site_xmat[env.sim.model.site_name2id(region)].reshape(3, 3)
-    return np.abs(R @ np.asarray(env.raw.env.object_sites_dict[region].size, dtype=float))
+    return np.abs(R) @ np.asarray(env.raw.env.object_sites_dict[region].size, dtype=float)
 
 
 def _fit_turn(env: LiberoEnv, obj: Body, region: str) -> float | None:
