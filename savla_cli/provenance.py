@@ -2,7 +2,8 @@
 
 Every manifest records `software` (the versions of Python, savla and the packages below).
 Stages whose output depends on the simulator (collect, rerender, eval) also hash the
-simulator's versions (`SIMULATOR`) into their artifact ids, so a different MuJoCo, robosuite or
+simulator's versions (`SIMULATOR`) and savla's corrections of it (`SIMULATOR_PATCHES`) into
+their artifact ids, so a different MuJoCo, robosuite or
 LIBERO package is a cache miss, not a silent reuse: LIBERO users have measured success rates
 that change across MuJoCo versions, whose rendering differs (docs/facts.md, "Simulator
 versions"). Other stages' ids do not include versions: their outputs are functions of their
@@ -30,6 +31,12 @@ PACKAGES = {
     "opencv-python-headless": "opencv",
 }
 SIMULATOR = ("mujoco", "robosuite", "libero")  # the keys hashed into simulator-dependent ids
+# savla's corrections of the simulator's behaviour, hashed with its versions: an artifact made
+# before a correction is a cache miss after it. "resets" 2: LIBERO's joint samplers no longer pile
+# up across model rebuilds, so a seeded reset's layout is a function of its seed alone
+# (savla_cli/sim/env.py, `_fresh_property_samplers`); before it (no key), the fixtures of
+# LIBERO-Spatial 4 and LIBERO-10 3, 8, 9 moved with the number of rebuilds before a reset.
+SIMULATOR_PATCHES = {"resets": "2"}
 
 
 def _version(dist: str) -> str | None:
@@ -50,9 +57,10 @@ def software_versions() -> dict[str, str | None]:
 
 
 def simulator_versions() -> dict[str, str | None]:
-    """The versions a simulator-dependent artifact id includes: {mujoco, robosuite, libero}."""
+    """What a simulator-dependent artifact id includes: {mujoco, robosuite, libero} versions and
+    savla's own corrections of the simulator (`SIMULATOR_PATCHES`)."""
     v = software_versions()
-    return {k: v[k] for k in SIMULATOR}
+    return {**{k: v[k] for k in SIMULATOR}, **SIMULATOR_PATCHES}
 
 
 def differences(recorded: dict | None, now: dict | None = None) -> dict[str, tuple]:

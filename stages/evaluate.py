@@ -68,6 +68,7 @@ import numpy as np
 from savla_cli import frontend as FE
 from savla_cli import stats, ui
 from savla_cli.plots import plot_success
+from savla_cli.sim.env import scene_seed  # noqa: F401  (stages.evaluate.scene_seed: the eval's scene seeds)
 from savla_cli.errors import UserError
 from savla_cli.specs import check_angles
 from savla_cli.store import Artifact, BuildContext, Store
@@ -98,13 +99,6 @@ class Episode:
     def noise_seed(self) -> int:
         key = f"{self.seed}|{self.task}|{self.angle:g}|{self.init}".encode()
         return int.from_bytes(hashlib.sha256(key).digest()[:8], "little") >> 1
-
-
-def scene_seed(suite: str, task: int, init: int) -> int:
-    """The seed of every RNG the scene draws from at reset: a function of (suite, task, init state)
-    only, so all angles, seeds and methods see the same scene for one init state."""
-    key = f"scene|{suite}|{task}|{init}".encode()
-    return int.from_bytes(hashlib.sha256(key).digest()[:4], "little")
 
 
 def plan(tasks: list[int], angles: list[float], seeds: list[int], init_states) -> list[Episode]:

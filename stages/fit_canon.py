@@ -32,7 +32,7 @@ from savla_cli.options import options_from
 
 STAGE = "fit-canon"
 KIND = CANON_KIND  # the kind `savla_cli.canon.require_canonicalizer` checks
-VERSION = 4  # 2: candidates from the anti-aliased source; 3: calibration range a parameter; 4: seeded init, one-thread backward
+VERSION = 5  # 2: candidates from the anti-aliased source; 3: calibration range a parameter; 4: seeded init, one-thread backward; 5: seeded view resets
 RESUME = "resume.pt"  # the training state an interrupted build resumes from (removed before the build lands)
 SAVE_EVERY = 250  # steps between saves of that state (~5 min at 3,000 steps on one loaded core)
 CAL_DEG = 30.0  # calibration angles ~ U(-CAL_DEG, CAL_DEG): the paper's evaluation range -30..30
@@ -57,7 +57,8 @@ class Views(Protocol):
 class SimViews:
     """Views from `savla_cli.sim`: cameras from render-free envs, renders from ONE rendering env
     (a second GL context in a process breaks robosuite's renderer). ('eval', i) is LIBERO's fixed
-    init state i; ('cal', i) the layout a reset samples after np.random.seed(CAL_SEED + i)."""
+    init state i in the scene its eval episodes get (fixtures placed by their seed); ('cal', i) the
+    layout a reset seeded with CAL_SEED + i samples."""
 
     CAL_SEED = 10_000
 
@@ -96,11 +97,12 @@ class SimViews:
         env = self._env_ready()
         if layout != self._layout:
             kind, i = layout
-            if kind == "eval":
-                env.reset(int(i))
+            if kind == "eval":  # the scene an eval episode of init state i sees (`scene_seed`)
+                from savla_cli.sim.env import scene_seed
+
+                env.reset(int(i), seed=scene_seed(self.suite, self.task_index, int(i)))
             else:
-                np.random.seed(self.CAL_SEED + int(i))
-                env.reset()
+                env.reset(seed=self.CAL_SEED + int(i))
             self._layout = layout
         try:
             RotatedScene(env, theta_deg)  # orbits agentview by -theta from its home pose

@@ -32,7 +32,9 @@ def test_versions_are_read_from_the_installed_distributions():
     assert set(v) == {"python", "savla", *provenance.PACKAGES.values()}
     assert v["python"] == platform.python_version() and v["savla"] == __version__
     assert v["torch"] and v["mujoco"] and v["robosuite"] and v["libero"]  # installed here
-    assert set(provenance.simulator_versions()) == {"mujoco", "robosuite", "libero"}
+    sim = provenance.simulator_versions()
+    assert set(sim) == {"mujoco", "robosuite", "libero", *provenance.SIMULATOR_PATCHES}
+    assert sim["resets"] == "2"  # the LIBERO reset correction (savla_cli/sim/env.py)
 
 
 def test_every_manifest_records_the_software(tmp_path):
@@ -60,6 +62,10 @@ def test_a_simulator_version_change_is_a_cache_miss(tmp_path, monkeypatch):
     moved = _build(store, simulator_dependent=True)
     assert moved.id != first.id and not moved.cached
     assert moved.manifest["simulator"]["mujoco"] == "0.0.1"
+
+    monkeypatch.setattr(provenance, "SIMULATOR_PATCHES", {"resets": "3"})  # a new correction
+    patched = _build(store, simulator_dependent=True)
+    assert patched.id not in (first.id, moved.id) and not patched.cached
 
 
 def test_differences_name_what_changed():

@@ -16,6 +16,7 @@ load leaves cores free (`savla_cli.threads.set_render_threads`; LP_NUM_THREADS w
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import math
 import os
@@ -228,6 +229,35 @@ def _grippers(robot) -> list:
     return list(g.values()) if isinstance(g, dict) else [] if g is None else [g]
 
 
+def scene_seed(suite: str, task: int, init: int) -> int:
+    """The seed of every RNG an eval scene draws from at reset: a function of (suite, task, init
+    state) only, so all angles, seeds and methods see the same scene for one init state (eval;
+    fit-canon's views of the fixed init states)."""
+    key = f"scene|{suite}|{task}|{init}".encode()
+    return int.from_bytes(hashlib.sha256(key).digest()[:4], "little")
+
+
+def _fresh_property_samplers(robo) -> None:
+    """Make every model build start LIBERO's joint samplers afresh.
+
+    LIBERO's `_load_model` appends an OpenCloseSampler or TurnOnOffSampler for each `(Open ...)`,
+    `(Close ...)`, `(Turnon ...)` or `(Turnoff ...)` of a task's initial state to a list its
+    constructor made, and never empties it; `_reset_internal` draws once from each before it
+    places the fixtures and objects. After n hard resets a reset therefore takes n draws where it
+    should take one, and the same seed places the cabinet, the stove and every object elsewhere
+    depending on how many rebuilds came before (1-4 cm on LIBERO-10 3; docs/facts.md, "LIBERO's
+    reset history"). Tasks with such states: LIBERO-Spatial 4, LIBERO-10 3, 8 and 9. Emptying the
+    list before each build leaves one sampler per state, as the first build has, so a seeded
+    reset's layout is a function of its seed alone (tests/test_sim.py)."""
+    load = robo._load_model
+
+    def load_fresh() -> None:
+        robo.object_property_initializers.clear()
+        load()
+
+    robo._load_model = load_fresh  # an instance attribute over LIBERO's method
+
+
 class LiberoEnv:
     """One LIBERO task. Create with `make_env`; `reset`, `step`, `render`, `camera_geometry`.
 
@@ -277,6 +307,7 @@ class LiberoEnv:
                 ) from None
             raise
         self._env.env.set_xml_processor(_no_multisampling)
+        _fresh_property_samplers(self._env.env)
         self._configure_renderer()
         self._init_states: np.ndarray | None = None
         self._rendered_ok = False
