@@ -63,9 +63,11 @@ def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
 @pytest.mark.parametrize(
     "suite,task,steps,action_sum",
     [
-        # recorded with the single pick-and-place expert before the skills were split out
+        # recorded with the single pick-and-place expert before the skills were split out; Spatial 4
+        # re-recorded when LIBERO's reset stopped piling up joint samplers (docs/facts.md, "LIBERO's
+        # reset history"): its demo layout moved, the expert did not change
         ("libero_object", 0, 119, [15.782197, 16.807634, -7.491261, 0.454018, 0.548269, -0.050691, 29.0]),
-        ("libero_spatial", 4, 311, [10.934824, 17.816334, -24.579383, -1.029863, -2.582019, 13.060893, 3.0]),
+        ("libero_spatial", 4, 372, [22.355111, 17.837654, -32.211927, 1.118857, 7.112647, 10.006284, 10.0]),
     ],
 )
 def test_pick_place_demos_are_unchanged(suite, task, steps, action_sum):
