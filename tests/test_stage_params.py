@@ -326,7 +326,7 @@ def _canon_kw(kit, kw: dict) -> tuple[dict, dict]:
 def test_fit_canon_params(kit, monkeypatch, kw, want, inputs):
     kw, ckw = _canon_kw(kit, kw)
     c = built(kit["store"], monkeypatch, fit_canon.run, kit["demos"], **kw)
-    assert (c.stage, c.version, c.inputs) == ("fit-canon", 4, inputs)
+    assert (c.stage, c.version, c.inputs) == ("fit-canon", 5, inputs)
     assert c.params == {"config": _canon_config(**ckw), **want}
 
 
