@@ -38,7 +38,7 @@ def main() -> None:
 
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
-    from stages.evaluate import scene_seed
+    from savla_cli.sim.env import scene_seed
 
     times = {"rebuild": [], "replay": []}
     with make_env(args.suite, args.task, image_size=args.size) as env:

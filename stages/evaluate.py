@@ -68,7 +68,7 @@ import numpy as np
 from savla_cli import frontend as FE
 from savla_cli import stats, ui
 from savla_cli.plots import plot_success
-from savla_cli.sim.env import scene_seed  # noqa: F401  (stages.evaluate.scene_seed: the eval's scene seeds)
+from savla_cli.sim.env import scene_seed
 from savla_cli.errors import UserError
 from savla_cli.specs import check_angles
 from savla_cli.store import Artifact, BuildContext, Store

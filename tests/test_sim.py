@@ -258,8 +258,8 @@ def test_a_seeded_rebuild_places_the_scene_whatever_rebuilds_came_before():
     """LIBERO-Spatial 4 opens its cabinet's top drawer in the initial state: LIBERO keeps one more
     OpenCloseSampler per model build, so unpatched, seed 7 rebuilt after two other seeds' rebuilds
     placed the cabinet and the bowls elsewhere than seed 7 rebuilt first (measured: up to 4.2 cm on
-    LIBERO-10 3; docs/facts.md, "LIBERO's reset history"). Patched, the rebuild gives the same model poses and simulation state, and every
-    build keeps one sampler."""
+    LIBERO-10 3; docs/facts.md, "LIBERO's reset history"). Patched, the rebuild gives the same
+    model poses and simulation state, and every build keeps one sampler."""
     from savla_cli.sim import make_env
 
     def scene(env, seed):
