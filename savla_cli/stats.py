@@ -41,7 +41,8 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # the interval holds p exactly (at k = n, centre + half rounds to just below 1 = p otherwise)
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 def cell(k: int, n: int) -> dict:
@@ -76,10 +77,11 @@ def angle_mean(per_angle: dict, predicate=lambda a: True) -> dict | None:
     }
 
 
-def summarize(records: list[dict]) -> dict:
+def summarize(records: list[dict], *, unique: bool = True) -> dict:
     """The headline numbers of an eval: success per angle and per task, and the paper's means.
-    Each episode counts once: a record repeating an earlier one's key (`episode_key`) is dropped."""
-    records, dropped = unique_episodes(records)
+    Each episode counts once: a record repeating an earlier one's key (`episode_key`) is dropped;
+    `unique=False` keeps them all (pooling heads of several seeds, whose episodes share keys)."""
+    records, dropped = unique_episodes(records) if unique else (list(records), 0)
     per_angle = group(records, "angle")
     out = {
         "episodes": len(records),
@@ -94,6 +96,39 @@ def summarize(records: list[dict]) -> dict:
     if dropped:
         out["duplicate_records_dropped"] = dropped
     return out
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: the binomial(n, 1/2) sign test on the n = only_a + only_b
+    discordant pairs of a paired comparison (1.0 when there are none)."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired_bootstrap(a: list[bool], b: list[bool], draws: int = 2000, seed: int = 0) -> dict:
+    """95 % percentile intervals of the ratio rate(a) / rate(b) and the difference rate(a) - rate(b)
+    over matched pairs (a[i], b[i]), resampling the pairs with replacement (`draws` times, seeded);
+    a resample where b never succeeds has no ratio and is left out of the ratio's interval."""
+    import numpy as np
+
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(x) != len(y) or not len(x):
+        raise ValueError("paired_bootstrap: give two equally long, non-empty outcome lists")
+    idx = np.random.default_rng(seed).integers(0, len(x), size=(draws, len(x)))
+    ra, rb = x[idx].mean(axis=1), y[idx].mean(axis=1)
+    diff = np.percentile(ra - rb, [2.5, 97.5])
+    ok = rb > 0
+    ratio = np.percentile(ra[ok] / rb[ok], [2.5, 97.5]) if ok.any() else None
+    return {
+        "draws": draws,
+        "seed": seed,
+        "ratio_ci95": None if ratio is None else [float(ratio[0]), float(ratio[1])],
+        "ratio_draws_defined": int(ok.sum()),
+        "diff_ci95": [float(diff[0]), float(diff[1])],
+    }
 
 
 def pct(c: dict | None) -> str:

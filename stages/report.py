@@ -8,8 +8,20 @@ labelled by what made it, read from the artifacts' provenance: the head kind and
 mode of the eval, the augmentation of the head's features and the demo fraction of their demos,
 and, when the eval ran with --allow-frontend-mismatch, both front ends. Tables (markdown + JSON):
 per-suite success at 0 deg (Table 1), the rotation means over -30..30 and at +-35/45 (Table 2 and
-the ablation of Fig. 4), the oracles' means over -30..30 and at |theta| >= 25 (Table 4), data
-efficiency (Table 5).
+the ablation of Fig. 4, next to the paper's mean where it gives one), the oracles' means over
+-30..30 and at |theta| >= 25 (Table 4), data efficiency (Table 5).
+
+Head seeds: rows of one method that differ only in the head (heads trained with other --seed) are
+labelled with their seed, and pooled into one row per method ("Seeds pooled"). The pooled interval
+is Wilson's over all their episodes: it covers episode sampling, not the spread between seeds,
+which the per-seed rows show.
+
+Paired comparisons (`comparisons`): each method against GR00T N1.5 and each SAVLA-head method
+against SAVLA, over the episodes both ran at -30..30 (same task, angle, episode seed, init state,
+and head seed: seed 0 with seed 0, ...): the success rates on those matched episodes, their ratio
+(the paper's headline, SAVLA / GR00T N1.5 = 81.8 / 40.5 = 2.02 on Spatial) and difference with
+95 % paired-bootstrap intervals (stats.paired_bootstrap), the discordant counts and the exact
+McNemar p-value.
 
 Checkpoint screening (`screening`): evals of several checkpoints of one head on init states kept
 apart from the reported ones. Per head the checkpoint with the highest screening success rate
@@ -32,8 +44,9 @@ from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.options import options_from
 
 STAGE = "report"
-VERSION = 4  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
-# 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening
+VERSION = 5  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
+# 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening;
+# 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours
 SCREENING_RULE = (
     "per head, the checkpoint with the highest screening success rate (successes / episodes over "
     "its screening evals); ties go to the later step"
@@ -50,6 +63,29 @@ METHOD_NAMES = {
     ("savla", "oracle-angle"): "SAVLA + ground-truth angle",
     ("savla", "oracle-view"): "SAVLA + true canonical view",
 }
+
+
+# The paper's means over the 13 angles -30..30 (%), by suite and method label: Fig. 3's caption
+# (SAVLA and GR00T N1.5 on four suites), and on LIBERO-Goal the ablation (Fig. 4), augmentation
+# (Table 3) and oracle (Table 4) rows; docs/facts.md lists them with their places in the paper.
+PAPER_MEAN_13 = {
+    ("libero_spatial", "SAVLA"): 81.8,
+    ("libero_spatial", "GR00T N1.5"): 40.5,
+    ("libero_object", "SAVLA"): 53.9,
+    ("libero_object", "GR00T N1.5"): 26.0,
+    ("libero_goal", "SAVLA"): 90.4,
+    ("libero_goal", "GR00T N1.5"): 41.5,
+    ("libero_goal", "SAVLA w/o canonicalization"): 46.0,
+    ("libero_goal", "GR00T N1.5 + canonicalization (full)"): 63.5,
+    ("libero_goal", "GR00T N1.5 + rotation aug. (warped)"): 69.1,
+    ("libero_goal", "GR00T N1.5 + rotation aug. (re-rendered)"): 74.5,
+    ("libero_goal", "SAVLA + ground-truth angle"): 90.9,
+    ("libero_goal", "SAVLA + true canonical view"): 97.3,
+    ("libero_10", "SAVLA"): 25.4,
+    ("libero_10", "GR00T N1.5"): 22.7,
+}
+REFERENCES = ("GR00T N1.5", "SAVLA")  # what `comparisons` compares each method against
+BOOTSTRAP_DRAWS = 2000
 
 
 def eval_init_states(params: dict) -> list[int]:
@@ -81,6 +117,7 @@ def provenance(store: Store, ev: Artifact) -> dict:
         "checkpoint": ev.params.get("checkpoint"),
         "step": eval_step(head, ev),
         "init_states": eval_init_states(ev.params),
+        "head_seed": (hp.get("train") or {}).get("seed"),
     }
     fe = ev.metrics.get("frontend")
     if fe:
@@ -186,14 +223,171 @@ def merge(store: Store, evals: list[Artifact]) -> list[dict]:
         rows.append(
             {
                 "label": label(info),
+                "method": label(info),
                 "info": info,
                 "evals": [m.id for m in members],
                 "shards": ", ".join(shard_text),
                 "complete": complete,
                 "summary": stats.summarize(records),
+                "records": records,  # for pooling and pairing; left out of report.json
             }
         )
+    _name_seeds(rows)
     return rows
+
+
+def _name_seeds(rows: list[dict]) -> None:
+    """Give rows sharing a label their head's seed (and, where the seed is shared too, the head's
+    id), so that every row's label is its own; `method` keeps the label without them."""
+    by_label: dict = defaultdict(list)
+    for r in rows:
+        by_label[r["label"]].append(r)
+    for same in by_label.values():
+        if len(same) < 2:
+            continue
+        seeds = [r["info"]["head_seed"] for r in same]
+        for r in same:
+            seed = r["info"]["head_seed"]
+            r["suffix"] = f" (seed {seed})"
+            if seeds.count(seed) > 1:
+                r["suffix"] = f" (seed {seed}, head {r['info']['head_id'][:8]})"
+            r["label"] += r["suffix"]
+
+
+def pooled(rows: list[dict]) -> list[dict]:
+    """One row per method (and suite) whose rows are heads of distinct seeds: all their episodes."""
+    groups: dict = defaultdict(list)
+    for r in rows:
+        groups[(r["method"], r["info"]["suite"])].append(r)
+    out = []
+    for (method, suite), same in groups.items():
+        seeds = [r["info"]["head_seed"] for r in same]
+        if len(same) < 2 or None in seeds or len(set(seeds)) < len(seeds):
+            continue
+        same = sorted(same, key=lambda r: r["info"]["head_seed"])
+        out.append(
+            {
+                "method": method,
+                "suite": suite,
+                "seeds": sorted(seeds),
+                "rows": [r["label"] for r in same],
+                "summary": stats.summarize([x for r in same for x in r["records"]], unique=False),
+            }
+        )
+    return out
+
+
+def _pairs(a_rows: list[dict], b_rows: list[dict]) -> list[tuple[dict, dict]]:
+    """Rows of A and B matched by head seed; two single rows of other seeds are matched too."""
+    a_by = {r["info"]["head_seed"]: r for r in a_rows}
+    b_by = {r["info"]["head_seed"]: r for r in b_rows}
+    if len(a_by) < len(a_rows) or len(b_by) < len(b_rows):
+        return []  # two heads of one seed: no one pairing
+    common = sorted((s for s in a_by if s in b_by), key=lambda s: (s is None, s or 0))
+    if common:
+        return [(a_by[s], b_by[s]) for s in common]
+    if len(a_rows) == 1 and len(b_rows) == 1:
+        return [(a_rows[0], b_rows[0])]
+    return []
+
+
+def comparisons(rows: list[dict]) -> list[dict]:
+    """Paired comparisons over matched episodes at -30..30 (module docstring): every method against
+    each reference in REFERENCES present in its suite (SAVLA: only methods of a SAVLA head)."""
+    out = []
+    for suite in sorted({r["info"]["suite"] for r in rows}):
+        methods: dict = defaultdict(list)
+        for r in rows:
+            if r["info"]["suite"] == suite:
+                methods[r["method"]].append(r)
+        for ref in REFERENCES:
+            if ref not in methods:
+                continue
+            ref_head = methods[ref][0]["info"]["head"]
+            for method, a_rows in methods.items():
+                if method == ref or (ref_head == "savla" and a_rows[0]["info"]["head"] != "savla"):
+                    continue
+                pairs = _pairs(a_rows, methods[ref])
+                a, b, seeds = [], [], []
+                for ra, rb in pairs:
+                    ea = {stats.episode_key(x): bool(x["success"]) for x in ra["records"] if abs(x["angle"]) <= 30}
+                    eb = {stats.episode_key(x): bool(x["success"]) for x in rb["records"] if abs(x["angle"]) <= 30}
+                    keys = sorted(set(ea) & set(eb))
+                    a += [ea[k] for k in keys]
+                    b += [eb[k] for k in keys]
+                    seeds.append([ra["info"]["head_seed"], rb["info"]["head_seed"]])
+                if not a:
+                    continue
+                only_a = sum(x and not y for x, y in zip(a, b))
+                only_b = sum(y and not x for x, y in zip(a, b))
+                both = sum(x and y for x, y in zip(a, b))
+                ka, kb, n = sum(a), sum(b), len(a)
+                paper_a, paper_b = PAPER_MEAN_13.get((suite, method)), PAPER_MEAN_13.get((suite, ref))
+                out.append(
+                    {
+                        "a": method,
+                        "b": ref,
+                        "suite": suite,
+                        "head_seeds": seeds,
+                        "matched": n,
+                        "a_successes": ka,
+                        "b_successes": kb,
+                        "a_rate": ka / n,
+                        "b_rate": kb / n,
+                        "ratio": (ka / kb) if kb else None,
+                        "diff": (ka - kb) / n,
+                        "both": both,
+                        "only_a": only_a,
+                        "only_b": only_b,
+                        "neither": n - both - only_a - only_b,
+                        "mcnemar_p": stats.mcnemar_exact(only_a, only_b),
+                        "bootstrap": stats.paired_bootstrap(a, b, draws=BOOTSTRAP_DRAWS, seed=0),
+                        "paper_ratio": (paper_a / paper_b) if paper_a and paper_b else None,
+                    }
+                )
+    return out
+
+
+def comparisons_table(comps: list[dict]) -> dict:
+    t = {
+        "title": "Paired comparisons over matched episodes at -30..30 (A vs B; 95 % paired bootstrap)",
+        "columns": [
+            "A vs B",
+            "suite",
+            "head seeds (A, B)",
+            "matched",
+            "A (%)",
+            "B (%)",
+            "A / B",
+            "A - B (points)",
+            "only A / only B",
+            "McNemar p",
+            "paper A / B",
+        ],
+        "rows": [],
+    }
+    for c in comps:
+        bs = c["bootstrap"]
+        ratio = "-" if c["ratio"] is None else f"{c['ratio']:.2f}"
+        if c["ratio"] is not None and bs["ratio_ci95"]:
+            ratio += f" [{bs['ratio_ci95'][0]:.2f}, {bs['ratio_ci95'][1]:.2f}]"
+        lo, hi = bs["diff_ci95"]
+        t["rows"].append(
+            [
+                f"{c['a']} vs {c['b']}",
+                c["suite"],
+                "; ".join(f"{x}, {y}" for x, y in c["head_seeds"]),
+                c["matched"],
+                f"{100 * c['a_rate']:.1f}",
+                f"{100 * c['b_rate']:.1f}",
+                ratio,
+                f"{100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]",
+                f"{c['only_a']} / {c['only_b']}",
+                f"{c['mcnemar_p']:.2g}",
+                "-" if c["paper_ratio"] is None else f"{c['paper_ratio']:.2f}",
+            ]
+        )
+    return t
 
 
 def screen(store: Store, screening: list[Artifact], rows: list[dict]) -> dict:
@@ -304,7 +498,12 @@ def _mean(c: dict | None) -> str:
     return f"{100 * c['mean']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={c['n']})"
 
 
-def tables(rows: list[dict]) -> dict[str, dict]:
+def _paper(suite: str, method: str) -> str:
+    v = PAPER_MEAN_13.get((suite, method))
+    return "-" if v is None else f"{v:.1f}"
+
+
+def tables(rows: list[dict], pools: list[dict] | None = None, comps: list[dict] | None = None) -> dict[str, dict]:
     """Each table as {"columns": [...], "rows": [[label, cells...]]}; cells are formatted strings."""
     suites = sorted({r["info"]["suite"] for r in rows})
     t1 = {
@@ -319,7 +518,7 @@ def tables(rows: list[dict]) -> dict[str, dict]:
         t1["rows"].append([lab, *[cells.get(s, "-") for s in suites]])
     t2 = {
         "title": "Table 2 / Fig. 4: mean success (%) over the angles -30..30, and at +-35/45",
-        "columns": ["method", "suite", "-30..30", "+-35/45"],
+        "columns": ["method", "suite", "-30..30", "+-35/45", "paper -30..30"],
         "rows": [],
     }
     t4 = {
@@ -330,7 +529,13 @@ def tables(rows: list[dict]) -> dict[str, dict]:
     for r in rows:
         s = r["summary"]
         t2["rows"].append(
-            [r["label"], r["info"]["suite"], _mean(s["mean_in_range_30"]), _mean(s["mean_extrapolation_35_45"])]
+            [
+                r["label"],
+                r["info"]["suite"],
+                _mean(s["mean_in_range_30"]),
+                _mean(s["mean_extrapolation_35_45"]),
+                _paper(r["info"]["suite"], r.get("method", r["label"])),
+            ]
         )
         t4["rows"].append([r["label"], r["info"]["suite"], _mean(s["mean_in_range_30"]), _mean(s["mean_abs_ge_25"])])
     fracs = sorted({r["info"]["fraction"] for r in rows})
@@ -341,11 +546,32 @@ def tables(rows: list[dict]) -> dict[str, dict]:
     }
     by_method = defaultdict(dict)
     for r in rows:
-        base = label(dict(r["info"], fraction=1.0))  # the whole label but the fraction: recipes stay apart
+        base = label(dict(r["info"], fraction=1.0)) + r.get("suffix", "")  # all but the fraction: recipes stay apart
         by_method[base][r["info"]["fraction"]] = stats.pct(r["summary"]["per_angle"].get("0"))
     for m, cells in by_method.items():
         t5["rows"].append([m, *[cells.get(f, "-") for f in fracs]])
-    return {"table1": t1, "table2": t2, "table4": t4, "table5": t5}
+    tp = {
+        "title": "Seeds pooled: success (%) at 0 deg and mean over -30..30, all head seeds' episodes "
+        "[Wilson 95 % over episodes, not seeds]",
+        "columns": ["method", "suite", "head seeds", "0 deg", "-30..30", "+-35/45", "paper -30..30"],
+        "rows": [],
+    }
+    for p in pools or []:
+        s = p["summary"]
+        tp["rows"].append(
+            [
+                p["method"],
+                p["suite"],
+                ", ".join(map(str, p["seeds"])),
+                stats.pct(s["per_angle"].get("0")),
+                _mean(s["mean_in_range_30"]),
+                _mean(s["mean_extrapolation_35_45"]),
+                _paper(p["suite"], p["method"]),
+            ]
+        )
+    tabs = {"table1": t1, "table2": t2, "pooled": tp, "table4": t4, "table5": t5}
+    tabs["comparisons"] = comparisons_table(comps or [])
+    return tabs
 
 
 def markdown(tabs: dict[str, dict]) -> str:
@@ -401,11 +627,16 @@ def run(
     def work(tmp: Path, ctx: BuildContext) -> dict:
         rows = merge(store, evals)
         screened = screen(store, screening, rows) if screening else {}
-        tabs = tables(rows)
+        pools, comps = pooled(rows), comparisons(rows)
+        tabs = tables(rows, pools, comps)
         md = markdown(tabs) + ("\n" + screening_markdown(store, screened) if screened else "")
         (tmp / "report.md").write_text(md)
+        kept = [{k: v for k, v in r.items() if k != "records"} for r in rows]
         (tmp / "report.json").write_text(
-            json.dumps({"rows": rows, "tables": tabs, "screening": screened}, indent=2) + "\n"
+            json.dumps(
+                {"rows": kept, "pooled": pools, "comparisons": comps, "tables": tabs, "screening": screened}, indent=2
+            )
+            + "\n"
         )
         plot_success(tmp / "success_vs_angle.png", {r["label"]: r["summary"] for r in rows})
         return {
@@ -419,6 +650,16 @@ def run(
                     "mean_extrapolation_35_45": r["summary"]["mean_extrapolation_35_45"],
                 }
                 for r in rows
+            ],
+            "pooled": [
+                {"method": p["method"], "suite": p["suite"], "seeds": p["seeds"]}
+                | {"mean_in_range_30": p["summary"]["mean_in_range_30"]}
+                for p in pools
+            ],
+            "comparisons": [
+                {k: c[k] for k in ("a", "b", "suite", "matched", "a_rate", "b_rate", "ratio", "diff", "mcnemar_p")}
+                | {"ratio_ci95": c["bootstrap"]["ratio_ci95"], "diff_ci95": c["bootstrap"]["diff_ci95"]}
+                for c in comps
             ],
             "screening": {
                 h: {k: v for k, v in s.items() if k != "candidates"}

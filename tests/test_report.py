@@ -122,3 +122,88 @@ def test_screening_picks_the_best_checkpoint_later_on_ties_and_checks_the_report
     report.run(store, [other], screening=[ck1, final])
     with pytest.raises(UserError, match="given both as a reported and as a screening eval"):
         report.run(store, [final], screening=[ck1, final])
+
+
+def test_mcnemar_and_the_paired_bootstrap():
+    from savla_cli import stats
+
+    for n in (1, 3, 7, 20, 50, 260):  # the interval holds the rate, at 0 and n successes too
+        for k in (0, 1, n - 1, n):
+            lo, hi = stats.wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0
+    assert stats.mcnemar_exact(0, 0) == 1.0
+    assert stats.mcnemar_exact(0, 5) == stats.mcnemar_exact(5, 0) == 2 / 32
+    assert stats.mcnemar_exact(3, 3) == 1.0  # a tie: no evidence either way
+    assert abs(stats.mcnemar_exact(2, 8) - 2 * (1 + 10 + 45) / 1024) < 1e-15
+    a, b = [True] * 30 + [False] * 10, [True] * 10 + [False] * 30  # rates 0.75 and 0.25
+    bs = stats.paired_bootstrap(a, b, draws=500, seed=3)
+    assert bs == stats.paired_bootstrap(a, b, draws=500, seed=3)  # seeded
+    assert bs["ratio_ci95"][0] < 3.0 < bs["ratio_ci95"][1] and bs["diff_ci95"][0] < 0.5 < bs["diff_ci95"][1]
+    assert bs["diff_ci95"][0] > 0  # 20 pairs only A, none only B: the difference is clear
+    none = stats.paired_bootstrap([True, False], [False, False], draws=50)
+    assert none["ratio_ci95"] is None and none["ratio_draws_defined"] == 0
+    with pytest.raises(ValueError, match="equally long"):
+        stats.paired_bootstrap([True], [True, False])
+
+
+def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_episodes(kit, capsys):
+    """Two seeds of SAVLA and of GR00T, and an oracle of the seed-0 SAVLA head: rows are labelled by
+    seed, pooled per method, and compared pairwise at -30..30 only (the 45 deg episodes, where
+    GR00T wins every one, must not count), seed 0 with seed 0 and seed 1 with seed 1."""
+    from stages import fit_head
+
+    from evalkit import TINY
+
+    store, k = kit
+    tc = fit_head.TrainConfig(steps=2, batch=4, seed=1, log_every=1, save_every=1)
+    s1 = {
+        kind: fit_head.run(store, k[feats], head=kind, config=TINY, train_config=tc, progress=False)
+        for kind, feats in (("savla", "feats-a"), ("groot", "feats-raw"))
+    }
+    grid = dict(angles=(-30.0, 0.0, 30.0, 45.0), inits=(0, 1, 2, 3))
+    savla_wins = lambda r: r["init"] != 3 and r["angle"] != 45  # noqa: E731  9 of the 12 in range
+    groot_wins = lambda r: r["init"] == 0 or r["angle"] == 45  # noqa: E731  3 of the 12 in range
+    learned = dict(canon_mode="learned", canon=k["canon-a"])
+    evals = [
+        fake_eval(store, k["savla-a"], successes=savla_wins, **learned, **grid),
+        fake_eval(store, s1["savla"], successes=savla_wins, **learned, **grid),
+        fake_eval(store, k["groot-raw"], successes=groot_wins, **grid),
+        fake_eval(store, s1["groot"], successes=groot_wins, **grid),
+        fake_eval(store, k["savla-a"], canon_mode="oracle-view", successes=lambda r: True, **grid),
+    ]
+    rows = report.merge(store, evals)
+    assert sorted(r["label"] for r in rows) == [
+        "GR00T N1.5 (seed 0)",
+        "GR00T N1.5 (seed 1)",
+        "SAVLA (seed 0)",
+        "SAVLA (seed 1)",
+        "SAVLA + true canonical view",
+    ]
+    pools = {p["method"]: p for p in report.pooled(rows)}
+    assert set(pools) == {"SAVLA", "GR00T N1.5"} and pools["SAVLA"]["seeds"] == [0, 1]
+    m = pools["SAVLA"]["summary"]["mean_in_range_30"]
+    assert (m["successes"], m["n"]) == (18, 24)  # both seeds' episodes, none dropped as repeats
+    comps = {(c["a"], c["b"]): c for c in report.comparisons(rows)}
+    assert set(comps) == {
+        ("SAVLA", "GR00T N1.5"),
+        ("SAVLA + true canonical view", "GR00T N1.5"),
+        ("SAVLA + true canonical view", "SAVLA"),
+    }
+    c = comps[("SAVLA", "GR00T N1.5")]
+    assert c["head_seeds"] == [[0, 0], [1, 1]] and c["matched"] == 24
+    assert (c["a_successes"], c["b_successes"], c["both"], c["only_a"], c["only_b"]) == (18, 6, 6, 12, 0)
+    assert c["ratio"] == 3.0 and c["diff"] == 0.5 and c["mcnemar_p"] == 2 / 2**12
+    assert c["paper_ratio"] == pytest.approx(81.8 / 40.5)
+    lo, hi = c["bootstrap"]["ratio_ci95"]
+    assert lo <= 3.0 <= hi
+    o = comps[("SAVLA + true canonical view", "SAVLA")]
+    assert o["head_seeds"] == [[0, 0]] and o["matched"] == 12 and (o["only_a"], o["only_b"]) == (3, 0)
+    rep = report.run(store, evals, name="rep-seeds")
+    data = json.loads((rep.path / "report.json").read_text())
+    assert "records" not in data["rows"][0] and len(data["pooled"]) == 2 and len(data["comparisons"]) == 3
+    md = (rep.path / "report.md").read_text()
+    assert (
+        "Seeds pooled" in md and "| SAVLA vs GR00T N1.5 | libero_spatial | 0, 0; 1, 1 | 24 | 75.0 | 25.0 | 3.00" in md
+    )
+    t5 = {r[0] for r in data["tables"]["table5"]["rows"]}
+    assert {"SAVLA (seed 0)", "SAVLA (seed 1)"} <= t5  # one row per seed, not one overwriting the other
