@@ -192,7 +192,7 @@ def test_plans_use_only_real_flags(path, scale):
         argv = " ".join(expand(plan, step, values)).split()
         cmd = group.commands[argv[0]]
         known = {o for p in cmd.params for o in getattr(p, "opts", [])}
-        unknown = [a for a in argv[1:] if a.startswith("--") and a not in known]
+        unknown = [a for a in argv[1:] if a.startswith("--") and a.split("=", 1)[0] not in known]
         assert not unknown, f"{step.id}: {unknown}"
 
 
