@@ -14,7 +14,8 @@ the ablation of Fig. 4, next to the paper's mean where it gives one), the oracle
 Head seeds: rows of one method that differ only in the head (heads trained with other --seed) are
 labelled with their seed, and pooled into one row per method ("Seeds pooled"). The pooled interval
 is Wilson's over all their episodes: it covers episode sampling, not the spread between seeds,
-which the per-seed rows show.
+which the per-seed rows show. A second figure, success_vs_angle_pooled.png, draws one curve per
+method with its seeds pooled.
 
 Paired comparisons (`comparisons`): each method against GR00T N1.5 and each SAVLA-head method
 against SAVLA, over the episodes both ran at -30..30 (same task, angle, episode seed, init state,
@@ -639,6 +640,18 @@ def run(
             + "\n"
         )
         plot_success(tmp / "success_vs_angle.png", {r["label"]: r["summary"] for r in rows})
+        if pools:  # one curve per method: head seeds pooled where there are several
+            pooled_of = {(p["method"], p["suite"]): p for p in pools}
+            curves = {}
+            for r in rows:
+                key = (r["method"], r["info"]["suite"])
+                if key in pooled_of:
+                    curves[f"{r['method']} (seeds {', '.join(map(str, pooled_of[key]['seeds']))} pooled)"] = pooled_of[
+                        key
+                    ]["summary"]
+                else:
+                    curves[r["label"]] = r["summary"]
+            plot_success(tmp / "success_vs_angle_pooled.png", curves)
         return {
             "rows": [
                 {

@@ -201,6 +201,7 @@ def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_epis
     rep = report.run(store, evals, name="rep-seeds")
     data = json.loads((rep.path / "report.json").read_text())
     assert "records" not in data["rows"][0] and len(data["pooled"]) == 2 and len(data["comparisons"]) == 3
+    assert (rep.path / "success_vs_angle_pooled.png").is_file() and (rep.path / "success_vs_angle.png").is_file()
     md = (rep.path / "report.md").read_text()
     assert (
         "Seeds pooled" in md and "| SAVLA vs GR00T N1.5 | libero_spatial | 0, 0; 1, 1 | 24 | 75.0 | 25.0 | 3.00" in md

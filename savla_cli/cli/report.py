@@ -38,7 +38,9 @@ def report_cmd(
     name: Name = None,
     force: Force = False,
 ) -> None:
-    """Paper-style tables (markdown + JSON) and one success-vs-angle curve per evaluation."""
+    """Paper-style tables (markdown + JSON) beside the paper's means, head seeds labelled and
+    pooled, paired comparisons on matched episodes against GR00T N1.5 and SAVLA (ratio, difference,
+    exact McNemar p), and success-vs-angle figures (one curve per row; one per method, seeds pooled)."""
     from stages import report as stage
 
     store = get_store(data_dir)
@@ -50,4 +52,6 @@ def report_cmd(
         out.print(f"screening: head {head_id[:12]} -> step {s['chosen_step']} ({cands}; {s['rule']})", highlight=False)
     out.print((art.path / "report.md").read_text(), highlight=False, markup=False)
     out.print(f"figure: {art.path / 'success_vs_angle.png'}")
+    if (art.path / "success_vs_angle_pooled.png").is_file():
+        out.print(f"figure, head seeds pooled: {art.path / 'success_vs_angle_pooled.png'}")
     report(art, store)
