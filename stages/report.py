@@ -45,9 +45,9 @@ from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.options import options_from
 
 STAGE = "report"
-VERSION = 5  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
+VERSION = 6  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
 # 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening;
-# 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours
+# 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours; 6: rows in ROW_ORDER
 SCREENING_RULE = (
     "per head, the checkpoint with the highest screening success rate (successes / episodes over "
     "its screening evals); ties go to the later step"
@@ -85,6 +85,16 @@ PAPER_MEAN_13 = {
     ("libero_10", "SAVLA"): 25.4,
     ("libero_10", "GR00T N1.5"): 22.7,
 }
+ROW_ORDER = (  # rows and curves in this order (the paper's method, its baseline, ablations, oracles)
+    ("savla", "learned"),
+    ("groot", "none"),
+    ("groot", "learned"),
+    ("savla", "none"),
+    ("savla", "oracle-angle"),
+    ("savla", "oracle-view"),
+    ("groot", "oracle-angle"),
+    ("groot", "oracle-view"),
+)
 REFERENCES = ("GR00T N1.5", "SAVLA")  # what `comparisons` compares each method against
 BOOTSTRAP_DRAWS = 2000
 
@@ -234,7 +244,21 @@ def merge(store: Store, evals: list[Artifact]) -> list[dict]:
             }
         )
     _name_seeds(rows)
+    rows.sort(key=_row_order)
     return rows
+
+
+def _row_order(r: dict) -> tuple:
+    key = (r["info"]["head"], r["info"]["canon_mode"])
+    rank = ROW_ORDER.index(key) if key in ROW_ORDER else len(ROW_ORDER)
+    return (
+        r["info"]["suite"],
+        rank,
+        r["method"],
+        r["info"]["head_seed"] is None,
+        r["info"]["head_seed"] or 0,
+        r["label"],
+    )
 
 
 def _name_seeds(rows: list[dict]) -> None:

@@ -171,12 +171,12 @@ def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_epis
         fake_eval(store, s1["groot"], successes=groot_wins, **grid),
         fake_eval(store, k["savla-a"], canon_mode="oracle-view", successes=lambda r: True, **grid),
     ]
-    rows = report.merge(store, evals)
-    assert sorted(r["label"] for r in rows) == [
-        "GR00T N1.5 (seed 0)",
-        "GR00T N1.5 (seed 1)",
+    rows = report.merge(store, evals[::-1])
+    assert [r["label"] for r in rows] == [  # the method, its baseline, then the oracle; seeds in order
         "SAVLA (seed 0)",
         "SAVLA (seed 1)",
+        "GR00T N1.5 (seed 0)",
+        "GR00T N1.5 (seed 1)",
         "SAVLA + true canonical view",
     ]
     pools = {p["method"]: p for p in report.pooled(rows)}
