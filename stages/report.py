@@ -66,9 +66,9 @@ METHOD_NAMES = {
 }
 
 
-# The paper's means over the 13 angles -30..30 (%), by suite and method label: Fig. 3's caption
-# (SAVLA and GR00T N1.5 on four suites), and on LIBERO-Goal the ablation (Fig. 4), augmentation
-# (Table 3) and oracle (Table 4) rows; docs/facts.md lists them with their places in the paper.
+# The paper's means over the 13 angles -30..30 (%), by suite and method label: its rotation
+# figure's caption (SAVLA and GR00T N1.5 on four suites), and on LIBERO-Goal its ablation figure,
+# rotation-augmentation table and oracle table; docs/facts.md, "The paper's rotation numbers".
 PAPER_MEAN_13 = {
     ("libero_spatial", "SAVLA"): 81.8,
     ("libero_spatial", "GR00T N1.5"): 40.5,
