@@ -231,10 +231,11 @@ def merge(store: Store, evals: list[Artifact]) -> list[dict]:
                 owner[k] = m.id
                 records.append(r)
         info["init_states"] = sorted({i for m in members for i in eval_init_states(m.params)})
+        name = label(info)
         rows.append(
             {
-                "label": label(info),
-                "method": label(info),
+                "label": name,
+                "method": name,
                 "info": info,
                 "evals": [m.id for m in members],
                 "shards": ", ".join(shard_text),
@@ -248,17 +249,15 @@ def merge(store: Store, evals: list[Artifact]) -> list[dict]:
     return rows
 
 
+def _seed_order(seed: int | None) -> tuple:
+    """Head seeds ascending, an unknown seed (None) last."""
+    return (seed is None, seed or 0)
+
+
 def _row_order(r: dict) -> tuple:
     key = (r["info"]["head"], r["info"]["canon_mode"])
     rank = ROW_ORDER.index(key) if key in ROW_ORDER else len(ROW_ORDER)
-    return (
-        r["info"]["suite"],
-        rank,
-        r["method"],
-        r["info"]["head_seed"] is None,
-        r["info"]["head_seed"] or 0,
-        r["label"],
-    )
+    return (r["info"]["suite"], rank, r["method"], _seed_order(r["info"]["head_seed"]), r["label"])
 
 
 def _name_seeds(rows: list[dict]) -> None:
@@ -273,9 +272,8 @@ def _name_seeds(rows: list[dict]) -> None:
         seeds = [r["info"]["head_seed"] for r in same]
         for r in same:
             seed = r["info"]["head_seed"]
-            r["suffix"] = f" (seed {seed})"
-            if seeds.count(seed) > 1:
-                r["suffix"] = f" (seed {seed}, head {r['info']['head_id'][:8]})"
+            head = f", head {r['info']['head_id'][:8]}" if seeds.count(seed) > 1 else ""
+            r["suffix"] = f" (seed {seed}{head})"
             r["label"] += r["suffix"]
 
 
@@ -294,7 +292,7 @@ def pooled(rows: list[dict]) -> list[dict]:
             {
                 "method": method,
                 "suite": suite,
-                "seeds": sorted(seeds),
+                "seeds": [r["info"]["head_seed"] for r in same],
                 "rows": [r["label"] for r in same],
                 "summary": stats.summarize([x for r in same for x in r["records"]], unique=False),
             }
@@ -308,12 +306,17 @@ def _pairs(a_rows: list[dict], b_rows: list[dict]) -> list[tuple[dict, dict]]:
     b_by = {r["info"]["head_seed"]: r for r in b_rows}
     if len(a_by) < len(a_rows) or len(b_by) < len(b_rows):
         return []  # two heads of one seed: no one pairing
-    common = sorted((s for s in a_by if s in b_by), key=lambda s: (s is None, s or 0))
+    common = sorted((s for s in a_by if s in b_by), key=_seed_order)
     if common:
         return [(a_by[s], b_by[s]) for s in common]
     if len(a_rows) == 1 and len(b_rows) == 1:
         return [(a_rows[0], b_rows[0])]
     return []
+
+
+def _outcomes_in_range(row: dict) -> dict[str, bool]:
+    """{episode key: success} of a row's episodes at -30..30."""
+    return {stats.episode_key(x): bool(x["success"]) for x in row["records"] if abs(x["angle"]) <= 30}
 
 
 def comparisons(rows: list[dict]) -> list[dict]:
@@ -335,8 +338,7 @@ def comparisons(rows: list[dict]) -> list[dict]:
                 pairs = _pairs(a_rows, methods[ref])
                 a, b, seeds = [], [], []
                 for ra, rb in pairs:
-                    ea = {stats.episode_key(x): bool(x["success"]) for x in ra["records"] if abs(x["angle"]) <= 30}
-                    eb = {stats.episode_key(x): bool(x["success"]) for x in rb["records"] if abs(x["angle"]) <= 30}
+                    ea, eb = _outcomes_in_range(ra), _outcomes_in_range(rb)
                     keys = sorted(set(ea) & set(eb))
                     a += [ea[k] for k in keys]
                     b += [eb[k] for k in keys]

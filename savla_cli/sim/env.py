@@ -246,9 +246,10 @@ def _fresh_property_samplers(robo) -> None:
     places the fixtures and objects. After n hard resets a reset therefore takes n draws where it
     should take one, and the same seed places the cabinet, the stove and every object elsewhere
     depending on how many rebuilds came before (up to 1.9 cm for the fixtures and 4.2 cm for the
-    objects on LIBERO-10 3; docs/facts.md, "LIBERO's reset history"). Tasks with such states: LIBERO-Spatial 4, LIBERO-10 3, 8 and 9. Emptying the
-    list before each build leaves one sampler per state, as the first build has, so a seeded
-    reset's layout is a function of its seed alone (tests/test_sim.py)."""
+    objects on LIBERO-10 3; docs/facts.md, "LIBERO's reset history"). Tasks with such states:
+    LIBERO-Spatial 4, LIBERO-10 3, 8 and 9. Emptying the list before each build leaves one sampler
+    per state, as the first build has, so a seeded reset's layout is a function of its seed alone
+    (tests/test_sim.py)."""
     load = robo._load_model
 
     def load_fresh() -> None:
