@@ -1,8 +1,10 @@
-"""CLI for the artifact store itself: `ls`, `show`, `verify`, `gc`."""
+"""CLI for the artifact store itself: `ls`, `show`, `verify`, `gc`, and `export` / `compare` of the
+small results a commit keeps."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -188,3 +190,84 @@ def gc(
     for path, _ in doomed:
         store.remove(path)
     out.print(f"removed {len(doomed)} item(s)")
+
+
+@app.command("export", rich_help_panel=STORE)
+def export_cmd(
+    refs: Annotated[
+        list[str],
+        typer.Argument(help="Artifacts: names, full ids or unambiguous id prefixes.", show_default=False),
+    ],
+    to: Annotated[
+        Path,
+        typer.Option(
+            "--to",
+            help="Folder to write into: one sub-folder per artifact, named as the REF was given "
+            "(a name), or its first name, or its id.",
+            show_default=False,
+        ),
+    ],
+    strip_prefix: Annotated[
+        str, typer.Option("--strip-prefix", help="Drop this prefix from the sub-folders' names, e.g. 'spatial-full-'.")
+    ] = "",
+    data_dir: DataDir = None,
+) -> None:
+    """Copy artifacts' small results into a folder to commit: ARTIFACT (stage/id), manifest.json
+    (parameters, inputs, software, every file's hash), metrics.json and the top-level JSON, JSONL,
+    markdown, CSV and PNG files of at most 4 MiB (episodes, curves, reports). Weights and HDF5 stay
+    in the store. 'savla compare' checks a rebuilt store against such a folder."""
+    from savla_cli import export as ex
+
+    store = get_store(data_dir)
+    arts = [(r, store.resolve(r, flag="REF")) for r in refs]  # every ref checked before anything is written
+    for ref, art in arts:
+        names = store.names_of(art.id)
+        folder = ref if ref in names else (names[0] if names else art.id)
+        if strip_prefix and folder.startswith(strip_prefix) and folder != strip_prefix:
+            folder = folder[len(strip_prefix) :]
+        written = ex.export(art, to / folder)
+        out.print(f"{art.stage} {art.id[:12]} -> {to / folder} ({len(written)} files)", highlight=False, soft_wrap=True)
+
+
+@app.command("compare", rich_help_panel=STORE)
+def compare_cmd(
+    exports: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Export folders (made by 'savla export'), or folders of them (one level down).", show_default=False
+        ),
+    ],
+    rtol: Annotated[
+        float,
+        typer.Option("--rtol", help="Relative tolerance for numbers in metrics (0: equal exactly).", min=0.0),
+    ] = 0.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
+    data_dir: DataDir = None,
+) -> None:
+    """Check that the store's artifacts reproduce exported results: for each export folder, the
+    artifact of the same id is compared on its metrics (wall times, rates, thread counts and resume
+    counts left out), its episodes record by record (success, steps, actions_sha256, θ̂, ...) and,
+    where the export holds a manifest, every file's sha256. Exit 1 if any differs; an id the store
+    does not hold is listed as missing."""
+    from savla_cli import export as ex
+
+    store = get_store(data_dir)
+    results = [ex.compare(store, f, rtol=rtol) for f in ex.export_folders(exports)]
+    if as_json:
+        out.print_json(json.dumps([r.as_json() for r in results]))
+    else:
+        table = Table(title=f"exports against {store.root}", title_justify="left")
+        for col in ("export", "stage", "id", "status", "compared", "first differences"):
+            table.add_column(col, overflow="fold")
+        for r in results:
+            colour = {"same": "green", "differs": "red"}.get(r.status, "yellow")
+            compared = ", ".join(f"{k} {v}" if v is not True else k for k, v in r.compared.items())
+            first = "; ".join(r.differences[:3]) + (
+                f"; {len(r.differences) - 3} more" if len(r.differences) > 3 else ""
+            )
+            table.add_row(r.folder.name, r.stage, r.id[:12], f"[{colour}]{r.status}[/{colour}]", compared, first)
+        out.print(table)
+        counts = {s: sum(r.status == s for r in results) for s in ("same", "differs", "missing")}
+        out.print(", ".join(f"{n} {s}" for s, n in counts.items()), highlight=False)
+    if any(r.status == "differs" for r in results):
+        raise typer.Exit(1)

@@ -1,0 +1,131 @@
+"""`savla export` and `savla compare`: a store's small results as a folder to commit, and the check
+that a store rebuilt elsewhere reproduces them (metrics by value with timings left out, episodes
+record by record, every file's hash)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import ok_cli
+from savla_cli.cli import main
+from savla_cli.export import diff_json, is_execution_key
+from savla_cli.store import Store
+
+
+def run_cli(args, capsys):
+    """(exit code, stdout, stderr) of `savla ARGS` in-process."""
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as e:
+        code = e.code or 0
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_execution_keys_are_timings_rates_and_counts_of_the_run_not_results():
+    for k in ("seconds", "seconds_render", "wall_s", "phases_s", "frames_per_s", "demos_per_hour_with_rendering",
+              "s_per_10k_frames", "compute_fraction", "episodes_this_run", "resumed_parts", "threads", "workers",
+              "throughput_ratio_vs_bench", "profile"):  # fmt: skip
+        assert is_execution_key(k), k
+    for k in ("successes", "rate", "steps", "mean_steps", "val_err", "final_val_err", "frames", "episodes", "n",
+              "attempts", "ci95", "actions_sha256", "theta_abs_err_deg_mean", "gain"):  # fmt: skip
+        assert not is_execution_key(k), k
+    a = {"success": {"rate": 0.5, "ci95": [0.2, 0.8]}, "seconds": 10.0, "per_task": {"0": {"wall_s": 1}}}
+    b = {"success": {"rate": 0.5, "ci95": [0.2, 0.81]}, "seconds": 99.0, "per_task": {"0": {"wall_s": 7}}, "x": 1}
+    assert diff_json(a, b) == ["success.ci95[1]: 0.8 != 0.81", "x: only in the store"]
+    assert diff_json(a, b, rtol=0.02) == ["x: only in the store"]
+    assert diff_json({"k": True}, {"k": 1}) == ["k: True != 1"]  # a flag is not a count
+
+
+def test_a_rebuilt_import_reproduces_its_export_file_by_file(tmp_path, official_files, capsys):
+    one, two = ["--data-dir", str(tmp_path / "one")], ["--data-dir", str(tmp_path / "two")]
+    ok_cli(["import-demos", *map(str, official_files), *one, "--name", "demos"], capsys)
+    out = ok_cli(["export", "demos", "--to", str(tmp_path / "exp"), *one], capsys)
+    folder = tmp_path / "exp" / "demos"
+    assert "-> " in out and sorted(p.name for p in folder.iterdir()) == [
+        "ARTIFACT",
+        "index.json",
+        "manifest.json",
+        "metrics.json",
+    ]
+    stage, aid = (folder / "ARTIFACT").read_text().split("/")
+    assert stage == "import-demos" and (tmp_path / "one" / stage / aid.strip()).is_dir()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert any(f["path"].endswith(".hdf5") for f in manifest["files"])  # hashed, not copied
+
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), *two], capsys)  # nothing rebuilt yet
+    assert code == 0 and "missing" in out and "0 same, 0 differs, 1 missing" in out
+    ok_cli(["import-demos", *map(str, official_files), *two], capsys)  # the same id, built again
+    res = json.loads(ok_cli(["compare", str(folder), "--json", *two], capsys))
+    assert [r["status"] for r in res] == ["same"] and res[0]["differences"] == []
+    assert (
+        res[0]["compared"]["metrics"] is True and res[0]["compared"]["files"] == len(manifest["files"]) - 1
+    )  # all but metrics.json
+
+
+def _eval_like(root, records, seconds):
+    """A store artifact with an episodes file and metrics, made by the store's own build."""
+
+    def work(tmp, ctx):
+        (tmp / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+        (tmp / "weights.bin").write_bytes(b"\0" * 64)  # stays in the store: not an export suffix
+        return {"success": {"successes": sum(r["success"] for r in records)}, "seconds": seconds}
+
+    return Store(root).build("eval", version=1, kind="eval", params={"p": 1}, inputs={}, work=work, name="ev")
+
+
+def test_compare_names_each_changed_episode_and_ignores_timings(tmp_path, capsys):
+    rec = [
+        {"task": t, "angle": a, "seed": 0, "init": 0, "success": t == 0, "actions_sha256": f"{t}{a}", "wall_s": 1.0}
+        for t in (0, 1)
+        for a in (-5.0, 5.0)
+    ]
+    art = _eval_like(tmp_path / "one", rec, seconds=10.0)
+    ok_cli(["export", "ev", "--to", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "one")], capsys)
+    assert (tmp_path / "exp" / "ev" / "episodes.jsonl").is_file() and not (
+        tmp_path / "exp" / "ev" / "weights.bin"
+    ).exists()
+
+    same = [dict(r, wall_s=9.9) for r in rec]  # another machine's timings: still the same result
+    again = _eval_like(tmp_path / "two", same, seconds=55.0)
+    assert again.id == art.id
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), "--json", "--data-dir", str(tmp_path / "two")], capsys)
+    (r,) = json.loads(out)
+    assert code == 0 and r["status"] == "same" and r["compared"] == {"metrics": True, "episodes": 4, "files": 1}
+
+    changed = [dict(r, actions_sha256="x") if (r["task"], r["angle"]) == (1, 5.0) else r for r in rec]
+    _eval_like(tmp_path / "three", changed, seconds=10.0)
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), "--json", "--data-dir", str(tmp_path / "three")], capsys)
+    (r,) = json.loads(out)
+    assert code == 1 and r["status"] == "differs"
+    assert "episode {'task': 1, 'angle': 5.0, 'seed': 0, 'init': 0}.actions_sha256: '15.0' != 'x'" in r["differences"]
+    assert len(r["differences"]) == 1
+
+
+def test_export_replaces_an_older_export_whole(tmp_path, capsys):
+    rec = [{"task": 0, "angle": 0.0, "seed": 0, "init": 0, "success": True}]
+    _eval_like(tmp_path / "one", rec, seconds=1.0)
+    old = tmp_path / "exp" / "ev"
+    old.mkdir(parents=True)
+    (old / "stale.png").write_bytes(b"x")
+    ok_cli(["export", "ev", "--to", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "one")], capsys)
+    assert not (old / "stale.png").exists() and (old / "ARTIFACT").is_file()
+    assert [p.name for p in (tmp_path / "exp").iterdir()] == ["ev"]  # no temporary folder left
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["export", "nope", "--to", "x"], "REF: no artifact named or with id prefix 'nope'"),
+        (["compare", "{tmp}"], "EXPORT: no export folder (with an ARTIFACT file) in"),
+        (["compare", "{tmp}/no-such"], "EXPORT: {tmp}/no-such is not a folder"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, args, message):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    code, _, err = run_cli([*args, "--data-dir", str(tmp_path / "d")], capsys)
+    assert code == 2 and message.replace("{tmp}", str(tmp_path)) in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
