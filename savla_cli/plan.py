@@ -20,7 +20,9 @@ an ordered list of `[[steps]]`. A step is one of:
 Running is resumable at two levels: every stage is a cache hit when its artifact exists, and
 the runner records each finished step (its expanded command and the artifact id it produced)
 in `<store>/plans/<plan>-<scale>/state.json`, so a rerun skips those steps without starting a
-process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`. With `--jobs N`
+process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`; with
+`--export DIR` each finished step's small results are also copied to `DIR/<artifact name>`
+(`savla_cli.export`), to commit. With `--jobs N`
 up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, free // N)`, free being
 the cores the load average leaves free, less one, when the plan starts (`savla_cli.threads.default_threads`,
 or $OMP_NUM_THREADS): two one-thread processes share two cores, and a two-thread torch process
@@ -194,11 +196,13 @@ class Runner:
         only: set[str] | None = None,
         log: Callable[[str], None] = print,
         program: list[str] | None = None,
+        export_dir: Path | None = None,
     ):
         if jobs < 1:
             raise UserError("--jobs: must be at least 1")
         self.plan, self.store, self.jobs, self.past_gate, self.log = plan, store, jobs, past_gate, log
         self.only = only
+        self.export_dir = export_dir  # each finished step's small results go here (savla export)
         self.program = program or [sys.executable, "-m", "savla_cli"]
         self.folder = store.root / "plans" / plan.prefix
         self.state_path = self.folder / "state.json"
@@ -233,6 +237,19 @@ class Runner:
         self.summary.append(
             {"step": step.id, "artifact": f"{art.stage}/{art.id}", "seconds": rec.get("seconds"), "skipped": cached}
         )
+        if self.export_dir is not None:
+            self._export(art, self.plan.artifact_name(step.id))
+
+    def _export(self, art, name: str) -> None:
+        """Copy a finished step's small results and the plan's state out of the store; a failure is
+        logged, not raised: hours of computing must not stop over a copy that the next run redoes."""
+        from savla_cli.export import export
+
+        try:
+            export(art, self.export_dir / name)
+            write_json_atomic(self.export_dir / "plan_state.json", self.state)
+        except (UserError, OSError) as e:
+            self.log(f"--export: {name} not exported ({e}); the step itself is done")
 
     def _eval_metrics(self, step_id: str) -> tuple[dict, dict]:
         art = self.store.resolve(self.plan.artifact_name(step_id), kind="eval", flag=f"plan step {step_id}")

@@ -93,12 +93,20 @@ run = "subset --demos @demos --fraction {{frac_b}}"
 def test_plan_runs_resumes_and_stops_on_a_failing_step(tmp_path, official_files, capsys):
     from savla_cli.store import Store
 
-    data = tmp_path / "data"
+    data, exported = tmp_path / "data", tmp_path / "results"
     plan = _tiny_plan(tmp_path, official_files)
-    ok_cli(["plan", str(plan), "--jobs", "2", "--data-dir", str(data)], capsys)
+    ok_cli(["plan", str(plan), "--jobs", "2", "--data-dir", str(data), "--export", str(exported)], capsys)
     store = Store(data)
     names = store.refs()
     assert {"tiny-one-demos", "tiny-one-sub-a", "tiny-one-sub-b"} <= set(names)
+    # every finished step's small results left the store: they compare equal to it
+    assert sorted(p.name for p in exported.iterdir()) == [
+        "plan_state.json",
+        "tiny-one-demos",
+        "tiny-one-sub-a",
+        "tiny-one-sub-b",
+    ]
+    assert "3 same, 0 differs, 0 missing" in ok_cli(["compare", str(exported), "--data-dir", str(data)], capsys)
     sub_a = store.resolve("tiny-one-sub-a")
     assert sub_a.params["fraction"] == 0.25 and sub_a.inputs["demos"] == names["tiny-one-demos"]
     state = json.loads((data / "plans" / "tiny-one" / "state.json").read_text())

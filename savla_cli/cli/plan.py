@@ -60,6 +60,17 @@ def plan_cmd(
             "the gate is not passed (the plan's default is to stop there).",
         ),
     ] = False,
+    export: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--export",
+            help="After each step, copy its artifact's small results (as 'savla export' does: id, "
+            "manifest, metrics, episodes, curves, reports) into EXPORT/<artifact name>, and the plan's "
+            "state into EXPORT/plan_state.json. Commit the folder and a lost store costs compute, not "
+            "results. Default: nothing exported.",
+            show_default=False,
+        ),
+    ] = None,
     data_dir: DataDir = None,
 ) -> None:
     """Run a whole experiment from a plan file: every stage command, only what is missing, then the report."""
@@ -112,7 +123,7 @@ def plan_cmd(
         return
     store = get_store(data_dir)
     wanted = {x.strip() for x in only.split(",") if x.strip()} if only else None
-    runner = Runner(plan, store, jobs=jobs, past_gate=past_gate, only=wanted, log=ui.log)
+    runner = Runner(plan, store, jobs=jobs, past_gate=past_gate, only=wanted, log=ui.log, export_dir=export)
     complete = runner.run()
     out.print(
         f"plan {plan.prefix}: {'complete' if complete else 'stopped'}; steps, artifacts and seconds in "
