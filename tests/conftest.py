@@ -124,6 +124,19 @@ def official_files(tmp_path):
     ]
 
 
+def cli_result(args, capsys) -> tuple[int, str, str]:
+    """Run `savla ARGS` in-process: (exit code, stdout, stderr), whether it succeeded or not."""
+    from savla_cli.cli import main
+
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as e:
+        code = e.code or 0
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
 def ok_cli(args, capsys) -> str:
     """Run `savla ARGS` in-process, assert it succeeded, return its stdout."""
     from savla_cli.cli import main

@@ -8,21 +8,10 @@ import json
 
 import pytest
 
+from conftest import cli_result as run_cli
 from conftest import ok_cli
-from savla_cli.cli import main
 from savla_cli.export import diff_json, is_execution_key
 from savla_cli.store import Store
-
-
-def run_cli(args, capsys):
-    """(exit code, stdout, stderr) of `savla ARGS` in-process."""
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as e:
-        code = e.code or 0
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
 
 
 def test_execution_keys_are_timings_rates_and_counts_of_the_run_not_results():

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import cli_result, ok_cli
 from savla_cli.errors import UserError
 from savla_cli.store import MANIFEST, Store, artifact_id
 
@@ -211,7 +212,6 @@ def _crash_between_swap_renames(store, art) -> Path:
 
 
 def test_gc_restores_a_swapped_out_copy_whose_artifact_is_missing(tmp_path, capsys):
-    from conftest import ok_cli
 
     store = Store(tmp_path / "data")
     art = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=_writer("keep me"), name="k")
@@ -223,7 +223,6 @@ def test_gc_restores_a_swapped_out_copy_whose_artifact_is_missing(tmp_path, caps
 
 
 def test_gc_removes_a_swapped_out_copy_only_beside_an_artifact_that_verifies(tmp_path, capsys):
-    from conftest import ok_cli
 
     store = Store(tmp_path / "data")
     art = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=_writer("v1"))
@@ -239,18 +238,6 @@ def test_gc_removes_a_swapped_out_copy_only_beside_an_artifact_that_verifies(tmp
     assert store.old_copies() == [(old, "superseded")]
     out = ok_cli(["gc", "--yes", "--data-dir", str(store.root)], capsys)
     assert not old.exists() and "removed 1 item(s)" in out and store.verify(art) == []
-
-
-def _run(args, capsys) -> tuple[int, str, str]:
-    from savla_cli.cli import main
-
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as e:
-        code = e.code or 0
-    o = capsys.readouterr()
-    return code, o.out, o.err
 
 
 CORRUPTIONS = {
@@ -272,21 +259,21 @@ def test_one_corrupt_manifest_spoils_only_itself(tmp_path, capsys, case):
     p.write_bytes(content) if isinstance(content, bytes) else p.write_text(content)
     dd = ["--data-dir", str(store.root)]
 
-    code, out, err = _run(["ls", "--json", *dd], capsys)
+    code, out, err = cli_result(["ls", "--json", *dd], capsys)
     assert code == 0 and [r["id"] for r in json.loads(out)] == [good.id]
     assert err.count("\n") == 1 and "warning: skipping broken artifact" in err and str(bad.path) in err
-    code, out, err = _run(["show", good.id[:8], *dd], capsys)  # a prefix lookup still works
+    code, out, err = cli_result(["show", good.id[:8], *dd], capsys)  # a prefix lookup still works
     assert code == 0 and json.loads(out)["manifest"]["params"] == {"i": 1}
-    code, out, err = _run(["show", "bad", *dd], capsys)
+    code, out, err = cli_result(["show", "bad", *dd], capsys)
     assert code == 2 and err.count("\n") == 1 and "broken" in err and "Traceback" not in err
-    code, out, err = _run(["verify", bad.id[:8], *dd], capsys)
+    code, out, err = cli_result(["verify", bad.id[:8], *dd], capsys)
     assert code == 1 and "broken artifact" in out
-    code, out, err = _run(["verify", *dd], capsys)  # the whole store
+    code, out, err = cli_result(["verify", *dd], capsys)  # the whole store
     assert code == 1 and "broken artifact" in out and "1 artifact(s) checked, 1 with problems" in out
-    assert _run(["verify", "good", *dd], capsys)[0] == 0
-    code, out, err = _run(["gc", "--unreferenced", "--yes", *dd], capsys)
+    assert cli_result(["verify", "good", *dd], capsys)[0] == 0
+    code, out, err = cli_result(["gc", "--unreferenced", "--yes", *dd], capsys)
     assert code == 0 and bad.path.exists() and "kept broken" in out
-    code, out, err = _run(["gc", "--broken", "--yes", *dd], capsys)
+    code, out, err = cli_result(["gc", "--broken", "--yes", *dd], capsys)
     assert code == 0 and not bad.path.exists() and good.path.exists()
     # a rebuild of the broken one's id works again (and is no cache hit of the corrupt copy)
     again = store.build("toy", version=1, kind="toy", params={"i": 2}, inputs={}, work=_writer("b"))
@@ -306,15 +293,15 @@ def test_a_corrupt_ref_spoils_only_its_name(tmp_path, capsys, content):
     a = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=_writer("a"), name="a")
     (store.root / "refs" / "x").write_text(content)
     dd = ["--data-dir", str(store.root)]
-    code, out, err = _run(["ls", *dd], capsys)
+    code, out, err = cli_result(["ls", *dd], capsys)
     assert code == 0 and "refs/x" in err and err.count("\n") == 1
-    assert _run(["show", a.id[:8], *dd], capsys)[0] == 0
-    code, _, err = _run(["show", "x", *dd], capsys)
+    assert cli_result(["show", a.id[:8], *dd], capsys)[0] == 0
+    code, _, err = cli_result(["show", "x", *dd], capsys)
     assert code == 2 and "the name 'x' cannot be used" in err and err.count("\n") == 1
-    assert _run(["verify", "x", *dd], capsys)[0] == 1
-    code, out, err = _run(["gc", "--unreferenced", "--yes", *dd], capsys)
+    assert cli_result(["verify", "x", *dd], capsys)[0] == 1
+    code, out, err = cli_result(["gc", "--unreferenced", "--yes", *dd], capsys)
     assert code == 0 and "nothing unreferenced removed" in err  # x may have named anything
-    code, out, err = _run(["gc", "--broken", "--yes", *dd], capsys)
+    code, out, err = cli_result(["gc", "--broken", "--yes", *dd], capsys)
     assert code == 0 and not (store.root / "refs" / "x").exists() and a.path.exists()
 
 
@@ -323,20 +310,20 @@ def test_corrupt_metrics_gives_one_line_and_verify_catches_it(tmp_path, capsys):
     art = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=_writer("a"), name="a")
     (art.path / "metrics.json").write_text("{oops")
     dd = ["--data-dir", str(store.root)]
-    code, _, err = _run(["show", "a", *dd], capsys)
+    code, _, err = cli_result(["show", "a", *dd], capsys)
     assert code == 2 and "metrics.json is not valid JSON" in err and err.count("\n") == 1
-    code, out, _ = _run(["verify", "a", *dd], capsys)
+    code, out, _ = cli_result(["verify", "a", *dd], capsys)
     assert code == 1 and "changed: metrics.json" in out
-    assert _run(["ls", *dd], capsys)[0] == 0
+    assert cli_result(["ls", *dd], capsys)[0] == 0
 
 
 def test_data_dir_that_is_a_file_or_unwritable_gives_one_line(tmp_path, capsys, monkeypatch, official_files):
     f = tmp_path / "afile"
     f.write_text("x")
     for cmd in (["ls"], ["verify"], ["gc", "--yes"], ["import-demos", str(official_files[0])]):
-        code, _, err = _run([*cmd, "--data-dir", str(f)], capsys)
+        code, _, err = cli_result([*cmd, "--data-dir", str(f)], capsys)
         assert code == 2 and "is a file, not a folder" in err and err.count("\n") == 1, (cmd, err)
-    code, _, err = _run(["import-demos", str(official_files[0]), "--data-dir", str(f / "sub")], capsys)
+    code, _, err = cli_result(["import-demos", str(official_files[0]), "--data-dir", str(f / "sub")], capsys)
     assert code == 2 and "cannot write to the store" in err and err.count("\n") == 1, err
 
     real_mkdir = Path.mkdir
@@ -347,6 +334,6 @@ def test_data_dir_that_is_a_file_or_unwritable_gives_one_line(tmp_path, capsys, 
         return real_mkdir(self, *a, **k)
 
     monkeypatch.setattr(Path, "mkdir", denied)
-    code, _, err = _run(["import-demos", str(official_files[0]), "--data-dir", str(tmp_path / "ro")], capsys)
+    code, _, err = cli_result(["import-demos", str(official_files[0]), "--data-dir", str(tmp_path / "ro")], capsys)
     assert code == 2 and "cannot write to the store" in err and "Permission denied" in err, err
     assert err.count("\n") == 1
