@@ -341,7 +341,11 @@ class Runner:
                     if self.jobs > 1 or "OMP_NUM_THREADS" not in env:
                         env["OMP_NUM_THREADS"] = str(threads)
                     self.log(f"{step.id}: savla {shlex.join(argv)}")
-                    proc = subprocess.Popen([*self.program, *argv], stdout=logf, stderr=subprocess.STDOUT, env=env)
+                    # its own process group: a stage's worker processes (collect --workers, eval
+                    # --workers) are stopped with it, not left computing as orphans
+                    proc = subprocess.Popen(
+                        [*self.program, *argv], stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True
+                    )
                     running[step.id] = (proc, argv, time.time(), logf)
                     progressed = True
                 for sid, (proc, argv, t0, logf) in list(running.items()):
@@ -369,12 +373,13 @@ class Runner:
                     time.sleep(0.5)
         finally:
             for proc, *_ in running.values():
-                proc.terminate()
+                _signal_group(proc, signal.SIGTERM)
             for proc, *_ in running.values():
                 try:
                     proc.wait(timeout=30)
                 except subprocess.TimeoutExpired:
-                    proc.kill()
+                    pass
+                _signal_group(proc, signal.SIGKILL)  # what is left of the group: workers that outlived it
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
         write_json_atomic(
@@ -401,6 +406,14 @@ class Runner:
     def _wait(running) -> None:
         for proc, *_ in running.values():
             proc.wait()
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    """Signal a step's whole process group (the step and the workers it started)."""
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass  # the group is gone already
 
 
 def _exit_on_signal(signum, frame):

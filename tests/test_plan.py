@@ -217,24 +217,32 @@ def _pids_with(marker: str) -> list[int]:
 
 
 def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
-    """A killed runner takes its running steps with it (an orphan would keep computing)."""
+    """A killed runner takes its running steps with it, and the worker processes a step started
+    (collect --workers): an orphan would keep computing beside the next run."""
     import os
     import signal
     import time
 
     marker = f"savla-plan-test-{os.getpid()}"
     plan = _tiny_plan(tmp_path, official_files)
+    step = tmp_path / "step.py"  # a stage that starts a worker process, as a process pool does
+    step.write_text(
+        "import subprocess, sys, time\n"
+        "subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)', sys.argv[1] + '-worker'])\n"
+        "time.sleep(120)\n"
+    )
     driver = (
         f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
         f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), "
-        f"program=[sys.executable, '-c', 'import time; time.sleep(120)', {marker!r}]).run()"
+        f"program=[sys.executable, {str(step)!r}, {marker!r}]).run()"
     )
     runner = subprocess.Popen([sys.executable, "-c", driver], cwd=ROOT)
     try:
         deadline = time.time() + 60
-        while not _pids_with(f"{marker}\0import-demos") and time.time() < deadline:
+        while not _pids_with(f"{marker}-worker") and time.time() < deadline:
             time.sleep(0.2)
-        assert _pids_with(marker), "the step never started"
+        assert _pids_with(f"{marker}\0import-demos"), "the step never started"
+        assert _pids_with(f"{marker}-worker"), "the step's worker never started"
         runner.send_signal(signal.SIGTERM)
         assert runner.wait(timeout=60) == 128 + signal.SIGTERM
         deadline = time.time() + 10
