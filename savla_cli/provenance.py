@@ -11,11 +11,17 @@ inputs' bytes, which already carry the simulator's ids.
 
 Versions are read from the installed distributions' metadata (`importlib.metadata`), without
 importing the packages; a package that is not installed reads None.
+
+Every manifest also records the `host`: the same versions on another CPU need not give the same
+bytes. numpy picks its SIMD kernels at run time by CPU feature, and a trajectory through contacts
+amplifies the last bit: a collect rerun at the same commit and versions on another machine gave
+other demos (docs/facts.md, "Reproduction across machines").
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import platform
 from importlib import metadata
 
@@ -54,6 +60,35 @@ def software_versions() -> dict[str, str | None]:
     out: dict[str, str | None] = {"python": platform.python_version(), "savla": __version__}
     out.update({key: _version(dist) for dist, key in PACKAGES.items()})
     return out
+
+
+# numpy's run-time dispatch targets, widest first: the first one present is the widest kernel used
+_SIMD = ("AVX512_SPR", "AVX512_ICL", "AVX512_SKX", "AVX512F", "AVX2", "FMA3", "AVX", "SSE42", "SVE", "ASIMD")
+
+
+def _cpu_model() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+@functools.lru_cache(maxsize=1)
+def host() -> dict:
+    """{platform, cpus, cpu (model name), simd (numpy's widest run-time dispatch target)}."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as features
+        except ImportError:
+            features = {}
+    simd = next((k for k in _SIMD if features.get(k)), None)
+    return {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": _cpu_model(), "simd": simd}
 
 
 def simulator_versions() -> dict[str, str | None]:

@@ -30,7 +30,6 @@ import fcntl
 import hashlib
 import json
 import os
-import platform
 import re
 import shutil
 import subprocess
@@ -519,7 +518,7 @@ class Store:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "wall_s": round(wall, 3),
                 "resumed": resumed,
-                "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
+                "host": provenance.host(),
                 "files": self._file_list(tmp),
             }
             write_json_atomic(tmp / MANIFEST, manifest)

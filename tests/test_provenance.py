@@ -37,10 +37,14 @@ def test_versions_are_read_from_the_installed_distributions():
     assert sim["resets"] == "2"  # the LIBERO reset correction (savla_cli/sim/env.py)
 
 
-def test_every_manifest_records_the_software(tmp_path):
+def test_every_manifest_records_the_software_and_the_cpu(tmp_path):
     art = _build(Store(tmp_path), simulator_dependent=False)
     assert art.manifest["software"] == json.loads(json.dumps(provenance.software_versions()))
     assert "simulator" not in art.manifest
+    host = art.manifest["host"]
+    assert set(host) == {"platform", "cpus", "cpu", "simd"} and host["cpus"] >= 1
+    assert host["simd"] in provenance._SIMD  # every CPU numpy 2 runs on has one of them
+    assert host["cpu"]  # /proc/cpuinfo's model name on Linux
 
 
 def test_other_stages_keep_their_ids(tmp_path):
