@@ -1,0 +1,104 @@
+"""Pool and pair sweep rows across builds from committed exports, without a store.
+
+`savla report` reads rows from the store; when a store is lost and the recipe is run again on
+another machine (a second build, whose artifacts are new draws), the rows of both builds exist
+only as exported folders (episodes.jsonl, metrics.json). This script treats every head, of any
+build, as one replicate: it pools each method's replicates and pairs methods replicate by
+replicate over matched episodes (task, angle, init state) with the report's own code
+(stages/report.py: `pooled`, `comparisons`; paired bootstrap and exact McNemar).
+
+    python experiments/pool_builds.py \\
+        --row "SAVLA=docs/results/spatial-full/spatial-full-sw-savla-s0" \\
+        --row "SAVLA=docs/results/spatial-full/spatial-full-sw-savla-s1" \\
+        --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s0" \\
+        --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s1" --out pooled.json
+
+A row is METHOD=FOLDER[+FOLDER...] (folders of one head, e.g. its sweep and its +-35/45 eval);
+the k-th row of a method is its replicate k, paired with the k-th row of every other method.
+Methods are named as the report names them ("SAVLA", "GR00T N1.5", ...) so that the paper's
+numbers and the reference methods apply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from savla_cli import stats  # noqa: E402
+from savla_cli.errors import UserError  # noqa: E402
+from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
+
+
+def read_row(method: str, folders: list[Path], replicate: int) -> dict:
+    """A report-style row: the episodes of a head's folders, `head_seed` set to the replicate."""
+    records, suite, head, canon_mode = [], None, None, None
+    for f in folders:
+        try:
+            m = json.loads((f / "metrics.json").read_text())
+            lines = (f / "episodes.jsonl").read_text().splitlines()
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"--row: {f} is not an exported eval (metrics.json, episodes.jsonl): {e}") from None
+        suite, head, canon_mode = m.get("suite"), m.get("head"), m.get("canon_mode")
+        records += [json.loads(x) for x in lines if x.strip()]
+    records, dropped = stats.unique_episodes(records)
+    if dropped:
+        raise UserError(f"--row {method}: {dropped} episode(s) held twice in {', '.join(map(str, folders))}")
+    info = {"suite": suite, "head": head, "canon_mode": canon_mode, "head_seed": replicate}
+    label = f"{method} (replicate {replicate}: {'+'.join(f.name for f in folders)})"
+    return {"label": label, "method": method, "info": info, "records": records, "summary": stats.summarize(records)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--row", action="append", required=True, help="METHOD=FOLDER[+FOLDER...], repeatable")
+    ap.add_argument("--out", type=Path, help="also write the rows' means, the pooled means and the comparisons here")
+    args = ap.parse_args(argv)
+    count: dict = defaultdict(int)
+    rows = []
+    try:
+        for spec in args.row:
+            method, sep, folders = spec.partition("=")
+            if not sep or not method.strip() or not folders:
+                raise UserError(f"--row: '{spec}' must be METHOD=FOLDER[+FOLDER...]")
+            method = method.strip()
+            rows.append(read_row(method, [Path(f) for f in folders.split("+")], count[method]))
+            count[method] += 1
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    means = [
+        {
+            "row": r["label"],
+            **{k: r["summary"]["mean_in_range_30"][k] for k in ("successes", "n", "mean", "ci95_pooled")},
+        }
+        for r in rows
+    ]
+    pools = [
+        {"method": p["method"], "replicates": len(p["seeds"]), **p["summary"]["mean_in_range_30"]} for p in pooled(rows)
+    ]
+    comps = comparisons(rows)
+    for m in means:
+        lo, hi = m["ci95_pooled"]
+        print(f"{m['row']}: {m['successes']}/{m['n']} = {100 * m['mean']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]")
+    for p in pools:
+        lo, hi = p["ci95_pooled"]
+        print(
+            f"pooled {p['method']} ({p['replicates']} replicates): {p['successes']}/{p['n']} = "
+            f"{100 * p['mean']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+        )
+    table = comparisons_table(comps)
+    print(" | ".join(table["columns"]))
+    for r in table["rows"]:
+        print(" | ".join(map(str, r)))
+    if args.out:
+        args.out.write_text(json.dumps({"rows": means, "pooled": pools, "comparisons": comps}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""experiments/pool_builds.py: rows of several builds pooled and paired from exported folders,
+with the report's own pooling and comparison code."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("pool_builds", ROOT / "experiments" / "pool_builds.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _export(folder: Path, head: str, canon_mode: str, wins, angles=(-30.0, 0.0, 30.0)) -> Path:
+    """An exported eval: one episode per (task, angle) at init 0, succeeding where wins(task, angle)."""
+    folder.mkdir(parents=True)
+    recs = [
+        {"task": t, "angle": a, "seed": 0, "init": 0, "success": bool(wins(t, a))} for t in range(4) for a in angles
+    ]
+    (folder / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    (folder / "metrics.json").write_text(
+        json.dumps({"suite": "libero_spatial", "head": head, "canon_mode": canon_mode})
+    )
+    return folder
+
+
+def test_replicates_pool_and_pair_in_order_and_extra_angles_stay_out(tmp_path, capsys):
+    pb = _script()
+    s0 = _export(tmp_path / "s0", "savla", "learned", lambda t, a: t < 3)  # 9 of 12
+    s0x = _export(tmp_path / "s0x", "savla", "learned", lambda t, a: True, angles=(45.0,))  # beyond -30..30
+    s1 = _export(tmp_path / "s1", "savla", "learned", lambda t, a: t < 2)  # 6 of 12
+    g0 = _export(tmp_path / "g0", "groot", "none", lambda t, a: a == 0.0)  # 4 of 12
+    g1 = _export(tmp_path / "g1", "groot", "none", lambda t, a: t == 0)  # 3 of 12
+    out = tmp_path / "pooled.json"
+    rows = [f"SAVLA={s0}+{s0x}", f"SAVLA={s1}", f"GR00T N1.5={g0}", f"GR00T N1.5={g1}"]
+    assert pb.main([x for r in rows for x in ("--row", r)] + ["--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    pools = {p["method"]: (p["successes"], p["n"], p["replicates"]) for p in res["pooled"]}
+    assert pools == {"SAVLA": (15, 24, 2), "GR00T N1.5": (7, 24, 2)}
+    (c,) = res["comparisons"]
+    assert (c["a"], c["b"], c["head_seeds"], c["matched"]) == ("SAVLA", "GR00T N1.5", [[0, 0], [1, 1]], 24)
+    # replicate 0 (SAVLA tasks 0-2, GR00T 0 deg): both 3, only SAVLA 6, only GR00T 1 (task 3 at 0 deg);
+    # replicate 1 (SAVLA tasks 0-1, GR00T task 0): both 3, only SAVLA 3 (task 1)
+    assert (c["only_a"], c["only_b"], c["both"]) == (9, 1, 6)
+    assert "pooled SAVLA (2 replicates): 15/24" in capsys.readouterr().out
+
+
+def test_a_bad_row_is_one_line_exit_2(tmp_path, capsys):
+    pb = _script()
+    assert pb.main(["--row", "SAVLA"]) == 2
+    assert pb.main(["--row", f"SAVLA={tmp_path / 'nope'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and err[0].startswith("error: --row: 'SAVLA' must be") and "nope" in err[1]
