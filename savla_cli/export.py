@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from savla_cli.errors import UserError
-from savla_cli.store import MANIFEST, METRICS, Artifact, Store
+from savla_cli.store import MANIFEST, METRICS, Artifact, Store, swap_in_folder
 
 ID_FILE = "ARTIFACT"  # one line, "<stage>/<id>"
 EPISODES = "episodes.jsonl"
@@ -50,13 +50,7 @@ def _atomic_folder(dest: Path, fill) -> None:
     tmp.mkdir(parents=True)
     try:
         fill(tmp)
-        if dest.exists():
-            old = dest.with_name(f".old-{dest.name}-{os.getpid()}")
-            os.replace(dest, old)
-            os.replace(tmp, dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, dest)
+        swap_in_folder(tmp, dest, dest.with_name(f".old-{dest.name}-{os.getpid()}"))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -156,6 +156,17 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def swap_in_folder(tmp: Path, final: Path, old: Path) -> None:
+    """Put the whole folder `tmp` at `final`. An existing `final` is first renamed to `old` and
+    removed once `tmp` is in place, so `final` is never half of either."""
+    if final.exists():
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
 _GIT: dict[str, str | None] = {}
 
 
@@ -522,13 +533,9 @@ class Store:
                 "files": self._file_list(tmp),
             }
             write_json_atomic(tmp / MANIFEST, manifest)
-            if final.exists():  # --force: swap the old artifact out only once the new one is whole
-                old = sdir / f".old-{aid}-{os.getpid()}"
-                os.replace(final, old)  # a crash before the next rename leaves only `old`: gc restores it
-                os.replace(tmp, final)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, final)
+            # --force: the old artifact is swapped out only once the new one is whole; a crash
+            # between the two renames leaves only the old copy, which gc restores
+            swap_in_folder(tmp, final, sdir / f".old-{aid}-{os.getpid()}")
         return self._finish(self._load(stage, final), name)
 
     def _finish(self, art: Artifact, name: str | None) -> Artifact:

@@ -15,19 +15,13 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import make_official_file
+from conftest import cli_result, make_official_file
 
 
 def run_cli(args, capsys) -> tuple[int, str]:
     """(exit code, stderr) of `savla ARGS` in-process; an exception escaping main fails the test."""
-    from savla_cli.cli import main
-
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as e:
-        code = e.code or 0
-    return code, capsys.readouterr().err
+    code, _, err = cli_result(args, capsys)
+    return code, err
 
 
 def assert_one_line_error(args, capsys) -> str:
