@@ -4,7 +4,8 @@ One scripted success per skill added after pick-and-place (drawer open, drawer t
 push, knob, drawer push shut, insertion through a microwave's side and its door pushed shut, and
 the LIBERO-10 sequences), each on `collect`'s demo layout of its first measured
 attempt and checked by LIBERO's own predicates, and the pick-and-place demos of the tasks covered
-before them pinned to the actions they had (same seed, same layout, same actions).
+before them pinned to the actions they had, by forcing the expert along their recorded states
+(tests/expert_pins.py: a pin that holds on any machine).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
+from expert_pins import TASKS, forced, pin_path
 
 pytestmark = pytest.mark.slow
 
@@ -60,18 +62,23 @@ def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
     assert ep.actions.shape == (ep.steps, 7) and ep.states.shape[0] == ep.steps
 
 
-@pytest.mark.parametrize(
-    "suite,task,steps,action_sum",
-    [
-        # recorded with the single pick-and-place expert before the skills were split out; Spatial 4
-        # re-recorded when LIBERO's reset stopped piling up joint samplers (docs/facts.md, "LIBERO's
-        # reset history"): its demo layout moved, the expert did not change
-        ("libero_object", 0, 119, [15.782197, 16.807634, -7.491261, 0.454018, 0.548269, -0.050691, 29.0]),
-        ("libero_spatial", 4, 372, [22.355111, 17.837654, -32.211927, 1.118857, 7.112647, 10.006284, 10.0]),
-    ],
-)
-def test_pick_place_demos_are_unchanged(suite, task, steps, action_sum):
-    ep, stages, _ = _rollout(suite, task, attempt=0)
+@pytest.mark.parametrize("suite,task", TASKS)
+def test_pick_place_demos_are_unchanged(suite, task):
+    """The expert, forced along demo 0's recorded states, takes the recorded actions (tests/expert_pins.py).
+
+    The pins replace action sums of closed-loop rollouts recorded on the first machine (Object 0:
+    119 steps, Spatial 4: 372), which another CPU does not reproduce: there the same code gives
+    other trajectories (docs/facts.md, "Reproduction across machines"). The states and actions
+    were recorded on the second machine (AMD EPYC, AVX2) with the expert that had just passed
+    the old sums on the first; forced, they equal its closed-loop actions bit for bit."""
+    pin = np.load(pin_path(suite, task))
+    ep, success = forced(suite, task, pin["states"])
+    assert ep.success and success and ep.steps == len(pin["actions"]), ep.reason
+    np.testing.assert_allclose(ep.actions, pin["actions"], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("suite,task", TASKS)
+def test_pick_place_demos_still_succeed_closed_loop(suite, task):
+    ep, stages, success = _rollout(suite, task, attempt=0)
     assert [s.skill for s in stages] == ["pick_place"]
-    assert ep.success and ep.steps == steps
-    np.testing.assert_allclose(ep.actions.sum(0), action_sum, atol=1e-5)
+    assert ep.success and success, ep.reason
