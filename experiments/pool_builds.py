@@ -11,7 +11,7 @@ replicate over matched episodes (task, angle, init state) with the report's own 
         --row "SAVLA=docs/results/spatial-full/spatial-full-sw-savla-s0" \\
         --row "SAVLA=docs/results/spatial-full/spatial-full-sw-savla-s1" \\
         --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s0" \\
-        --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s1" --out pooled.json
+        --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s1" --out pooled.json --plot pooled.png
 
 A row is METHOD=FOLDER[+FOLDER...] (folders of one head, e.g. its sweep and its +-35/45 eval);
 the k-th row of a method is its replicate k, paired with the k-th row of every other method.
@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from savla_cli import stats  # noqa: E402
 from savla_cli.errors import UserError  # noqa: E402
+from savla_cli.plots import plot_success  # noqa: E402
 from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
 
 
@@ -57,6 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--row", action="append", required=True, help="METHOD=FOLDER[+FOLDER...], repeatable")
     ap.add_argument("--out", type=Path, help="also write the rows' means, the pooled means and the comparisons here")
+    ap.add_argument(
+        "--plot",
+        type=Path,
+        help="also draw success (%%) vs rotation (deg) here (PNG), one curve per method: its replicates "
+        "pooled where it has several, Wilson 95 %% bars, every angle the rows hold (+-35/45 included)",
+    )
     args = ap.parse_args(argv)
     count: dict = defaultdict(int)
     rows = []
@@ -97,7 +104,23 @@ def main(argv: list[str] | None = None) -> int:
         print(" | ".join(map(str, r)))
     if args.out:
         args.out.write_text(json.dumps({"rows": means, "pooled": pools, "comparisons": comps}, indent=1) + "\n")
+    if args.plot:
+        plot_success(args.plot, curves(rows))
     return 0
+
+
+def curves(rows: list[dict]) -> dict[str, dict]:
+    """{label: summary} per method in the rows' order: all its replicates' episodes pooled."""
+    out, by_method = {}, defaultdict(list)
+    for r in rows:
+        by_method[r["method"]].append(r)
+    for p in pooled(rows):
+        out[f"{p['method']} ({len(p['seeds'])} replicates pooled)"] = p["summary"]
+    for method, same in by_method.items():
+        if len(same) == 1:
+            out[f"{method} (1 replicate)"] = same[0]["summary"]
+    order = list(by_method)
+    return dict(sorted(out.items(), key=lambda kv: order.index(kv[0].rsplit(" (", 1)[0])))
 
 
 if __name__ == "__main__":

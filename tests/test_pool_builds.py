@@ -37,13 +37,21 @@ def test_replicates_pool_and_pair_in_order_and_extra_angles_stay_out(tmp_path, c
     s1 = _export(tmp_path / "s1", "savla", "learned", lambda t, a: t < 2)  # 6 of 12
     g0 = _export(tmp_path / "g0", "groot", "none", lambda t, a: a == 0.0)  # 4 of 12
     g1 = _export(tmp_path / "g1", "groot", "none", lambda t, a: t == 0)  # 3 of 12
-    out = tmp_path / "pooled.json"
-    rows = [f"SAVLA={s0}+{s0x}", f"SAVLA={s1}", f"GR00T N1.5={g0}", f"GR00T N1.5={g1}"]
-    assert pb.main([x for r in rows for x in ("--row", r)] + ["--out", str(out)]) == 0
+    w0 = _export(tmp_path / "w0", "groot", "learned", lambda t, a: t == 1)  # one replicate only
+    out, png = tmp_path / "pooled.json", tmp_path / "pooled.png"
+    rows = [f"SAVLA={s0}+{s0x}", f"SAVLA={s1}", f"GR00T N1.5={g0}", f"GR00T N1.5={g1}", f"GR00T + canon={w0}"]
+    assert pb.main([x for r in rows for x in ("--row", r)] + ["--out", str(out), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    curves = pb.curves(
+        [pb.read_row(*a) for a in [("SAVLA", [s0, s0x], 0), ("GR00T + canon", [w0], 0), ("SAVLA", [s1], 1)]]
+    )
+    assert list(curves) == ["SAVLA (2 replicates pooled)", "GR00T + canon (1 replicate)"]
+    assert curves["SAVLA (2 replicates pooled)"]["per_angle"]["45"]["n"] == 4  # the pooled curve keeps 45 deg (4 tasks)
     res = json.loads(out.read_text())
     pools = {p["method"]: (p["successes"], p["n"], p["replicates"]) for p in res["pooled"]}
     assert pools == {"SAVLA": (15, 24, 2), "GR00T N1.5": (7, 24, 2)}
-    (c,) = res["comparisons"]
+    c, w = res["comparisons"]
+    assert (w["a"], w["b"], w["head_seeds"], w["matched"]) == ("GR00T + canon", "GR00T N1.5", [[0, 0]], 12)
     assert (c["a"], c["b"], c["head_seeds"], c["matched"]) == ("SAVLA", "GR00T N1.5", [[0, 0], [1, 1]], 24)
     # replicate 0 (SAVLA tasks 0-2, GR00T 0 deg): both 3, only SAVLA 6, only GR00T 1 (task 3 at 0 deg);
     # replicate 1 (SAVLA tasks 0-1, GR00T task 0): both 3, only SAVLA 3 (task 1)
