@@ -13,8 +13,12 @@ replicate over matched episodes (task, angle, init state) with the report's own 
         --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s0" \\
         --row "GR00T N1.5=docs/results/spatial-full/spatial-full-sw-groot-s1" --out pooled.json --plot pooled.png
 
-A row is METHOD=FOLDER[+FOLDER...] (folders of one head, e.g. its sweep and its +-35/45 eval);
-the k-th row of a method is its replicate k, paired with the k-th row of every other method.
+A row is METHOD[@REPLICATE]=FOLDER[+FOLDER...] (folders of one head, e.g. its sweep and its
++-35/45 eval). Without @REPLICATE the k-th row of a method is its replicate k, paired with the
+k-th row of every other method; with it (given on every row, e.g. b1-s0, b1-s1, r2-s0) rows pair
+where their replicates are equal, so a method that only one build has (the wrapper of r2) meets
+that build's baseline and no other. A method with one row and no equal replicate elsewhere is
+paired with a method of one row, as `savla report` does.
 Methods are named as the report names them ("SAVLA", "GR00T N1.5", ...) so that the paper's
 numbers and the reference methods apply.
 """
@@ -35,7 +39,7 @@ from savla_cli.plots import plot_success  # noqa: E402
 from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
 
 
-def read_row(method: str, folders: list[Path], replicate: int) -> dict:
+def read_row(method: str, folders: list[Path], replicate: int | str) -> dict:
     """A report-style row: the episodes of a head's folders, `head_seed` set to the replicate."""
     records, suite, head, canon_mode = [], None, None, None
     for f in folders:
@@ -54,9 +58,18 @@ def read_row(method: str, folders: list[Path], replicate: int) -> dict:
     return {"label": label, "method": method, "info": info, "records": records, "summary": stats.summarize(records)}
 
 
+def parse_row(spec: str) -> tuple[str, str | None, list[Path]]:
+    """'METHOD[@REPLICATE]=FOLDER[+FOLDER...]' -> (method, replicate or None, folders)."""
+    head, sep, folders = spec.partition("=")
+    method, at, tag = head.partition("@")
+    if not sep or not method.strip() or not folders or (at and not tag.strip()):
+        raise UserError(f"--row: '{spec}' must be METHOD[@REPLICATE]=FOLDER[+FOLDER...]")
+    return method.strip(), tag.strip() if at else None, [Path(f) for f in folders.split("+")]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--row", action="append", required=True, help="METHOD=FOLDER[+FOLDER...], repeatable")
+    ap.add_argument("--row", action="append", required=True, help="METHOD[@REPLICATE]=FOLDER[+FOLDER...], repeatable")
     ap.add_argument("--out", type=Path, help="also write the rows' means, the pooled means and the comparisons here")
     ap.add_argument(
         "--plot",
@@ -68,12 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     count: dict = defaultdict(int)
     rows = []
     try:
-        for spec in args.row:
-            method, sep, folders = spec.partition("=")
-            if not sep or not method.strip() or not folders:
-                raise UserError(f"--row: '{spec}' must be METHOD=FOLDER[+FOLDER...]")
-            method = method.strip()
-            rows.append(read_row(method, [Path(f) for f in folders.split("+")], count[method]))
+        specs = [parse_row(spec) for spec in args.row]
+        tagged = [tag is not None for _, tag, _ in specs]
+        if any(tagged) and not all(tagged):
+            raise UserError("--row: name the replicate of every row (METHOD@REPLICATE=...) or of none")
+        for method, tag, folders in specs:
+            rows.append(read_row(method, folders, count[method] if tag is None else tag))
             count[method] += 1
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

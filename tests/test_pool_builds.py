@@ -65,3 +65,20 @@ def test_a_bad_row_is_one_line_exit_2(tmp_path, capsys):
     assert pb.main(["--row", f"SAVLA={tmp_path / 'nope'}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and err[0].startswith("error: --row: 'SAVLA' must be") and "nope" in err[1]
+
+
+def test_named_replicates_pair_a_one_build_method_with_that_builds_baseline(tmp_path, capsys):
+    pb = _script()
+    g_b1 = _export(tmp_path / "g_b1", "groot", "none", lambda t, a: True)  # 12 of 12
+    g_r2 = _export(tmp_path / "g_r2", "groot", "none", lambda t, a: a == 0.0)  # 4 of 12
+    w_r2 = _export(tmp_path / "w_r2", "groot", "learned", lambda t, a: a != 0.0)  # 8 of 12, none where g_r2 wins
+    out = tmp_path / "pooled.json"
+    rows = [f"GR00T N1.5@b1-s0={g_b1}", f"GR00T N1.5@r2-s0={g_r2}", f"GR00T + canon@r2-s0={w_r2}"]
+    assert pb.main([x for r in rows for x in ("--row", r)] + ["--out", str(out)]) == 0
+    (c,) = json.loads(out.read_text())["comparisons"]
+    assert c["head_seeds"] == [["r2-s0", "r2-s0"]] and (c["only_a"], c["only_b"], c["both"]) == (8, 4, 0)
+    assert pb.main(["--row", f"GR00T N1.5@b1-s0={g_b1}", "--row", f"GR00T N1.5={g_r2}"]) == 2
+    assert pb.main(["--row", f"GR00T N1.5@={g_b1}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == "error: --row: name the replicate of every row (METHOD@REPLICATE=...) or of none"
+    assert err[1].startswith("error: --row: 'GR00T N1.5@=") and len(err) == 2
