@@ -124,16 +124,17 @@ def main(argv: list[str] | None = None) -> int:
 
 def curves(rows: list[dict]) -> dict[str, dict]:
     """{label: summary} per method in the rows' order: all its replicates' episodes pooled."""
-    out, by_method = {}, defaultdict(list)
+    by_method: dict = defaultdict(list)
     for r in rows:
         by_method[r["method"]].append(r)
-    for p in pooled(rows):
-        out[f"{p['method']} ({len(p['seeds'])} replicates pooled)"] = p["summary"]
+    pools = {p["method"]: p for p in pooled(rows)}
+    out = {}
     for method, same in by_method.items():
-        if len(same) == 1:
+        if method in pools:
+            out[f"{method} ({len(pools[method]['seeds'])} replicates pooled)"] = pools[method]["summary"]
+        elif len(same) == 1:
             out[f"{method} (1 replicate)"] = same[0]["summary"]
-    order = list(by_method)
-    return dict(sorted(out.items(), key=lambda kv: order.index(kv[0].rsplit(" (", 1)[0])))
+    return out
 
 
 if __name__ == "__main__":

@@ -2,10 +2,10 @@
 
 A closed-loop rollout is not portable: the same seed, layout and code give other trajectories on
 another CPU (docs/facts.md, "Reproduction across machines"), so pinning a rollout's action sums
-pinned the machine as much as the expert. Here the expert runs with the sim state set, after every
+pinned the machine as much as the expert. Here the expert runs with the sim state set, before every
 step, to the state a recorded rollout had there (teacher forcing): each action is then a function
-of a recorded state and the expert's own state alone, no physics error grows along the episode,
-and the actions must equal the recorded ones to round-off on every machine.
+of one physics step from a recorded state and the expert's own state, no physics error grows
+along the episode, and the actions must equal the recorded ones to round-off on every machine.
 
 Record (overwrites the pins; only when the expert is meant to change):
 
@@ -28,12 +28,13 @@ def pin_path(suite: str, task: int) -> Path:
     return PINS / f"{suite}-{task}.npz"
 
 
-def _env_on_demo_layout(suite: str, task: int):
+def demo_env(suite: str, task: int, attempt: int = 0):
+    """(env, seed): the env on `collect`'s seed-0 layout of episode `attempt`."""
     from savla_cli.sim import make_env
     from stages.collect import demo_layout, episode_seed
 
     env = make_env(suite, task, render=False, hard_reset=True)
-    seed = episode_seed(0, task, 0)
+    seed = episode_seed(0, task, attempt)
     demo_layout(env, seed)
     return env, seed
 
@@ -42,7 +43,7 @@ def closed_loop(suite: str, task: int):
     """The expert's own rollout on demo 0's layout."""
     from savla_cli.sim.expert import ScriptedExpert
 
-    env, seed = _env_on_demo_layout(suite, task)
+    env, seed = demo_env(suite, task)
     try:
         return ScriptedExpert().rollout(env, seed=seed)
     finally:
@@ -55,7 +56,7 @@ def forced(suite: str, task: int, states: np.ndarray):
     recorded state; returns (Episode, success by the env). The settling no-op steps run as they do."""
     from savla_cli.sim.expert import ExpertConfig, ScriptedExpert
 
-    env, seed = _env_on_demo_layout(suite, task)
+    env, seed = demo_env(suite, task)
     settle = ExpertConfig().settle_steps  # the pick-and-place expert's tasks settle exactly this many
     step, n = env.step, 0
 

@@ -14,23 +14,17 @@ import numpy as np
 import pytest
 
 import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
-from expert_pins import TASKS, forced, pin_path
+from expert_pins import TASKS, demo_env, forced, pin_path
 
 pytestmark = pytest.mark.slow
 
 
-def _rollout(suite: str, task: int, *, init_state: int | None = None, attempt: int | None = None):
-    """The expert on a fixed init state or on `collect`'s demo layout of episode `attempt` (seed 0)."""
-    from savla_cli.sim import make_env
+def _rollout(suite: str, task: int, *, attempt: int):
+    """The expert on `collect`'s demo layout of episode `attempt` (seed 0)."""
     from savla_cli.sim.expert import ScriptedExpert, plan
-    from stages.collect import demo_layout, episode_seed
 
-    env = make_env(suite, task, render=False, hard_reset=True, init_state=init_state)
+    env, seed = demo_env(suite, task, attempt)
     try:
-        seed = 0
-        if attempt is not None:
-            seed = episode_seed(0, task, attempt)
-            demo_layout(env, seed)
         stages = plan(env)
         ep = ScriptedExpert().rollout(env, seed=seed)
         return ep, stages, env.check_success()
