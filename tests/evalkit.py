@@ -27,6 +27,14 @@ TINY = {
 }
 
 
+# The tiny head and a 5-step eval at 0° as CLI flags, for the tests that go through `savla`.
+TINY_HEAD_FLAGS = ["--preset", "cpu", "--depth", "1", "--c0", "16", "--c1", "16", "--heads", "2", "--horizon", "4"]
+TINY_EVAL_FLAGS = [
+    *("--suite", "libero_spatial", "--tasks", "0", "--rotations", "0"),
+    *("--episodes-per-angle", "1", "--max-steps", "5", "--n-exec", "4"),
+]
+
+
 def random_canon(store, cam, seed: int, name: str):
     import torch
 

@@ -17,29 +17,15 @@ from conftest import make_official_file, plane_camera
 from savla_cli.cli import main
 from savla_cli.store import Store, artifact_id
 
-from evalkit import C_WS, TINY  # the tiny head config and scene origin the test stages share
+from evalkit import (
+    C_WS,
+    TINY,
+    TINY_EVAL_FLAGS,
+    TINY_HEAD_FLAGS,
+)  # the tiny head config and scene origin the test stages share
 
 no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-HEAD = [
-    "--preset",
-    "cpu",
-    "--depth",
-    "1",
-    "--c0",
-    "16",
-    "--c1",
-    "16",
-    "--heads",
-    "2",
-    "--horizon",
-    "4",
-    "--steps",
-    "2",
-    "--batch",
-    "4",
-    "--val-frac",
-    "0",
-]
+HEAD = [*TINY_HEAD_FLAGS, "--steps", "2", "--batch", "4", "--val-frac", "0"]
 CANON = ["--steps", "2", "--batch", "2", "--image-size", "16", "--max-frames", "8", "--n-cal", "2", "--n-eval", "1"]
 
 
@@ -209,25 +195,7 @@ def test_fit_head_compile_is_another_artifact_whose_losses_follow_eager(kit, cap
 
 # ------------------------------------------------------------------ eval (backbone, canonicalizer, head)
 
-EVAL = [
-    "eval",
-    "--head",
-    "head",
-    "--suite",
-    "libero_spatial",
-    "--tasks",
-    "0",
-    "--rotations",
-    "0",
-    "--episodes-per-angle",
-    "1",
-    "--max-steps",
-    "5",
-    "--n-exec",
-    "4",
-    "--canon-mode",
-    "none",
-]
+EVAL = ["eval", "--head", "head", *TINY_EVAL_FLAGS, "--canon-mode", "none"]
 
 
 class Captured(Exception):

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from evalkit import kit_in, run_cli, records_of
+from evalkit import TINY_EVAL_FLAGS, kit_in, records_of, run_cli
 from savla_cli.errors import UserError
 from savla_cli.frontend import relation
 from savla_cli import provenance
@@ -28,21 +28,7 @@ def one_line_error(args, store, capsys) -> str:
     return err.strip()
 
 
-EVAL = [
-    "eval",
-    "--suite",
-    "libero_spatial",
-    "--tasks",
-    "0",
-    "--rotations",
-    "0",
-    "--episodes-per-angle",
-    "1",
-    "--max-steps",
-    "5",
-    "--n-exec",
-    "4",
-]
+EVAL = ["eval", *TINY_EVAL_FLAGS]
 
 
 # ---------------------------------------------------------------------------------- front end
@@ -176,25 +162,7 @@ BAD = [
 @pytest.mark.parametrize("extra,message", BAD, ids=[" ".join(a) for a, _ in BAD])
 def test_eval_bounds_are_one_line_errors(kit, capsys, extra, message):
     store, _ = kit
-    args = [
-        "eval",
-        "--head",
-        "groot-raw",
-        "--canon-mode",
-        "none",
-        "--suite",
-        "libero_spatial",
-        "--tasks",
-        "0",
-        "--rotations",
-        "0",
-        "--episodes-per-angle",
-        "1",
-        "--max-steps",
-        "5",
-        "--n-exec",
-        "4",
-    ]
+    args = ["eval", "--head", "groot-raw", "--canon-mode", "none", *TINY_EVAL_FLAGS]
     for j in range(0, len(extra), 2):  # the flag under test replaces the valid one
         if extra[j] in args:
             i = args.index(extra[j])

@@ -10,26 +10,10 @@ import json
 import pytest
 
 from conftest import ok_cli as cli
+from evalkit import TINY_HEAD_FLAGS
 from savla_cli.store import Store
 
-TINY_HEAD = [
-    "--preset",
-    "cpu",
-    "--depth",
-    "1",
-    "--c0",
-    "16",
-    "--c1",
-    "16",
-    "--heads",
-    "2",
-    "--horizon",
-    "4",
-    "--steps",
-    "6",
-    "--batch",
-    "4",
-]
+TINY_HEAD = [*TINY_HEAD_FLAGS, "--steps", "6", "--batch", "4"]
 
 
 @pytest.mark.slow
