@@ -4,8 +4,9 @@
 another machine (a second build, whose artifacts are new draws), the rows of both builds exist
 only as exported folders (episodes.jsonl, metrics.json). This script treats every head, of any
 build, as one replicate: it pools each method's replicates and pairs methods replicate by
-replicate over matched episodes (task, angle, init state) with the report's own code
-(stages/report.py: `pooled`, `comparisons`; paired bootstrap and exact McNemar).
+replicate over matched episodes (task, angle, episode seed, init state) with the report's own
+code (stages/report.py: `pooled`, `comparisons`; paired bootstrap by episode and by scene, exact
+McNemar). Means are over -30..30 (the paper's 13 angles); a row that lacks some of them says so.
 
     python experiments/pool_builds.py \\
         --row "SAVLA=docs/results/spatial-full/spatial-full-sw-savla-s0" \\
@@ -17,8 +18,9 @@ A row is METHOD[@REPLICATE]=FOLDER[+FOLDER...] (folders of one head, e.g. its sw
 +-35/45 eval). Without @REPLICATE the k-th row of a method is its replicate k, paired with the
 k-th row of every other method; with it (given on every row, e.g. b1-s0, b1-s1, r2-s0) rows pair
 where their replicates are equal, so a method that only one build has (the wrapper of r2) meets
-that build's baseline and no other. A method with one row and no equal replicate elsewhere is
-paired with a method of one row, as `savla report` does.
+that build's baseline and no other; without names, a method with one row and no equal replicate
+elsewhere is paired with a method of one row, as `savla report` does. The folders of one row must
+be evals of one suite, head kind and canonicalization mode.
 Methods are named as the report names them ("SAVLA", "GR00T N1.5", ...) so that the paper's
 numbers and the reference methods apply.
 """
@@ -36,20 +38,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from savla_cli import stats  # noqa: E402
 from savla_cli.errors import UserError  # noqa: E402
 from savla_cli.plots import plot_success  # noqa: E402
-from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
+from stages.report import comparisons, comparisons_table, pooled, pooled_label  # noqa: E402
+
+SWEEP = [float(a) for a in range(-30, 31, 5)]  # the paper's 13 angles
 
 
 def read_row(method: str, folders: list[Path], replicate: int | str) -> dict:
     """A report-style row: the episodes of a head's folders, `head_seed` set to the replicate."""
-    records, suite, head, canon_mode = [], None, None, None
+    records, kinds = [], {}
     for f in folders:
         try:
             m = json.loads((f / "metrics.json").read_text())
             lines = (f / "episodes.jsonl").read_text().splitlines()
         except (OSError, json.JSONDecodeError) as e:
             raise UserError(f"--row: {f} is not an exported eval (metrics.json, episodes.jsonl): {e}") from None
-        suite, head, canon_mode = m.get("suite"), m.get("head"), m.get("canon_mode")
+        kinds[f] = (m.get("suite"), m.get("head"), m.get("canon_mode"))
         records += [json.loads(x) for x in lines if x.strip()]
+    if len(set(kinds.values())) > 1:
+        seen = "; ".join(f"{f.name}: {'/'.join(map(str, k))}" for f, k in kinds.items())
+        raise UserError(f"--row {method}: its folders are evals of different suites, heads or canon modes ({seen})")
+    suite, head, canon_mode = next(iter(kinds.values()))
     records, dropped = stats.unique_episodes(records)
     if dropped:
         raise UserError(f"--row {method}: {dropped} episode(s) held twice in {', '.join(map(str, folders))}")
@@ -94,23 +102,19 @@ def main(argv: list[str] | None = None) -> int:
     means = [
         {
             "row": r["label"],
-            **{k: r["summary"]["mean_in_range_30"][k] for k in ("successes", "n", "mean", "ci95_pooled")},
+            **{k: r["summary"]["mean_in_range_30"][k] for k in ("successes", "n", "mean", "ci95_pooled", "angles")},
         }
         for r in rows
     ]
     pools = [
         {"method": p["method"], "replicates": len(p["seeds"]), **p["summary"]["mean_in_range_30"]} for p in pooled(rows)
     ]
-    comps = comparisons(rows)
+    comps = comparisons(rows, pair_unmatched=not any(tagged))
+    print("success over -30..30: episodes pooled (Wilson 95 %), and the mean of the per-angle rates")
     for m in means:
-        lo, hi = m["ci95_pooled"]
-        print(f"{m['row']}: {m['successes']}/{m['n']} = {100 * m['mean']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]")
+        print(f"{m['row']}: {_mean_line(m)}")
     for p in pools:
-        lo, hi = p["ci95_pooled"]
-        print(
-            f"pooled {p['method']} ({p['replicates']} replicates): {p['successes']}/{p['n']} = "
-            f"{100 * p['mean']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
-        )
+        print(f"pooled {p['method']} ({p['replicates']} replicates): {_mean_line(p)}")
     table = comparisons_table(comps)
     print(" | ".join(table["columns"]))
     for r in table["rows"]:
@@ -122,6 +126,20 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _mean_line(m: dict) -> str:
+    """'164/520 = 31.5 % [27.7, 35.7], 13 angles': the mean over angles beside it where it differs
+    (uneven episodes per angle) and the missing angles where some of the 13 are not there."""
+    lo, hi = m["ci95_pooled"]
+    k, n = m["successes"], m["n"]
+    line = f"{k}/{n} = {100 * k / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}], {len(m['angles'])} angles"
+    if abs(m["mean"] - k / n) > 5e-4:
+        line += f" (mean of the per-angle rates {100 * m['mean']:.1f} %: episodes per angle are uneven)"
+    missing = [a for a in SWEEP if a not in m["angles"]]
+    if missing:
+        line += f" (missing: {', '.join(f'{a:g}' for a in missing)} deg)"
+    return line
+
+
 def curves(rows: list[dict]) -> dict[str, dict]:
     """{label: summary} per method in the rows' order: all its replicates' episodes pooled."""
     by_method: dict = defaultdict(list)
@@ -131,7 +149,8 @@ def curves(rows: list[dict]) -> dict[str, dict]:
     out = {}
     for method, same in by_method.items():
         if method in pools:
-            out[f"{method} ({len(pools[method]['seeds'])} replicates pooled)"] = pools[method]["summary"]
+            ordered = sorted(same, key=lambda r: r["info"]["head_seed"])  # as `pooled` orders them
+            out[pooled_label(method, ordered, word="replicates")] = pools[method]["summary"]
         elif len(same) == 1:
             out[f"{method} (1 replicate)"] = same[0]["summary"]
     return out

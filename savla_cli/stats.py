@@ -108,27 +108,46 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
-def paired_bootstrap(a: list[bool], b: list[bool], draws: int = 2000, seed: int = 0) -> dict:
+def paired_bootstrap(
+    a: list[bool], b: list[bool], draws: int = 2000, seed: int = 0, clusters: list | None = None
+) -> dict:
     """95 % percentile intervals of the ratio rate(a) / rate(b) and the difference rate(a) - rate(b)
-    over matched pairs (a[i], b[i]), resampling the pairs with replacement (`draws` times, seeded);
-    a resample where b never succeeds has no ratio and is left out of the ratio's interval."""
+    over matched pairs (a[i], b[i]), resampling with replacement (`draws` times, seeded): the pairs
+    themselves, or, given `clusters` (one hashable key per pair, e.g. the scene it was played in),
+    whole clusters, so that pairs which share a cluster are not counted as independent evidence.
+    A resample where b never succeeds has no ratio and is left out of the ratio's interval
+    (`ratio_draws_defined` says how many draws it holds)."""
     import numpy as np
 
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if len(x) != len(y) or not len(x):
         raise ValueError("paired_bootstrap: give two equally long, non-empty outcome lists")
-    idx = np.random.default_rng(seed).integers(0, len(x), size=(draws, len(x)))
-    ra, rb = x[idx].mean(axis=1), y[idx].mean(axis=1)
+    rng = np.random.default_rng(seed)
+    if clusters is None:
+        idx = rng.integers(0, len(x), size=(draws, len(x)))
+        ra, rb = x[idx].mean(axis=1), y[idx].mean(axis=1)
+    else:
+        if len(clusters) != len(x):
+            raise ValueError("paired_bootstrap: give one cluster key per pair")
+        keys = {k: i for i, k in enumerate(dict.fromkeys(clusters))}
+        member = np.asarray([keys[k] for k in clusters])
+        sa, sb, size = (np.bincount(member, weights=w, minlength=len(keys)) for w in (x, y, np.ones_like(x)))
+        counts = rng.multinomial(len(keys), np.full(len(keys), 1.0 / len(keys)), size=draws)  # clusters drawn
+        n = counts @ size
+        ra, rb = (counts @ sa) / n, (counts @ sb) / n
     diff = np.percentile(ra - rb, [2.5, 97.5])
     ok = rb > 0
     ratio = np.percentile(ra[ok] / rb[ok], [2.5, 97.5]) if ok.any() else None
-    return {
+    out = {
         "draws": draws,
         "seed": seed,
         "ratio_ci95": None if ratio is None else [float(ratio[0]), float(ratio[1])],
         "ratio_draws_defined": int(ok.sum()),
         "diff_ci95": [float(diff[0]), float(diff[1])],
     }
+    if clusters is not None:
+        out["clusters"] = len(keys)
+    return out
 
 
 def pct(c: dict | None) -> str:

@@ -22,7 +22,10 @@ against SAVLA, over the episodes both ran at -30..30 (same task, angle, episode 
 and head seed: seed 0 with seed 0, ...): the success rates on those matched episodes, their ratio
 (the paper's headline, SAVLA / GR00T N1.5 = 81.8 / 40.5 = 2.02 on Spatial) and difference with
 95 % paired-bootstrap intervals (stats.paired_bootstrap), the discordant counts and the exact
-McNemar p-value.
+McNemar p-value. The bootstrap is given twice: over matched episodes, as if each were independent,
+and over scenes (the pairs of one head-seed pair, task and init state resampled together: their
+angles share a scene and both heads, so they are not independent evidence), which is the wider and
+the honest one for a sweep. Neither covers the spread between head seeds beyond those run.
 
 Checkpoint screening (`screening`): evals of several checkpoints of one head on init states kept
 apart from the reported ones. Per head the checkpoint with the highest screening success rate
@@ -45,9 +48,11 @@ from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.options import options_from
 
 STAGE = "report"
-VERSION = 6  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
+VERSION = 7  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
 # 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening;
-# 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours; 6: rows in ROW_ORDER
+# 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours; 6: rows in ROW_ORDER;
+# 7: 10,000 bootstrap draws (2,000 left the second decimal of an interval to Monte Carlo noise),
+# the ratio also resampled by scene
 SCREENING_RULE = (
     "per head, the checkpoint with the highest screening success rate (successes / episodes over "
     "its screening evals); ties go to the later step"
@@ -96,7 +101,7 @@ ROW_ORDER = (  # rows and curves in this order (the paper's method, its baseline
     ("groot", "oracle-view"),
 )
 REFERENCES = ("GR00T N1.5", "SAVLA")  # what `comparisons` compares each method against
-BOOTSTRAP_DRAWS = 2000
+BOOTSTRAP_DRAWS = 10000
 
 
 def eval_init_states(params: dict) -> list[int]:
@@ -300,8 +305,30 @@ def pooled(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _pairs(a_rows: list[dict], b_rows: list[dict]) -> list[tuple[dict, dict]]:
-    """Rows of A and B matched by head seed; two single rows of other seeds are matched too."""
+def pooled_label(method: str, same: list[dict], word: str = "seeds") -> str:
+    """'SAVLA (seeds 0, 1 pooled; -45, -35, 35, 45 deg: seed 0 only)': the method's rows pooled,
+    naming the angles that only some of them hold, so a curve does not claim more than it pools."""
+    reps = [str(r["info"]["head_seed"]) for r in same]
+    held: dict = defaultdict(set)
+    for r, rep in zip(same, reps):
+        for a in r["summary"]["per_angle"]:
+            held[float(a)].add(rep)
+    fewer: dict = defaultdict(list)
+    for a in sorted(held):
+        if len(held[a]) < len(reps):
+            fewer[tuple(x for x in reps if x in held[a])].append(f"{a:g}")
+    one = word.rstrip("s")
+    parts = [f"{word} {', '.join(reps)} pooled"]
+    parts += [
+        f"{', '.join(angles)} deg: {one if len(sub) == 1 else word} {', '.join(sub)} only"
+        for sub, angles in fewer.items()
+    ]
+    return f"{method} ({'; '.join(parts)})"
+
+
+def _pairs(a_rows: list[dict], b_rows: list[dict], pair_unmatched: bool = True) -> list[tuple[dict, dict]]:
+    """Rows of A and B matched by head seed; two single rows of other seeds are matched too, unless
+    `pair_unmatched` is False (replicates named across builds: only equal names meet)."""
     a_by = {r["info"]["head_seed"]: r for r in a_rows}
     b_by = {r["info"]["head_seed"]: r for r in b_rows}
     if len(a_by) < len(a_rows) or len(b_by) < len(b_rows):
@@ -309,9 +336,15 @@ def _pairs(a_rows: list[dict], b_rows: list[dict]) -> list[tuple[dict, dict]]:
     common = sorted((s for s in a_by if s in b_by), key=_seed_order)
     if common:
         return [(a_by[s], b_by[s]) for s in common]
-    if len(a_rows) == 1 and len(b_rows) == 1:
+    if pair_unmatched and len(a_rows) == 1 and len(b_rows) == 1:
         return [(a_rows[0], b_rows[0])]
     return []
+
+
+def _scene(key: str) -> tuple[str, str]:
+    """(task, init state) of an episode key (stats.episode_key: task|angle|seed|init)."""
+    task, _, _, init = key.split("|")
+    return task, init
 
 
 def _outcomes_in_range(row: dict) -> dict[str, bool]:
@@ -319,9 +352,10 @@ def _outcomes_in_range(row: dict) -> dict[str, bool]:
     return {stats.episode_key(x): bool(x["success"]) for x in row["records"] if abs(x["angle"]) <= 30}
 
 
-def comparisons(rows: list[dict]) -> list[dict]:
+def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
     """Paired comparisons over matched episodes at -30..30 (module docstring): every method against
-    each reference in REFERENCES present in its suite (SAVLA: only methods of a SAVLA head)."""
+    each reference in REFERENCES present in its suite (SAVLA: only methods of a SAVLA head).
+    `pair_unmatched`: as in `_pairs`."""
     out = []
     for suite in sorted({r["info"]["suite"] for r in rows}):
         methods: dict = defaultdict(list)
@@ -335,13 +369,14 @@ def comparisons(rows: list[dict]) -> list[dict]:
             for method, a_rows in methods.items():
                 if method == ref or (ref_head == "savla" and a_rows[0]["info"]["head"] != "savla"):
                     continue
-                pairs = _pairs(a_rows, methods[ref])
-                a, b, seeds = [], [], []
-                for ra, rb in pairs:
+                pairs = _pairs(a_rows, methods[ref], pair_unmatched)
+                a, b, seeds, scenes = [], [], [], []
+                for j, (ra, rb) in enumerate(pairs):
                     ea, eb = _outcomes_in_range(ra), _outcomes_in_range(rb)
                     keys = sorted(set(ea) & set(eb))
                     a += [ea[k] for k in keys]
                     b += [eb[k] for k in keys]
+                    scenes += [(j, *_scene(k)) for k in keys]
                     seeds.append([ra["info"]["head_seed"], rb["info"]["head_seed"]])
                 if not a:
                     continue
@@ -369,15 +404,31 @@ def comparisons(rows: list[dict]) -> list[dict]:
                         "neither": n - both - only_a - only_b,
                         "mcnemar_p": stats.mcnemar_exact(only_a, only_b),
                         "bootstrap": stats.paired_bootstrap(a, b, draws=BOOTSTRAP_DRAWS, seed=0),
+                        "bootstrap_by_scene": stats.paired_bootstrap(
+                            a, b, draws=BOOTSTRAP_DRAWS, seed=0, clusters=scenes
+                        ),
                         "paper_ratio": (paper_a / paper_b) if paper_a and paper_b else None,
                     }
                 )
     return out
 
 
+def _ratio_cell(ratio: float | None, bs: dict | None) -> str:
+    """'1.04 [0.88, 1.23]', with the share of draws the interval holds when B failed in some."""
+    if ratio is None:
+        return "-"
+    cell = f"{ratio:.2f}"
+    if bs and bs["ratio_ci95"]:
+        cell += f" [{bs['ratio_ci95'][0]:.2f}, {bs['ratio_ci95'][1]:.2f}]"
+        if bs["ratio_draws_defined"] < bs["draws"]:
+            cell += f" (defined in {100 * bs['ratio_draws_defined'] / bs['draws']:.0f} % of draws)"
+    return cell
+
+
 def comparisons_table(comps: list[dict]) -> dict:
     t = {
-        "title": "Paired comparisons over matched episodes at -30..30 (A vs B; 95 % paired bootstrap)",
+        "title": "Paired comparisons over matched episodes at -30..30 (A vs B; 95 % paired bootstrap "
+        "resampling episodes, or scenes: a head-seed pair's task and init state with all its angles)",
         "columns": [
             "A vs B",
             "suite",
@@ -385,8 +436,9 @@ def comparisons_table(comps: list[dict]) -> dict:
             "matched",
             "A (%)",
             "B (%)",
-            "A / B",
-            "A - B (points)",
+            "A / B [by episode]",
+            "A / B [by scene]",
+            "A - B (points) [by episode]",
             "only A / only B",
             "McNemar p",
             "paper A / B",
@@ -395,9 +447,6 @@ def comparisons_table(comps: list[dict]) -> dict:
     }
     for c in comps:
         bs = c["bootstrap"]
-        ratio = "-" if c["ratio"] is None else f"{c['ratio']:.2f}"
-        if c["ratio"] is not None and bs["ratio_ci95"]:
-            ratio += f" [{bs['ratio_ci95'][0]:.2f}, {bs['ratio_ci95'][1]:.2f}]"
         lo, hi = bs["diff_ci95"]
         t["rows"].append(
             [
@@ -407,7 +456,8 @@ def comparisons_table(comps: list[dict]) -> dict:
                 c["matched"],
                 f"{100 * c['a_rate']:.1f}",
                 f"{100 * c['b_rate']:.1f}",
-                ratio,
+                _ratio_cell(c["ratio"], bs),
+                _ratio_cell(c["ratio"], c.get("bootstrap_by_scene")),
                 f"{100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]",
                 f"{c['only_a']} / {c['only_b']}",
                 f"{c['mcnemar_p']:.2g}",
@@ -672,9 +722,9 @@ def run(
             for r in rows:
                 key = (r["method"], r["info"]["suite"])
                 if key in pooled_of:
-                    curves[f"{r['method']} (seeds {', '.join(map(str, pooled_of[key]['seeds']))} pooled)"] = pooled_of[
-                        key
-                    ]["summary"]
+                    same = [x for x in rows if (x["method"], x["info"]["suite"]) == key]
+                    same.sort(key=lambda x: _seed_order(x["info"]["head_seed"]))
+                    curves[pooled_label(r["method"], same)] = pooled_of[key]["summary"]
                 else:
                     curves[r["label"]] = r["summary"]
             plot_success(tmp / "success_vs_angle_pooled.png", curves)
@@ -698,6 +748,7 @@ def run(
             "comparisons": [
                 {k: c[k] for k in ("a", "b", "suite", "matched", "a_rate", "b_rate", "ratio", "diff", "mcnemar_p")}
                 | {"ratio_ci95": c["bootstrap"]["ratio_ci95"], "diff_ci95": c["bootstrap"]["diff_ci95"]}
+                | {"ratio_ci95_by_scene": c["bootstrap_by_scene"]["ratio_ci95"]}
                 for c in comps
             ],
             "screening": {

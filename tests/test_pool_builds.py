@@ -45,8 +45,9 @@ def test_replicates_pool_and_pair_in_order_and_extra_angles_stay_out(tmp_path, c
     curves = pb.curves(
         [pb.read_row(*a) for a in [("SAVLA", [s0, s0x], 0), ("GR00T + canon", [w0], 0), ("SAVLA", [s1], 1)]]
     )
-    assert list(curves) == ["SAVLA (2 replicates pooled)", "GR00T + canon (1 replicate)"]
-    assert curves["SAVLA (2 replicates pooled)"]["per_angle"]["45"]["n"] == 4  # the pooled curve keeps 45 deg (4 tasks)
+    pooled = "SAVLA (replicates 0, 1 pooled; 45 deg: replicate 0 only)"  # says what the 45 deg point pools
+    assert list(curves) == [pooled, "GR00T + canon (1 replicate)"]
+    assert curves[pooled]["per_angle"]["45"]["n"] == 4  # the pooled curve keeps 45 deg (4 tasks)
     res = json.loads(out.read_text())
     pools = {p["method"]: (p["successes"], p["n"], p["replicates"]) for p in res["pooled"]}
     assert pools == {"SAVLA": (15, 24, 2), "GR00T N1.5": (7, 24, 2)}
@@ -82,3 +83,23 @@ def test_named_replicates_pair_a_one_build_method_with_that_builds_baseline(tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0] == "error: --row: name the replicate of every row (METHOD@REPLICATE=...) or of none"
     assert err[1].startswith("error: --row: 'GR00T N1.5@=") and len(err) == 2
+
+
+def test_a_row_of_two_heads_is_refused_and_named_builds_never_cross(tmp_path, capsys):
+    pb = _script()
+    s = _export(tmp_path / "s", "savla", "learned", lambda t, a: True)
+    gx = _export(tmp_path / "gx", "groot", "none", lambda t, a: True, angles=(45.0,))
+    assert pb.main(["--row", f"SAVLA={s}+{gx}"]) == 2  # a baseline's +-45 joined into a SAVLA row
+    err = capsys.readouterr().err.strip()
+    assert (
+        err.startswith("error: --row SAVLA: its folders are evals of different") and "gx: libero_spatial/groot" in err
+    )
+    g = _export(tmp_path / "g", "groot", "none", lambda t, a: a == 0.0)
+    out = tmp_path / "pooled.json"
+    # one row each, but of other builds: named replicates meet only their own build
+    assert pb.main(["--row", f"SAVLA@r2-s0={s}", "--row", f"GR00T N1.5@b1-s0={g}", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["comparisons"] == []
+    assert pb.main(["--row", f"SAVLA={s}", "--row", f"GR00T N1.5={g}", "--out", str(out)]) == 0  # unnamed: they do
+    (c,) = json.loads(out.read_text())["comparisons"]
+    assert c["matched"] == 12 and c["bootstrap_by_scene"]["clusters"] == 4  # 4 tasks x 1 init state
+    assert "12/12 = 100.0 % [75.8, 100.0], 3 angles (missing: -25, -20" in capsys.readouterr().out

@@ -144,6 +144,21 @@ def test_mcnemar_and_the_paired_bootstrap():
     assert none["ratio_ci95"] is None and none["ratio_draws_defined"] == 0
     with pytest.raises(ValueError, match="equally long"):
         stats.paired_bootstrap([True], [True, False])
+    # by cluster: 8 scenes of 5 angles, A wins a scene's every angle or none, B the same in other
+    # scenes; 40 pairs resampled alone look like 40 independent ones, resampled by scene like 8
+    a = [s < 6 for s in range(8) for _ in range(5)]
+    b = [s in (0, 1, 6) for s in range(8) for _ in range(5)]
+    scenes = [s for s in range(8) for _ in range(5)]
+    alone = stats.paired_bootstrap(a, b, draws=4000, seed=1)
+    whole = stats.paired_bootstrap(a, b, draws=4000, seed=1, clusters=scenes)
+    assert whole == stats.paired_bootstrap(a, b, draws=4000, seed=1, clusters=scenes) and whole["clusters"] == 8
+    width = lambda bs: bs["diff_ci95"][1] - bs["diff_ci95"][0]  # noqa: E731
+    assert width(whole) > 1.8 * width(alone)  # sqrt(5) wider in theory
+    assert whole["diff_ci95"][0] < 0.375 < whole["diff_ci95"][1]  # 24/40 - 9/40
+    one_each = stats.paired_bootstrap(a, b, draws=4000, seed=1, clusters=list(range(40)))
+    assert abs(width(one_each) - width(alone)) < 0.03  # a cluster of one pair is the plain bootstrap
+    with pytest.raises(ValueError, match="one cluster key per pair"):
+        stats.paired_bootstrap(a, b, clusters=scenes[:-1])
 
 
 def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_episodes(kit, capsys):
@@ -195,6 +210,9 @@ def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_epis
     assert c["ratio"] == 3.0 and c["diff"] == 0.5 and c["mcnemar_p"] == 2 / 2**12
     assert c["paper_ratio"] == pytest.approx(81.8 / 40.5)
     lo, hi = c["bootstrap"]["ratio_ci95"]
+    assert lo <= 3.0 <= hi
+    assert c["bootstrap_by_scene"]["clusters"] == 2 * 4  # seed pairs x (task 0) x init states 0-3
+    lo, hi = c["bootstrap_by_scene"]["ratio_ci95"]
     assert lo <= 3.0 <= hi
     o = comps[("SAVLA + true canonical view", "SAVLA")]
     assert o["head_seeds"] == [[0, 0]] and o["matched"] == 12 and (o["only_a"], o["only_b"]) == (3, 0)
