@@ -370,7 +370,7 @@ def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
                 if method == ref or (ref_head == "savla" and a_rows[0]["info"]["head"] != "savla"):
                     continue
                 pairs = _pairs(a_rows, methods[ref], pair_unmatched)
-                a, b, seeds, scenes = [], [], [], []
+                a, b, seeds, scenes, per_pair = [], [], [], [], []
                 for j, (ra, rb) in enumerate(pairs):
                     ea, eb = _outcomes_in_range(ra), _outcomes_in_range(rb)
                     keys = sorted(set(ea) & set(eb))
@@ -378,6 +378,11 @@ def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
                     b += [eb[k] for k in keys]
                     scenes += [(j, *_scene(k)) for k in keys]
                     seeds.append([ra["info"]["head_seed"], rb["info"]["head_seed"]])
+                    ka, kb = sum(ea[k] for k in keys), sum(eb[k] for k in keys)
+                    per_pair.append(
+                        {"head_seeds": seeds[-1], "matched": len(keys), "a_successes": ka, "b_successes": kb}
+                        | {"ratio": (ka / kb) if kb else None}
+                    )
                 if not a:
                     continue
                 only_a = sum(x and not y for x, y in zip(a, b))
@@ -391,6 +396,7 @@ def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
                         "b": ref,
                         "suite": suite,
                         "head_seeds": seeds,
+                        "per_seed_pair": per_pair,
                         "matched": n,
                         "a_successes": ka,
                         "b_successes": kb,
@@ -438,6 +444,7 @@ def comparisons_table(comps: list[dict]) -> dict:
             "B (%)",
             "A / B [by episode]",
             "A / B [by scene]",
+            "A / B per seed pair",
             "A - B (points) [by episode]",
             "only A / only B",
             "McNemar p",
@@ -458,6 +465,7 @@ def comparisons_table(comps: list[dict]) -> dict:
                 f"{100 * c['b_rate']:.1f}",
                 _ratio_cell(c["ratio"], bs),
                 _ratio_cell(c["ratio"], c.get("bootstrap_by_scene")),
+                "; ".join("-" if x["ratio"] is None else f"{x['ratio']:.2f}" for x in c.get("per_seed_pair", [])),
                 f"{100 * c['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]",
                 f"{c['only_a']} / {c['only_b']}",
                 f"{c['mcnemar_p']:.2g}",
