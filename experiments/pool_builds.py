@@ -110,6 +110,13 @@ def main(argv: list[str] | None = None) -> int:
         {"method": p["method"], "replicates": len(p["seeds"]), **p["summary"]["mean_in_range_30"]} for p in pooled(rows)
     ]
     comps = comparisons(rows, pair_unmatched=not any(tagged))
+    for c in comps:  # unnamed rows pair by order: a method's rows beyond the other's count are left out
+        if not any(tagged) and len(c["head_seeds"]) < max(count[c["a"]], count[c["b"]]):
+            print(
+                f"note: {c['a']} vs {c['b']}: {count[c['a']]} and {count[c['b']]} rows, only the "
+                f"{len(c['head_seeds'])} of equal order paired",
+                file=sys.stderr,
+            )
     print("success over -30..30: episodes pooled (Wilson 95 %), and the mean of the per-angle rates")
     for m in means:
         print(f"{m['row']}: {_mean_line(m)}")

@@ -57,7 +57,9 @@ def test_replicates_pool_and_pair_in_order_and_extra_angles_stay_out(tmp_path, c
     # replicate 0 (SAVLA tasks 0-2, GR00T 0 deg): both 3, only SAVLA 6, only GR00T 1 (task 3 at 0 deg);
     # replicate 1 (SAVLA tasks 0-1, GR00T task 0): both 3, only SAVLA 3 (task 1)
     assert (c["only_a"], c["only_b"], c["both"]) == (9, 1, 6)
-    assert "pooled SAVLA (2 replicates): 15/24" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "pooled SAVLA (2 replicates): 15/24" in out
+    assert err == "note: GR00T + canon vs GR00T N1.5: 1 and 2 rows, only the 1 of equal order paired\n"
 
 
 def test_a_bad_row_is_one_line_exit_2(tmp_path, capsys):
