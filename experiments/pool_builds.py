@@ -38,9 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from savla_cli import stats  # noqa: E402
 from savla_cli.errors import UserError  # noqa: E402
 from savla_cli.plots import plot_success  # noqa: E402
-from stages.report import comparisons, comparisons_table, pooled, pooled_label  # noqa: E402
+from savla_cli.specs import parse_rotations  # noqa: E402
+from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
 
-SWEEP = [float(a) for a in range(-30, 31, 5)]  # the paper's 13 angles
+SWEEP = parse_rotations("-30:30:5")  # the paper's 13 angles
 
 
 def read_row(method: str, folders: list[Path], replicate: int | str) -> dict:
@@ -110,8 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         {"method": p["method"], "replicates": len(p["seeds"]), **p["summary"]["mean_in_range_30"]} for p in pooled(rows)
     ]
     comps = comparisons(rows, pair_unmatched=not any(tagged))
-    for c in comps:  # unnamed rows pair by order: a method's rows beyond the other's count are left out
-        if not any(tagged) and len(c["head_seeds"]) < max(count[c["a"]], count[c["b"]]):
+    for c in [] if any(tagged) else comps:  # unnamed rows pair by order: rows beyond the other's count stay out
+        if len(c["head_seeds"]) < max(count[c["a"]], count[c["b"]]):
             print(
                 f"note: {c['a']} vs {c['b']}: {count[c['a']]} and {count[c['b']]} rows, only the "
                 f"{len(c['head_seeds'])} of equal order paired",
@@ -152,12 +153,11 @@ def curves(rows: list[dict]) -> dict[str, dict]:
     by_method: dict = defaultdict(list)
     for r in rows:
         by_method[r["method"]].append(r)
-    pools = {p["method"]: p for p in pooled(rows)}
+    pools = {p["method"]: p for p in pooled(rows, word="replicates")}
     out = {}
     for method, same in by_method.items():
         if method in pools:
-            ordered = sorted(same, key=lambda r: r["info"]["head_seed"])  # as `pooled` orders them
-            out[pooled_label(method, ordered, word="replicates")] = pools[method]["summary"]
+            out[pools[method]["label"]] = pools[method]["summary"]
         elif len(same) == 1:
             out[f"{method} (1 replicate)"] = same[0]["summary"]
     return out

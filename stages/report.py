@@ -282,8 +282,9 @@ def _name_seeds(rows: list[dict]) -> None:
             r["label"] += r["suffix"]
 
 
-def pooled(rows: list[dict]) -> list[dict]:
-    """One row per method (and suite) whose rows are heads of distinct seeds: all their episodes."""
+def pooled(rows: list[dict], word: str = "seeds") -> list[dict]:
+    """One row per method (and suite) whose rows are heads of distinct seeds: all their episodes,
+    labelled by `pooled_label` (`word` names the rows: seeds, or replicates of several builds)."""
     groups: dict = defaultdict(list)
     for r in rows:
         groups[(r["method"], r["info"]["suite"])].append(r)
@@ -299,6 +300,7 @@ def pooled(rows: list[dict]) -> list[dict]:
                 "suite": suite,
                 "seeds": [r["info"]["head_seed"] for r in same],
                 "rows": [r["label"] for r in same],
+                "label": pooled_label(method, same, word),
                 "summary": stats.summarize([x for r in same for x in r["records"]], unique=False),
             }
         )
@@ -730,9 +732,7 @@ def run(
             for r in rows:
                 key = (r["method"], r["info"]["suite"])
                 if key in pooled_of:
-                    same = [x for x in rows if (x["method"], x["info"]["suite"]) == key]
-                    same.sort(key=lambda x: _seed_order(x["info"]["head_seed"]))
-                    curves[pooled_label(r["method"], same)] = pooled_of[key]["summary"]
+                    curves[pooled_of[key]["label"]] = pooled_of[key]["summary"]
                 else:
                     curves[r["label"]] = r["summary"]
             plot_success(tmp / "success_vs_angle_pooled.png", curves)
