@@ -7,6 +7,12 @@ keeps what a reader cites (metrics, episodes, curves, reports), the artifact's i
 same id elsewhere and comparing tells whether the numbers were reproduced, bit for bit where the
 stage is deterministic. Execution facts (wall times, rates, threads, resumes) are not results and
 are never compared.
+
+A *whole* export (`savla export --whole`, `savla plan --export-whole`) also keeps every other file
+of the artifact (weights, checkpoints, videos), so that `savla import` (or `savla plan
+--import-from`) puts the very same artifact, verified file by file against its manifest, into
+another store: trained heads, canonicalizers, evals and reports outlive the machine that made
+them. Demos, re-renders and features (gigabytes, made again from the plan) are never exported whole.
 """
 
 from __future__ import annotations
@@ -21,12 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from savla_cli.errors import UserError
-from savla_cli.store import MANIFEST, METRICS, Artifact, Store, swap_in_folder
+from savla_cli.store import MANIFEST, METRICS, Artifact, Store, sha256_file, swap_in_folder
 
 ID_FILE = "ARTIFACT"  # one line, "<stage>/<id>"
 EPISODES = "episodes.jsonl"
 SUFFIXES = (".json", ".jsonl", ".md", ".png", ".csv", ".txt")  # what a reader opens; never weights or HDF5
 MAX_BYTES = 4 << 20  # one file; an export is committed to git
+WHOLE_MAX_BYTES = 128 << 20  # one whole artifact (a CPU-preset head with its checkpoints: ~32 MiB)
+DATA_KINDS = ("demos", "features", "rerender")  # rebuilt by their plan, never exported whole
 
 # Metric keys that describe how a run went, not what it found: wall times and their shares, rates,
 # thread and worker counts, what a resumed run redid. Matched against the last key of a path.
@@ -65,14 +73,48 @@ def exported_files(art: Artifact) -> list[Path]:
     ]
 
 
-def export(art: Artifact, dest: Path) -> list[str]:
-    """Write `art`'s export folder at `dest` (replacing an older one); returns the file names."""
-    names = [p.name for p in exported_files(art)]
+def artifact_bytes(art: Artifact) -> int:
+    """The size of every file the artifact's manifest lists."""
+    return sum(int(f.get("size", 0)) for f in art.manifest.get("files", []))
+
+
+def whole_refusal(art: Artifact, max_bytes: int = WHOLE_MAX_BYTES) -> str | None:
+    """Why `art` is not exported whole (a data artifact, or too large), or None."""
+    if art.kind in DATA_KINDS:
+        return f"{art.kind} artifacts are rebuilt from their plan, not carried"
+    size = artifact_bytes(art)
+    if size > max_bytes:
+        return f"it holds {size / 2**20:.0f} MiB, more than the {max_bytes >> 20} MiB a whole export may"
+    return None
+
+
+def export(art: Artifact, dest: Path, *, whole: bool = False, max_bytes: int = WHOLE_MAX_BYTES) -> list[str]:
+    """Write `art`'s export folder at `dest` (replacing an older one); returns the file names.
+    `whole`: every file of the artifact, checked against its manifest's hashes as it is copied."""
+    if whole:
+        why = whole_refusal(art, max_bytes)
+        if why:
+            raise UserError(
+                f"--whole: {art.stage} {art.id[:12]} is not exported whole: {why}; export its small "
+                f"results without --whole"
+            )
+        listed = art.manifest.get("files", [])
+        names = [MANIFEST, *(f["path"] for f in listed)]
+    else:
+        listed = []
+        names = [p.name for p in exported_files(art)]
 
     def fill(tmp: Path) -> None:
         (tmp / ID_FILE).write_text(f"{art.stage}/{art.id}\n")
         for n in names:
+            (tmp / n).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(art.path / n, tmp / n)
+        for f in listed:  # a damaged store file must not be committed as the artifact
+            if sha256_file(tmp / f["path"]) != f["sha256"]:
+                raise UserError(
+                    f"{art.path / f['path']}: its sha256 differs from the manifest's; the store's copy is "
+                    f"damaged (savla verify {art.id[:12]}); rebuild it with --force"
+                )
 
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -91,6 +133,92 @@ def read_id(folder: Path) -> tuple[str, str]:
     if not stage or not aid:
         raise UserError(f"{folder / ID_FILE}: expected one line '<stage>/<id>'")
     return stage, aid
+
+
+def whole_files(folder: Path) -> tuple[dict, list[str]] | None:
+    """(manifest, missing paths) of an export folder; None where it holds no manifest."""
+    if not (folder / MANIFEST).is_file():
+        return None
+    m = _load_json(folder / MANIFEST)
+    files = m.get("files") if isinstance(m, dict) else None
+    if not isinstance(files, list):
+        raise UserError(f"{folder / MANIFEST}: no file list; not a manifest written by savla")
+    missing = [f["path"] for f in files if not (folder / f["path"]).is_file()]
+    return m, missing
+
+
+def is_whole(folder: Path) -> bool:
+    """True where the export folder holds every file of its artifact (`export(..., whole=True)`)."""
+    found = whole_files(folder) if (folder / ID_FILE).is_file() else None
+    return found is not None and not found[1]
+
+
+def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tuple[Artifact, str]:
+    """Put a whole export's artifact into `store` under `name` (default: the folder's name), every
+    file checked against the manifest's sha256 first; returns (artifact, "imported" | "present").
+    The store's other artifacts are never touched; an existing copy of the same id is kept, once
+    verified intact."""
+    stage, aid = read_id(folder)
+    found = whole_files(folder)
+    if found is None:
+        raise UserError(f"{folder}: no {MANIFEST}; only a whole export ('savla export --whole') can be imported")
+    m, missing = found
+    if m.get("id") != aid or m.get("stage") != stage:
+        raise UserError(
+            f"{folder}: {ID_FILE} says {stage}/{aid} but {MANIFEST} says {m.get('stage')}/{m.get('id')}; "
+            f"export it again"
+        )
+    if missing:
+        raise UserError(
+            f"{folder}: not a whole export ({len(missing)} of the artifact's {len(m['files'])} files missing, "
+            f"e.g. {missing[0]}); export it with 'savla export --whole' from a store that holds it"
+        )
+    for f in m["files"]:
+        p = folder / f["path"]
+        if p.stat().st_size != f["size"] or sha256_file(p) != f["sha256"]:
+            raise UserError(
+                f"{p}: its size or sha256 differs from {MANIFEST}'s; the export is damaged, export it again"
+            )
+    name = name or folder.name
+    store.check_name(name)
+    sdir = store.root / stage
+    final = sdir / aid
+    if (final / MANIFEST).is_file():
+        art = store.get(aid)
+        problems = store.verify(art)
+        if problems:
+            raise UserError(
+                f"{final}: the store's copy of {stage}/{aid[:12]} is damaged ({problems[0]}); remove it "
+                f"(savla gc --broken) and import again"
+            )
+        status = "present"
+    else:
+        try:
+            sdir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+        with store.build_lock(stage, aid) as idle:
+            if not idle:
+                raise UserError(f"{stage}/{aid[:12]} is being built in {store.root} right now; import it later")
+            tmp = sdir / f".tmp-{aid}"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            try:
+                tmp.mkdir()
+                for n in [MANIFEST, *(f["path"] for f in m["files"])]:
+                    (tmp / n).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(folder / n, tmp / n)
+                os.replace(tmp, final)
+            except OSError as e:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+        art = store.get(aid)
+        status = "imported"
+    store.set_ref(name, art)
+    return art, status
 
 
 def export_folders(paths: list[Path]) -> list[Path]:

@@ -22,7 +22,13 @@ the runner records each finished step (its expanded command and the artifact id 
 in `<store>/plans/<plan>-<scale>/state.json`, so a rerun skips those steps without starting a
 process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`; with
 `--export DIR` each finished step's small results are also copied to `DIR/<artifact name>`
-(`savla_cli.export`), to commit. With `--jobs N`
+(`savla_cli.export`), to commit; `--export-whole` exports heads, canonicalizers, evals and
+reports whole (weights included), and `--import-from DIR` puts such exports and their records back
+into a store on another machine. A step that finished before (its record matches and its artifact is
+there) needs nothing upstream: its dependencies are not run unless it has to run again, so a plan
+whose heads were imported finishes its evals without rebuilding the demos and features they came
+from. A record only counts while the artifacts of the run steps it names that did run are the very
+inputs its artifact was made from (a head rebuilt under the same name reruns its evals). With `--jobs N`
 up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, free // N)`, free being
 the cores the load average leaves free, less one, when the plan starts (`savla_cli.threads.default_threads`,
 or $OMP_NUM_THREADS): two one-thread processes share two cores, and a two-thread torch process
@@ -197,29 +203,92 @@ class Runner:
         log: Callable[[str], None] = print,
         program: list[str] | None = None,
         export_dir: Path | None = None,
+        export_whole: bool = False,
+        import_from: Path | None = None,
     ):
         if jobs < 1:
             raise UserError("--jobs: must be at least 1")
         self.plan, self.store, self.jobs, self.past_gate, self.log = plan, store, jobs, past_gate, log
         self.only = only
         self.export_dir = export_dir  # each finished step's small results go here (savla export)
+        self.export_whole = export_whole  # ... and heads, canonicalizers, evals, reports whole
+        if export_whole and export_dir is None:
+            raise UserError("--export-whole: exports into the --export folder; give --export DIR too")
         self.program = program or [sys.executable, "-m", "savla_cli"]
         self.folder = store.root / "plans" / plan.prefix
         self.state_path = self.folder / "state.json"
         self.state: dict = json.loads(self.state_path.read_text()) if self.state_path.is_file() else {}
         self.values: dict[str, str] = {}
         self.summary: list[dict] = []
+        self.pruned: set[str] = set()  # steps not needed: all that named them finished before
+        if import_from is not None:
+            self.import_exports(import_from)
+
+    # --- another machine's results ------------------------------------------------------
+    def import_exports(self, folder: Path) -> list[str]:
+        """Put the whole exports in `folder` (a plan's --export --export-whole folder) of this plan's
+        run steps into the store, and their records from its plan_state.json into the plan's
+        state; returns the step ids imported. A name the store gives another artifact is kept."""
+        from savla_cli import export as ex
+
+        if not folder.is_dir():
+            raise UserError(f"--import-from: {folder} is not a folder; give a plan's --export folder")
+        records_path = folder / "plan_state.json"
+        try:
+            records = json.loads(records_path.read_text()) if records_path.is_file() else {}
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"--import-from: {records_path} cannot be read ({e}); export the plan again") from None
+        done = []
+        for step in self.plan.steps:
+            sub = folder / self.plan.artifact_name(step.id)
+            rec = records.get(step.id)
+            if step.kind != "run" or not rec or not (sub / ex.ID_FILE).is_file() or not ex.is_whole(sub):
+                continue
+            stage, aid = ex.read_id(sub)
+            if rec.get("artifact") != aid:
+                self.log(f"--import-from: {sub.name} is {aid[:12]} but its record says {rec.get('artifact')}; skipped")
+                continue
+            try:
+                current = self.store.resolve(self.plan.artifact_name(step.id)).id
+            except UserError:
+                current = None
+            if current not in (None, aid):
+                self.log(f"--import-from: the store's {sub.name} is another artifact ({current[:12]}); kept it")
+                continue
+            _, status = ex.import_whole(self.store, sub)
+            self.state[step.id] = rec
+            done.append(step.id)
+            self.log(f"--import-from: {step.id} {stage}/{aid[:12]} {status}")
+        if done:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.state_path, self.state)
+        else:
+            self.log(f"--import-from: no whole export of this plan's steps in {folder}")
+        return done
 
     # --- step kinds ---------------------------------------------------------------------
-    def _done_before(self, step: Step, argv: list[str]) -> str | None:
+    def _recorded(self, step: Step) -> bool:
+        """The step has a record and its name still points at the recorded artifact."""
         rec = self.state.get(step.id)
-        if not rec or rec.get("argv") != argv:
-            return None
+        if step.kind != "run" or not rec:
+            return False
         try:
-            art = self.store.resolve(self.plan.artifact_name(step.id))
+            return self.store.resolve(self.plan.artifact_name(step.id)).id == rec.get("artifact")
         except UserError:
+            return False
+
+    def _done_before(self, step: Step, argv: list[str], finished: set[str] = frozenset()) -> str | None:
+        rec = self.state.get(step.id)
+        if not rec or rec.get("argv") != argv or not self._recorded(step):
             return None
-        return art.id if art.id == rec.get("artifact") else None
+        art = self.store.resolve(self.plan.artifact_name(step.id))
+        made_from = set(art.inputs.values())
+        for d in step.deps:  # what ran upstream in this run must be what the artifact was made from
+            if d in finished and self.plan.step(d).kind == "run":
+                if self.store.resolve(self.plan.artifact_name(d)).id not in made_from:
+                    self.log(f"{step.id}: {self.plan.artifact_name(d)} is not the artifact it was made from; rerun")
+                    return None
+        return art.id
 
     def _finish_run(self, step: Step, argv: list[str], seconds: float, cached: bool) -> None:
         art = self.store.resolve(self.plan.artifact_name(step.id))
@@ -243,10 +312,11 @@ class Runner:
     def _export(self, art, name: str) -> None:
         """Copy a finished step's small results and the plan's state out of the store; a failure is
         logged, not raised: hours of computing must not stop over a copy that the next run redoes."""
-        from savla_cli.export import export
+        from savla_cli.export import export, whole_refusal
 
+        whole = self.export_whole and not whole_refusal(art)
         try:
-            export(art, self.export_dir / name)
+            export(art, self.export_dir / name, whole=whole)
             write_json_atomic(self.export_dir / "plan_state.json", self.state)
         except (UserError, OSError) as e:
             self.log(f"--export: {name} not exported ({e}); the step itself is done")
@@ -312,7 +382,7 @@ class Runner:
             while pending or running:
                 progressed = False
                 for step in list(pending):
-                    if stopped or any(d not in finished for d in step.deps):
+                    if stopped or any(d not in finished and d not in self.pruned for d in step.deps):
                         continue
                     if step.kind != "run":
                         pending.remove(step)
@@ -325,7 +395,14 @@ class Runner:
                         progressed = True
                         continue
                     argv = expand(self.plan, step, self.values)
-                    done = self._done_before(step, argv)
+                    done = self._done_before(step, argv, finished)
+                    if not done and any(d in self.pruned for d in step.deps):
+                        back = self._unprune(step)  # it must run after all: so must what it needs
+                        ids = {s.id for s in pending} | back
+                        pending = [s for s in self.plan.steps if s.id in ids]
+                        self.log(f"{step.id}: must run again; first {', '.join(sorted(back))}")
+                        progressed = True
+                        continue
                     if done:
                         pending.remove(step)
                         self.log(f"{step.id}: done before ({done[:12]}), skipped")
@@ -389,18 +466,51 @@ class Runner:
         return not stopped and not pending
 
     def _wanted(self) -> set[str]:
-        if not self.only:
-            return {s.id for s in self.plan.steps}
-        unknown = self.only - {s.id for s in self.plan.steps}
-        if unknown:
-            raise UserError(f"--only: no step {', '.join(sorted(unknown))} in {self.plan.path.name}")
-        want, todo = set(), list(self.only)
+        """The steps to visit: those of `only` (default: every step no other step names) and what
+        they need. A run step that finished before needs only the choose and gate steps it names
+        (their values are part of its command), not the run steps upstream: those are `pruned`
+        unless another step needs them."""
+        if self.only:
+            unknown = self.only - {s.id for s in self.plan.steps}
+            if unknown:
+                raise UserError(f"--only: no step {', '.join(sorted(unknown))} in {self.plan.path.name}")
+            roots = sorted(self.only)
+        else:
+            named = {d for s in self.plan.steps for d in s.deps}
+            roots = [s.id for s in self.plan.steps if s.id not in named]
+        self._want: set[str] = set()
+        self._visit(roots)
+        if self.pruned:
+            self.log(
+                f"not needed: {', '.join(s.id for s in self.plan.steps if s.id in self.pruned)} "
+                f"(every step that names them finished before)"
+            )
+        return set(self._want)
+
+    def _visit(self, roots: list[str]) -> set[str]:
+        """Add `roots` and what they need to the wanted steps; returns the steps added."""
+        added, todo = set(), list(roots)
         while todo:
             sid = todo.pop()
-            if sid not in want:
-                want.add(sid)
-                todo += self.plan.step(sid).deps
-        return want
+            if sid in self._want:
+                continue
+            self._want.add(sid)
+            self.pruned.discard(sid)
+            added.add(sid)
+            step = self.plan.step(sid)
+            recorded = self._recorded(step)
+            for d in step.deps:
+                if recorded and self.plan.step(d).kind == "run":
+                    if d not in self._want:
+                        self.pruned.add(d)
+                        self.values[d] = self.plan.artifact_name(d)  # what a run step stands for
+                else:
+                    todo.append(d)
+        return added
+
+    def _unprune(self, step: Step) -> set[str]:
+        """`step` has to run after all: bring back the pruned steps it needs (and what they need)."""
+        return self._visit([d for d in step.deps if d in self.pruned])
 
     @staticmethod
     def _wait(running) -> None:

@@ -575,6 +575,11 @@ class Store:
                 problems.append(f"temporary: {rel}" if is_temp_name(p.name) else f"unlisted: {rel}")
         return problems
 
+    def build_lock(self, stage: str, aid: str) -> contextlib.AbstractContextManager[bool]:
+        """The build lock of `stage`/`aid`, held while the block runs (yields True), or not held
+        because a live build holds it (yields False); for writers other than `build` (an import)."""
+        return self._idle_lock(self.root / stage, aid)
+
     @contextlib.contextmanager
     def _idle_lock(self, stage_dir: Path, aid: str) -> Iterator[bool]:
         """Hold the build lock of `aid` while the block runs if no process holds it; yields False

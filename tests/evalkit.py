@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import json
 
-import pytest
 
-from conftest import make_official_file, plane_camera
+from conftest import cli_result, make_official_file, plane_camera
 
 C_WS = [0.0, 0.0, 0.9]
 TINY = {
@@ -157,10 +156,5 @@ def kit_in(root):
 
 
 def run_cli(args, capsys):
-    """Run `savla ARGS` in-process; (exit code, stdout, stderr)."""
-    from savla_cli.cli import main
-
-    with pytest.raises(SystemExit) as e:
-        main(list(args))
-    cap = capsys.readouterr()
-    return (e.value.code or 0), cap.out, cap.err
+    """Run `savla ARGS` in-process; (exit code, stdout, stderr), whether it exits or returns."""
+    return cli_result(args, capsys)

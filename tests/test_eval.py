@@ -1,9 +1,11 @@
 """`eval`: the front-end guard, init states, argument bounds, resuming after a killed --workers
-run, and (slow, real LIBERO) episodes that do not depend on what ran before them."""
+run, (slow, real LIBERO) episodes that do not depend on what ran before them, and a head exported
+whole acting the same in another store."""
 
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -362,3 +364,59 @@ def test_an_episode_is_the_same_alone_and_after_another(kit):
     check_profile(evaluate.profile([alone, after]), 2)
     assert np.array_equal(pos_alone, pos_after)
     assert not np.array_equal(pos_alone, pos_unseeded)  # the test would see a reset that ignored the seed
+
+
+# ---------------------------------------------------------------------------------- whole exports
+
+
+@pytest.mark.slow
+def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsys):
+    """`savla export --whole` of a head and its canonicalizer, `savla import` into an empty store:
+    the same ids, intact files, no features there, and one real episode acts the same in both
+    stores. A data artifact is refused, a damaged export is refused before anything is written."""
+    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.sim import make_env
+    from savla_cli.sim.rotation import RotatedScene
+    from savla_cli.store import Store
+
+    store, k = kit
+    out = tmp_path / "exports"
+    code, _, err = run_cli(
+        ["export", "savla-a", "canon-a", "--whole", "--to", str(out), "--data-dir", str(store.root)], capsys
+    )
+    assert code == 0, err
+    assert (out / "savla-a" / "head.safetensors").is_file() and (out / "savla-a" / "checkpoints").is_dir()
+    err = one_line_error(["export", "feats-a", "--whole", "--to", str(tmp_path / "no")], store, capsys)
+    assert "features artifacts are rebuilt from their plan, not carried" in err
+    other = Store(tmp_path / "other")
+    code, text, err = run_cli(["import", str(out), "--data-dir", str(other.root)], capsys)
+    assert code == 0, err
+    assert text.count("imported") == 2
+    head, canon = other.resolve("savla-a"), other.resolve("canon-a")
+    assert head.id == k["savla-a"].id and canon.id == k["canon-a"].id
+    assert other.verify(head) == [] and other.verify(canon) == [] and not other.artifacts("cache-features")
+    code, text, _ = run_cli(["import", str(out / "savla-a"), "--data-dir", str(other.root)], capsys)
+    assert code == 0 and "present" in text  # an artifact the store holds is verified and kept
+    damaged = tmp_path / "damaged"
+    shutil.copytree(out / "savla-a", damaged)
+    raw = bytearray((damaged / "head.safetensors").read_bytes())
+    raw[-1] ^= 0xFF
+    (damaged / "head.safetensors").write_bytes(bytes(raw))
+    third = Store(tmp_path / "third")
+    err = one_line_error(["import", str(damaged)], third, capsys)
+    assert "head.safetensors: its size or sha256 differs" in err and not (third.root / "fit-head").exists()
+    # the imported head without its features: the same front end, the same episode
+    p = evaluate.prepare(
+        other, head, suite="libero_spatial", tasks=[0], rotations=[0.0], episodes_per_angle=1, n_exec=4
+    )
+    assert p.frontend["train"]["kind"] == "canonical" and p.frontend["relation"] == "matched"
+    assert p.inputs["canon"].id == canon.id
+    params = {"suite": "libero_spatial", "canon_mode": "learned", "n_exec": 4, "max_steps": 10, "wait_steps": 10}
+    ep = evaluate.Episode(task=0, angle=15.0, seed=0, init=2)
+    records = []
+    for s, h, c in ((store, k["savla-a"], k["canon-a"]), (other, head, canon)):
+        policy, meta = evaluate.build_policy(s, h, "learned", c)
+        with make_env("libero_spatial", 0, image_size=int(meta["image_size"]), render=True) as env:
+            policy.bind_task(env.instruction, PlaneCamera.from_geometry(env.camera_geometry()), env.c_ws)
+            records.append(evaluate.run_one(env, policy, ep, params, RotatedScene, None))
+    assert records[0]["actions_sha256"] == records[1]["actions_sha256"]

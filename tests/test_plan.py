@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ok_cli
+from conftest import cli_result, ok_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SPATIAL = ROOT / "experiments" / "spatial.toml"
@@ -69,6 +69,13 @@ def test_bad_plans_give_one_line(tmp_path, capsys):
     assert "not valid TOML" in _cli_error(["plan", str(bad), "--dry-run"], capsys)
 
 
+def _plan_log(args, capsys) -> str:
+    """Run `savla plan ...` in-process, assert it succeeded, return what it logged (stderr)."""
+    code, out, err = cli_result(args, capsys)
+    assert code == 0, out + err
+    return err
+
+
 def _tiny_plan(tmp_path, files, fraction_b="0.5") -> Path:
     plan = tmp_path / "tiny.toml"
     plan.write_text(f"""
@@ -120,15 +127,114 @@ def test_plan_runs_resumes_and_stops_on_a_failing_step(tmp_path, official_files,
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stderr.count("done before") == 3
-    # a knob changed by --set reruns only the step it reaches
-    ok_cli(["plan", str(plan), "--set", "frac_b=0.75", "--data-dir", str(data)], capsys)
+    assert proc.stderr.count("done before") == 2  # the two subsets; nothing needs the demos step
+    assert "not needed: demos (every step that names them finished before)" in proc.stderr
+    # a knob changed by --set reruns only the step it reaches (and brings back what it needs)
+    log = _plan_log(["plan", str(plan), "--set", "frac_b=0.75", "--data-dir", str(data)], capsys)
+    assert "sub-b: must run again; first demos" in log and "demos: done before" in log
     assert store.resolve("tiny-one-sub-b").params["fraction"] == 0.75
     assert store.resolve("tiny-one-sub-a").id == sub_a.id
     # a failing stage stops the plan with its one-line error and the log's path
     bad = _tiny_plan(tmp_path, official_files, fraction_b="2.0")
     err = _cli_error(["plan", str(bad), "--data-dir", str(data)], capsys, logged=True)
     assert "sub-b failed (exit 2)" in err and "--fraction" in err and "sub-b.log" in err
+
+
+def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path, official_files, capsys):
+    """A lost demos artifact is not rebuilt while every step made from it finished before; a step
+    that has to run again brings back what it needs, and a rebuilt input reruns its consumers."""
+    import shutil
+
+    from savla_cli.store import REFS, Store
+
+    data = tmp_path / "data"
+    plan = _tiny_plan(tmp_path, official_files)
+    ok_cli(["plan", str(plan), "--data-dir", str(data)], capsys)
+    store = Store(data)
+    demos = store.resolve("tiny-one-demos")
+    shutil.rmtree(demos.path)  # the store lost its demos (a new machine)
+    (data / REFS / "tiny-one-demos").unlink()
+    log = _plan_log(["plan", str(plan), "--data-dir", str(data)], capsys)
+    assert "not needed: demos" in log and log.count("done before") == 2
+    assert not demos.path.exists()  # nothing rebuilt it
+    log = _plan_log(["plan", str(plan), "--set", "frac=0.3", "--data-dir", str(data)], capsys)
+    assert "sub-a: must run again; first demos" in log and "demos: savla import-demos" in log
+    assert store.resolve("tiny-one-sub-a").params["fraction"] == 0.3 and demos.path.is_dir()
+    # a consumer whose recorded input is not the artifact that name now holds runs again
+    sub_b = store.resolve("tiny-one-sub-b")
+    real_inputs = json.loads((sub_b.path / "manifest.json").read_text())
+    fake = dict(real_inputs, inputs={"demos": "0" * 20})  # as if made from other demos
+    (sub_b.path / "manifest.json").write_text(json.dumps(fake))
+    only = ["--only", "demos,sub-b"]  # the demos step is visited, so what it holds is checked
+    log = _plan_log(["plan", str(plan), "--set", "frac=0.3", *only, "--data-dir", str(data)], capsys)
+    assert "sub-b: tiny-one-demos is not the artifact it was made from; rerun" in log
+    (sub_b.path / "manifest.json").write_text(json.dumps(real_inputs))
+
+
+def test_whole_exports_finish_a_plan_in_another_store(tmp_path, official_files, capsys):
+    """--export --export-whole carries a plan's evals (weights, had they been heads) with their records;
+    --import-from puts them into an empty store, where the plan is complete without its demos."""
+    from savla_cli import stats
+    from savla_cli.export import is_whole
+    from savla_cli.plan import expand, load
+    from savla_cli.store import Store
+
+    plan_file = tmp_path / "w.toml"
+    files = " ".join(str(f) for f in official_files)
+    plan_file.write_text(f"""
+[plan]
+name = "w"
+[scales.s]
+k = 1
+[[steps]]
+id = "demos"
+run = "import-demos {files}"
+[[steps]]
+id = "ev"
+run = "eval --head @demos --tasks 0"
+[[steps]]
+id = "fin"
+run = "eval --head @demos --tasks 1"
+""")
+    data, exported, other = tmp_path / "a", tmp_path / "exports", tmp_path / "b"
+    _plan_log(["plan", str(plan_file), "--only", "demos", "--data-dir", str(data)], capsys)
+    store, plan = Store(data), load(plan_file)
+    demos = store.resolve("w-s-demos")
+    state_path = data / "plans" / "w-s" / "state.json"
+    state = json.loads(state_path.read_text())
+    for sid, task in (("ev", 0), ("fin", 1)):  # evals as eval makes them, recorded as run by the plan
+        records = [{"task": task, "angle": 0.0, "seed": 0, "init": i, "success": i < 2} for i in range(4)]
+        art = store.build(
+            "eval",
+            version=1,
+            kind="eval",
+            params={"tasks": [task]},
+            inputs={"head": demos},
+            work=lambda tmp, ctx, r=records: stats.summarize(r),
+            name=f"w-s-{sid}",
+        )
+        argv = expand(plan, plan.step(sid), {"demos": "w-s-demos"})
+        state[sid] = {"argv": argv, "artifact": art.id, "stage": "eval", "seconds": 1.0, "finished": "now"}
+    state_path.write_text(json.dumps(state))
+    assert "--export-whole: exports into the --export folder" in _cli_error(
+        ["plan", str(plan_file), "--export-whole", "--data-dir", str(data)], capsys
+    )
+    log = _plan_log(
+        ["plan", str(plan_file), "--export", str(exported), "--export-whole", "--data-dir", str(data)], capsys
+    )
+    assert "not needed: demos" in log and log.count("done before") == 2
+    assert is_whole(exported / "w-s-ev") and is_whole(exported / "w-s-fin") and (exported / "plan_state.json").is_file()
+    log = _plan_log(["plan", str(plan_file), "--import-from", str(exported), "--data-dir", str(other)], capsys)
+    assert "--import-from: ev eval/" in log and "imported" in log
+    assert "not needed: demos" in log and log.count("done before") == 2
+    b = Store(other)
+    assert b.resolve("w-s-fin").id == store.resolve("w-s-fin").id and not b.artifacts("import-demos")
+    assert json.loads((other / "plans" / "w-s" / "state.json").read_text())["ev"] == state["ev"]
+    log = _plan_log(["plan", str(plan_file), "--import-from", str(exported), "--data-dir", str(other)], capsys)
+    assert "present" in log  # a second import verifies and keeps what is there
+    assert "not a folder" in _cli_error(
+        ["plan", str(plan_file), "--import-from", str(tmp_path / "none"), "--data-dir", str(other)], capsys
+    )
 
 
 def _fake_eval(store, name: str, successes: int, n: int, checkpoint=None):

@@ -71,6 +71,27 @@ def plan_cmd(
             show_default=False,
         ),
     ] = None,
+    export_whole: Annotated[
+        bool,
+        typer.Option(
+            "--export-whole",
+            help="With --export: export heads, canonicalizers, evals and reports whole (weights, "
+            "checkpoints and videos too, as 'savla export --whole'; a CPU-preset head is about 32 MiB), "
+            "so that --import-from can finish the plan on another machine without rebuilding them. "
+            "Demos, re-renders and features are never exported whole.",
+        ),
+    ] = False,
+    import_from: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--import-from",
+            help="Before running, import this plan's whole exports from a folder written by --export "
+            "--export-whole (e.g. a committed one), with their records from its plan_state.json; a "
+            "step done there is then done here, and what only it needed (its demos, features) is not "
+            "rebuilt. A name the store already gives another artifact is kept. Default: nothing imported.",
+            show_default=False,
+        ),
+    ] = None,
     data_dir: DataDir = None,
 ) -> None:
     """Run a whole experiment from a plan file: every stage command, only what is missing, then the report."""
@@ -123,7 +144,17 @@ def plan_cmd(
         return
     store = get_store(data_dir)
     wanted = {x.strip() for x in only.split(",") if x.strip()} if only else None
-    runner = Runner(plan, store, jobs=jobs, past_gate=past_gate, only=wanted, log=ui.log, export_dir=export)
+    runner = Runner(
+        plan,
+        store,
+        jobs=jobs,
+        past_gate=past_gate,
+        only=wanted,
+        log=ui.log,
+        export_dir=export,
+        export_whole=export_whole,
+        import_from=import_from,
+    )
     complete = runner.run()
     out.print(
         f"plan {plan.prefix}: {'complete' if complete else 'stopped'}; steps, artifacts and seconds in "

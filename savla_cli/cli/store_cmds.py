@@ -1,5 +1,5 @@
-"""CLI for the artifact store itself: `ls`, `show`, `verify`, `gc`, and `export` / `compare` of the
-small results a commit keeps."""
+"""CLI for the artifact store itself: `ls`, `show`, `verify`, `gc`, `export` / `compare` of the
+small results a commit keeps, and `import` of whole exports."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from savla_cli import provenance
 from savla_cli.cli.app import STORE, DataDir, app, get_store, out, warn
 from savla_cli.cli.store_view import describe
 from savla_cli.errors import UserError
+from savla_cli.export import WHOLE_MAX_BYTES
 from savla_cli.store import MIN_PREFIX
 
 Ref = Annotated[
@@ -210,12 +211,23 @@ def export_cmd(
     strip_prefix: Annotated[
         str, typer.Option("--strip-prefix", help="Drop this prefix from the sub-folders' names, e.g. 'spatial-full-'.")
     ] = "",
+    whole: Annotated[
+        bool,
+        typer.Option(
+            "--whole",
+            help="Copy every file of the artifact (weights, checkpoints, videos), each checked against "
+            "its manifest's sha256, so that 'savla import' can put the same artifact into another store. "
+            f"For heads, canonicalizers, evals and reports of at most {WHOLE_MAX_BYTES >> 20} MiB; demos, "
+            "re-renders and features are refused (they are rebuilt, not carried).",
+        ),
+    ] = False,
     data_dir: DataDir = None,
 ) -> None:
     """Copy artifacts' small results into a folder to commit: ARTIFACT (stage/id), manifest.json
     (parameters, inputs, software, every file's hash), metrics.json and the top-level JSON, JSONL,
     markdown, CSV and PNG files of at most 4 MiB (episodes, curves, reports). Weights and HDF5 stay
-    in the store. 'savla compare' checks a rebuilt store against such a folder."""
+    in the store unless --whole is given. 'savla compare' checks a rebuilt store against such a
+    folder."""
     from savla_cli import export as ex
 
     store = get_store(data_dir)
@@ -225,8 +237,57 @@ def export_cmd(
         folder = ref if ref in names else (names[0] if names else art.id)
         if strip_prefix and folder.startswith(strip_prefix) and folder != strip_prefix:
             folder = folder[len(strip_prefix) :]
-        written = ex.export(art, to / folder)
+        written = ex.export(art, to / folder, whole=whole)
         out.print(f"{art.stage} {art.id[:12]} -> {to / folder} ({len(written)} files)", highlight=False, soft_wrap=True)
+
+
+@app.command("import", rich_help_panel=STORE)
+def import_cmd(
+    exports: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Whole export folders (made by 'savla export --whole' or 'savla plan --export-whole'), or "
+            "folders of them (one level down: their folders that are not whole are skipped and listed).",
+            show_default=False,
+        ),
+    ],
+    name: Annotated[
+        Optional[str],
+        typer.Option(
+            "--name",
+            help="Name for the imported artifact (one export folder only). Default: the export folder's name.",
+            show_default=False,
+        ),
+    ] = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Put exported artifacts into the store as they were made: every file is checked against the
+    export's manifest (sha256) before anything is written, the artifact keeps its id, and the name is
+    set. An artifact the store already holds is verified and kept. Its inputs (the demos and features
+    a head was trained on) need not be in the store: eval runs a head without them."""
+    from savla_cli import export as ex
+
+    store = get_store(data_dir)
+    direct = [p for p in exports if (p / ex.ID_FILE).is_file()]
+    folders = ex.export_folders(exports)
+    whole = [f for f in folders if f in direct or ex.is_whole(f)]
+    skipped = [f for f in folders if f not in whole]
+    if name is not None and len(whole) != 1:
+        raise UserError(f"--name: names one artifact, but {len(whole)} export folders were given")
+    if not whole:
+        raise UserError(
+            f"EXPORT: none of the {len(folders)} export folders is whole (weights included); "
+            f"export them with 'savla export --whole'"
+        )
+    for f in whole:
+        art, status = ex.import_whole(store, f, name=name)
+        out.print(
+            f"{art.stage} {art.id[:12]} {status} as {name or f.name} ({len(art.manifest.get('files', []))} files)",
+            highlight=False,
+            soft_wrap=True,
+        )
+    if skipped:
+        warn(f"not whole, not imported ({len(skipped)}): " + ", ".join(f.name for f in skipped))
 
 
 @app.command("compare", rich_help_panel=STORE)
