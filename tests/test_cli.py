@@ -41,7 +41,7 @@ def test_help_lists_stages_in_pipeline_order_then_store(capsys):
     ]
     present = [n for n in pipeline if n in names]
     assert present == [n for n in names if n in pipeline]  # registered in pipeline order
-    assert names[-6:] == ["ls", "show", "verify", "gc", "export", "compare"]
+    assert names[-7:] == ["ls", "show", "verify", "gc", "export", "import", "compare"]
     for n in names:
         assert n in text
 
