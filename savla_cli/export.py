@@ -33,6 +33,7 @@ ID_FILE = "ARTIFACT"  # one line, "<stage>/<id>"
 EPISODES = "episodes.jsonl"
 SUFFIXES = (".json", ".jsonl", ".md", ".png", ".csv", ".txt")  # what a reader opens; never weights or HDF5
 MAX_BYTES = 4 << 20  # one file; an export is committed to git
+INPUTS_DIR = "inputs"  # a whole export's <id>.json: the manifests of what its artifact was made from
 WHOLE_MAX_BYTES = 128 << 20  # one whole artifact (a CPU-preset head with its checkpoints: ~32 MiB)
 DATA_KINDS = ("demos", "features", "rerender")  # rebuilt by their plan, never exported whole
 
@@ -88,9 +89,18 @@ def whole_refusal(art: Artifact, max_bytes: int = WHOLE_MAX_BYTES) -> str | None
     return None
 
 
-def export(art: Artifact, dest: Path, *, whole: bool = False, max_bytes: int = WHOLE_MAX_BYTES) -> list[str]:
+def export(
+    art: Artifact,
+    dest: Path,
+    *,
+    whole: bool = False,
+    max_bytes: int = WHOLE_MAX_BYTES,
+    store: Store | None = None,
+) -> list[str]:
     """Write `art`'s export folder at `dest` (replacing an older one); returns the file names.
-    `whole`: every file of the artifact, checked against its manifest's hashes as it is copied."""
+    `whole`: every file of the artifact, checked against its manifest's hashes as it is copied, and
+    under `inputs/` the manifests of what it was made from that `store` can look up (the features
+    and demos of a head: what eval and report read of them, without their data)."""
     if whole:
         why = whole_refusal(art, max_bytes)
         if why:
@@ -103,9 +113,13 @@ def export(art: Artifact, dest: Path, *, whole: bool = False, max_bytes: int = W
     else:
         listed = []
         names = [p.name for p in exported_files(art)]
+    chain = store.provenance_chain(art) if whole and store is not None else []
 
     def fill(tmp: Path) -> None:
         (tmp / ID_FILE).write_text(f"{art.stage}/{art.id}\n")
+        for m in chain:
+            (tmp / INPUTS_DIR).mkdir(exist_ok=True)
+            (tmp / INPUTS_DIR / f"{m['id']}.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
         for n in names:
             (tmp / n).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(art.path / n, tmp / n)
@@ -121,7 +135,7 @@ def export(art: Artifact, dest: Path, *, whole: bool = False, max_bytes: int = W
         _atomic_folder(dest, fill)
     except OSError as e:
         raise UserError(f"--to: cannot write {dest} ({e.strerror or e}); choose a writable folder") from None
-    return [ID_FILE, *names]
+    return [ID_FILE, *names, *(f"{INPUTS_DIR}/{m['id']}.json" for m in chain)]
 
 
 def read_id(folder: Path) -> tuple[str, str]:
@@ -155,7 +169,8 @@ def is_whole(folder: Path) -> bool:
 
 def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tuple[Artifact, str]:
     """Put a whole export's artifact into `store` under `name` (default: the folder's name), every
-    file checked against the manifest's sha256 first; returns (artifact, "imported" | "present").
+    file checked against the manifest's sha256 first, and keep the manifests of its inputs (`inputs/`,
+    `Store.record_provenance`); returns (artifact, "imported" | "present").
     The store's other artifacts are never touched; an existing copy of the same id is kept, once
     verified intact."""
     stage, aid = read_id(folder)
@@ -218,6 +233,9 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
         art = store.get(aid)
         status = "imported"
     store.set_ref(name, art)
+    inputs = folder / INPUTS_DIR
+    for p in sorted(inputs.glob("*.json")) if inputs.is_dir() else []:
+        store.record_provenance(_load_json(p))
     return art, status
 
 

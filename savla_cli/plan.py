@@ -316,7 +316,7 @@ class Runner:
 
         whole = self.export_whole and not whole_refusal(art)
         try:
-            export(art, self.export_dir / name, whole=whole)
+            export(art, self.export_dir / name, whole=whole, store=self.store)
             write_json_atomic(self.export_dir / "plan_state.json", self.state)
         except (UserError, OSError) as e:
             self.log(f"--export: {name} not exported ({e}); the step itself is done")

@@ -8,6 +8,8 @@ Layout under the store root (`data/` by default, `--data-dir` or `SAVLA_DATA` to
     <stage>/.lock-<id>           the lock two builders of one id share
     <stage>/.old-<id>-<pid>      the copy a --force build swaps out (gone once the swap is done)
     refs/<name>                  a name given with --name, pointing at an id
+    provenance/<id>.json         the manifest of an artifact the store does not hold: an input of an
+                                 imported one (`savla import`), read by `lookup` for what made it
 
 An id is a hash of the stage name, its format version, the canonical JSON of its parameters
 and the ids of its input artifacts, so equal work gets an equal id and a rerun is a cache hit;
@@ -47,7 +49,8 @@ MIN_PREFIX = 6  # hex characters an id prefix needs (a name always resolves firs
 MANIFEST = "manifest.json"
 METRICS = "metrics.json"
 REFS = "refs"
-_SKIP_DIRS = {REFS}
+PROVENANCE = "provenance"
+_SKIP_DIRS = {REFS, PROVENANCE}
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
 _OLD_NAME = re.compile(rf"^\.old-([0-9a-f]{{{ID_LEN}}})-\d+$")
 _ID = re.compile(rf"^[0-9a-f]{{{ID_LEN}}}$")
@@ -360,6 +363,60 @@ class Store:
             f"artifact {artifact_id_} is missing from the store {self.root}; "
             f"rebuild it or point --data-dir at the store that has it"
         )
+
+    def lookup(self, artifact_id_: str) -> Artifact:
+        """The artifact with this id, or, where the store holds only its manifest (the input of an
+        imported artifact, `record_provenance`), that manifest as an Artifact without files (`path`
+        is the manifest's own file): for what made it (stage, params, inputs), never for its data."""
+        if not _ID.match(artifact_id_ or ""):
+            raise UserError(f"artifact id '{artifact_id_}' is not a {ID_LEN}-hex id")
+        try:
+            return self.get(artifact_id_)
+        except UserError:
+            p = self.root / PROVENANCE / f"{artifact_id_}.json"
+            if not p.is_file():
+                raise
+        try:
+            m = _check_manifest(_read_json(p))
+        except _Corrupt as e:
+            raise UserError(f"{p} {e}: remove it and import again") from None
+        return Artifact(stage=str(m.get("stage")), id=artifact_id_, path=p, manifest=m)
+
+    def record_provenance(self, manifest: dict) -> bool:
+        """Keep the manifest of an artifact the store does not hold (see `lookup`); False where the
+        store holds the artifact itself or the manifest was kept already."""
+        try:
+            m = _check_manifest(manifest)
+        except _Corrupt as e:
+            raise UserError(f"a provenance manifest {e}; export it again") from None
+        aid = m.get("id")
+        if not isinstance(aid, str) or not _ID.match(aid) or not isinstance(m.get("stage"), str):
+            raise UserError(f"a provenance manifest without a valid id and stage ({aid!r}); export it again")
+        p = self.root / PROVENANCE / f"{aid}.json"
+        if p.is_file() or (self.root / m["stage"] / aid / MANIFEST).is_file():
+            return False
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(p, m)
+        except OSError as e:
+            raise self._write_error(e) from None
+        return True
+
+    def provenance_chain(self, art: Artifact) -> list[dict]:
+        """The manifests of every input of `art`, and of theirs, that the store can look up."""
+        out, seen, todo = [], set(), list(art.inputs.values())
+        while todo:
+            aid = todo.pop()
+            if aid in seen:
+                continue
+            seen.add(aid)
+            try:
+                a = self.lookup(aid)
+            except UserError:
+                continue
+            out.append(a.manifest)
+            todo += list(a.inputs.values())
+        return out
 
     def resolve(self, ref: str, *, kind: str | tuple[str, ...] | None = None, flag: str = "REF") -> Artifact:
         """An artifact by name, full id or unambiguous id prefix of at least `MIN_PREFIX` hex

@@ -323,7 +323,7 @@ def training_frontend(store: Store, head: Artifact, meta: dict) -> dict:
     feats = None
     if feats_id:
         try:
-            feats = store.get(feats_id)
+            feats = store.lookup(feats_id)  # its manifest is enough: an imported head's features
         except UserError:
             feats = None
     if feats is not None:

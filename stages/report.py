@@ -145,7 +145,7 @@ def provenance(store: Store, ev: Artifact) -> dict:
         }
     feats_id = head.inputs.get("features")
     if feats_id:
-        feats = store.get(feats_id)
+        feats = store.lookup(feats_id)  # an imported head's features: their manifest, kept on import
         fp = feats.params
         if fp.get("augment_warped"):
             info["augmentation"] = "warped"
@@ -160,7 +160,7 @@ def provenance(store: Store, ev: Artifact) -> dict:
             info["recipe"] = (info["recipe"] or "") + ("+" if info["recipe"] else "") + "canonical-frame"
         demos_id = feats.inputs.get("demos")
         while demos_id:
-            demos = store.get(demos_id)
+            demos = store.lookup(demos_id)
             if demos.stage == "subset":
                 info["fraction"] *= float(demos.params["fraction"])
                 demos_id = demos.inputs.get("demos")

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from evalkit import TINY_EVAL_FLAGS, kit_in, records_of, run_cli
+from evalkit import TINY_EVAL_FLAGS, fake_eval, kit_in, records_of, run_cli
 from savla_cli.errors import UserError
 from savla_cli.frontend import relation
 from savla_cli import provenance
@@ -405,7 +405,21 @@ def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsy
     third = Store(tmp_path / "third")
     err = one_line_error(["import", str(damaged)], third, capsys)
     assert "head.safetensors: its size or sha256 differs" in err and not (third.root / "fit-head").exists()
-    # the imported head without its features: the same front end, the same episode
+    # the imported head without its features: their manifests came along (inputs/), so eval and
+    # report read the same provenance; the same front end, the same episode
+    feats, demos = k["feats-a"], store.get(k["feats-a"].inputs["demos"])
+    assert (out / "savla-a" / "inputs" / f"{feats.id}.json").is_file()
+    assert other.lookup(feats.id).params == feats.params and other.lookup(demos.id).stage == demos.stage
+    assert not other.artifacts("cache-features") and not list(other.artifacts("import-demos"))
+    meta = json.loads((head.path / "head.json").read_text())
+    assert evaluate.training_frontend(other, head, meta) == evaluate.training_frontend(store, k["savla-a"], meta)
+    for s in (store, other):
+        fake_eval(s, s.resolve("savla-a"), canon_mode="learned", canon=s.resolve("canon-a"), name="ev-whole")
+        code, text, err = run_cli(["report", "ev-whole", "--name", "rep-whole", "--data-dir", str(s.root)], capsys)
+        assert code == 0, err
+    reports = [s.resolve("rep-whole") for s in (store, other)]
+    assert reports[0].id == reports[1].id  # the same inputs, the same report: nothing read differs
+    assert (reports[0].path / "report.md").read_text() == (reports[1].path / "report.md").read_text()
     p = evaluate.prepare(
         other, head, suite="libero_spatial", tasks=[0], rotations=[0.0], episodes_per_angle=1, n_exec=4
     )

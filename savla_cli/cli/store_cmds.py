@@ -237,7 +237,7 @@ def export_cmd(
         folder = ref if ref in names else (names[0] if names else art.id)
         if strip_prefix and folder.startswith(strip_prefix) and folder != strip_prefix:
             folder = folder[len(strip_prefix) :]
-        written = ex.export(art, to / folder, whole=whole)
+        written = ex.export(art, to / folder, whole=whole, store=store)
         out.print(f"{art.stage} {art.id[:12]} -> {to / folder} ({len(written)} files)", highlight=False, soft_wrap=True)
 
 
