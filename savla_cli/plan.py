@@ -369,6 +369,18 @@ class Runner:
         """Run every step (or those in `only` and what they need); True when all finished."""
         wanted = self._wanted()
         pending = [s for s in self.plan.steps if s.id in wanted]
+        for s in self.plan.steps:  # what was not needed still appears, with what it cost when built
+            rec = self.state.get(s.id)
+            if s.id in self.pruned and rec:
+                self.summary.append(
+                    {
+                        "step": s.id,
+                        "artifact": f"{rec.get('stage')}/{rec.get('artifact')}",
+                        "seconds": rec.get("seconds"),
+                        "skipped": True,
+                        "not_needed": True,
+                    }
+                )
         running: dict[str, tuple[subprocess.Popen, list[str], float, object]] = {}
         finished: set[str] = set()
         stopped = False

@@ -157,6 +157,9 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
     log = _plan_log(["plan", str(plan), "--data-dir", str(data)], capsys)
     assert "not needed: demos" in log and log.count("done before") == 2
     assert not demos.path.exists()  # nothing rebuilt it
+    summary = json.loads((data / "plans" / "tiny-one" / "summary.json").read_text())["steps"]
+    assert [r["step"] for r in summary] == ["demos", "sub-a", "sub-b"] and summary[0]["not_needed"]
+    assert summary[0]["artifact"] == f"import-demos/{demos.id}" and summary[0]["seconds"] > 0
     log = _plan_log(["plan", str(plan), "--set", "frac=0.3", "--data-dir", str(data)], capsys)
     assert "sub-a: must run again; first demos" in log and "demos: savla import-demos" in log
     assert store.resolve("tiny-one-sub-a").params["fraction"] == 0.3 and demos.path.is_dir()
