@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from savla_cli.errors import UserError
-from savla_cli.store import MANIFEST, METRICS, Artifact, Store, sha256_file, swap_in_folder
+from savla_cli.store import MANIFEST, METRICS, Artifact, Store, check_manifest, sha256_file, swap_in_folder
 
 ID_FILE = "ARTIFACT"  # one line, "<stage>/<id>"
 EPISODES = "episodes.jsonl"
@@ -153,11 +153,8 @@ def whole_files(folder: Path) -> tuple[dict, list[str]] | None:
     """(manifest, missing paths) of an export folder; None where it holds no manifest."""
     if not (folder / MANIFEST).is_file():
         return None
-    m = _load_json(folder / MANIFEST)
-    files = m.get("files") if isinstance(m, dict) else None
-    if not isinstance(files, list):
-        raise UserError(f"{folder / MANIFEST}: no file list; not a manifest written by savla")
-    missing = [f["path"] for f in files if not (folder / f["path"]).is_file()]
+    m = check_manifest(_load_json(folder / MANIFEST), str(folder / MANIFEST))  # no path leaves the folder
+    missing = [f["path"] for f in m["files"] if not (folder / f["path"]).is_file()]
     return m, missing
 
 

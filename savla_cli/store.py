@@ -89,6 +89,15 @@ def _read_json(path: Path) -> Any:
         raise _Corrupt(f"cannot be read ({e.strerror or e})") from None
 
 
+def check_manifest(m: Any, where: str) -> dict:
+    """`m` as a manifest (a JSON object with params, inputs and a file list whose paths stay inside
+    the artifact's folder), or a one-line UserError naming `where`."""
+    try:
+        return _check_manifest(m)
+    except _Corrupt as e:
+        raise UserError(f"{where} {e}; not a manifest written by savla") from None
+
+
 def _check_manifest(m: Any) -> dict:
     if not isinstance(m, dict):
         raise _Corrupt("is not a JSON object")

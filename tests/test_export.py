@@ -5,6 +5,7 @@ record by record, every file's hash)."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -118,3 +119,38 @@ def test_bad_input_is_one_line_exit_2(tmp_path, capsys, args, message):
     code, _, err = run_cli([*args, "--data-dir", str(tmp_path / "d")], capsys)
     assert code == 2 and message.replace("{tmp}", str(tmp_path)) in err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_import_takes_whole_exports_only_and_never_writes_outside_the_store(tmp_path, capsys):
+    """A small export is not an artifact: import refuses it; a whole one round-trips; a manifest
+    whose file path leaves the folder, or an ARTIFACT line that is not the manifest's, is refused
+    before anything is written."""
+    rec = [{"task": 0, "angle": 0.0, "seed": 0, "init": 0, "success": True}]
+    art = _eval_like(tmp_path / "one", rec, seconds=1.0)
+    small, whole = tmp_path / "small", tmp_path / "whole"
+    ok_cli(["export", "ev", "--to", str(small), "--data-dir", str(tmp_path / "one")], capsys)
+    ok_cli(["export", "ev", "--whole", "--to", str(whole), "--data-dir", str(tmp_path / "one")], capsys)
+    assert (whole / "ev" / "weights.bin").is_file() and not (small / "ev" / "weights.bin").exists()
+
+    def refused(folder, message):
+        code, _, err = run_cli(["import", str(folder), "--data-dir", str(tmp_path / "two")], capsys)
+        assert code == 2 and message in err, err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+        assert not (tmp_path / "two" / "eval").exists()
+
+    refused(small / "ev", "not a whole export (1 of the artifact's")
+    refused(small, "none of the 1 export folders is whole")
+    evil = tmp_path / "evil" / "ev"
+    shutil.copytree(whole / "ev", evil)
+    m = json.loads((evil / "manifest.json").read_text())
+    m["files"][0]["path"] = "../../outside.bin"
+    (evil / "manifest.json").write_text(json.dumps(m))
+    refused(evil, "has a malformed 'files' entry")
+    (evil / "manifest.json").write_text((whole / "ev" / "manifest.json").read_text())
+    (evil / "ARTIFACT").write_text("eval/" + "0" * 20 + "\n")
+    refused(evil, "but manifest.json says eval/")
+    out = ok_cli(["import", str(whole), "--data-dir", str(tmp_path / "two")], capsys)
+    assert f"eval {art.id[:12]} imported as ev" in out
+    two = Store(tmp_path / "two")
+    assert two.resolve("ev").id == art.id and two.verify(two.resolve("ev")) == []
+    assert "present" in ok_cli(["import", str(whole / "ev"), "--data-dir", str(tmp_path / "two")], capsys)
