@@ -164,47 +164,62 @@ def is_whole(folder: Path) -> bool:
     return found is not None and not found[1]
 
 
-def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tuple[Artifact, str]:
-    """Put a whole export's artifact into `store` under `name` (default: the folder's name), every
-    file checked against the manifest's sha256 first, and keep the manifests of its inputs (`inputs/`,
-    `Store.record_provenance`); returns (artifact, "imported" | "present").
-    The store's other artifacts are never touched; an existing copy of the same id is kept, once
-    verified intact."""
-    stage, aid = read_id(folder)
-    found = whole_files(folder)
-    if found is None:
-        raise UserError(f"{folder}: no {MANIFEST}; only a whole export ('savla export --whole') can be imported")
-    m, missing = found
+_STAGE_NAME = re.compile(r"^[a-z][a-z0-9-]*$")
+_NOT_STAGES = ("refs", "provenance", "plans")  # the store's own folders
+
+
+def _check_identity(folder: Path, stage: str, aid: str, m: dict) -> None:
+    """The export's ARTIFACT line names a stage folder and an id the store can hold, and is the
+    manifest's own: nothing an import writes can land outside `<store>/<stage>/<id>`."""
+    if not _STAGE_NAME.match(stage) or stage in _NOT_STAGES or not re.fullmatch(r"[0-9a-f]{20}", aid):
+        raise UserError(f"{folder / ID_FILE}: '{stage}/{aid}' is not a stage and an artifact id; export it again")
     if m.get("id") != aid or m.get("stage") != stage:
         raise UserError(
             f"{folder}: {ID_FILE} says {stage}/{aid} but {MANIFEST} says {m.get('stage')}/{m.get('id')}; "
             f"export it again"
         )
+
+
+def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tuple[Artifact, str]:
+    """Put a whole export's artifact into `store` under `name` (default: the folder's name), and keep
+    the manifests of its inputs (`inputs/`, `Store.record_provenance`); returns (artifact,
+    "imported" | "present"). The files are checked against the manifest's sizes and sha256, copied
+    into the store's temporary folder for that id and checked there again before the folder is
+    renamed into place;
+    an existing copy of the same id is kept once verified intact; the store's other artifacts are
+    never touched. Nothing is written, the name included, unless every check passes."""
+    stage, aid = read_id(folder)
+    found = whole_files(folder)
+    if found is None:
+        raise UserError(f"{folder}: no {MANIFEST}; only a whole export ('savla export --whole') can be imported")
+    m, missing = found
+    _check_identity(folder, stage, aid, m)
     if missing:
         raise UserError(
             f"{folder}: not a whole export ({len(missing)} of the artifact's {len(m['files'])} files missing, "
             f"e.g. {missing[0]}); export it with 'savla export --whole' from a store that holds it"
         )
-    for f in m["files"]:
-        p = folder / f["path"]
-        if p.stat().st_size != f["size"] or sha256_file(p) != f["sha256"]:
-            raise UserError(
-                f"{p}: its size or sha256 differs from {MANIFEST}'s; the export is damaged, export it again"
-            )
     name = name or folder.name
     store.check_name(name)
+    inputs_dir = folder / INPUTS_DIR
+    provenance = [
+        check_manifest(_load_json(p), str(p))
+        for p in (sorted(inputs_dir.glob("*.json")) if inputs_dir.is_dir() else [])
+    ]
+
+    def damaged(path: Path) -> UserError:
+        return UserError(
+            f"{path}: its size or sha256 differs from {MANIFEST}'s; the export is damaged, export it again"
+        )
+
+    for f in m["files"]:  # the export is checked before the store is touched, the copies again below
+        p = folder / f["path"]
+        if p.stat().st_size != f["size"] or sha256_file(p) != f["sha256"]:
+            raise damaged(p)
     sdir = store.root / stage
     final = sdir / aid
-    if (final / MANIFEST).is_file():
-        art = store.get(aid)
-        problems = store.verify(art)
-        if problems:
-            raise UserError(
-                f"{final}: the store's copy of {stage}/{aid[:12]} is damaged ({problems[0]}); remove it "
-                f"(savla gc --broken) and import again"
-            )
-        status = "present"
-    else:
+    status = "present"
+    if not (final / MANIFEST).is_file():
         try:
             sdir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -212,27 +227,38 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
         with store.build_lock(stage, aid) as idle:
             if not idle:
                 raise UserError(f"{stage}/{aid[:12]} is being built in {store.root} right now; import it later")
-            tmp = sdir / f".tmp-{aid}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            try:
-                tmp.mkdir()
-                for n in [MANIFEST, *(f["path"] for f in m["files"])]:
-                    (tmp / n).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(folder / n, tmp / n)
-                os.replace(tmp, final)
-            except OSError as e:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-        art = store.get(aid)
-        status = "imported"
+            if not (final / MANIFEST).is_file():  # a build may have finished it meanwhile
+                tmp = sdir / f".tmp-{aid}"  # an interrupted build of this id: the finished one supersedes it
+                if tmp.exists():
+                    shutil.rmtree(tmp)
+                try:
+                    tmp.mkdir()
+                    for f in m["files"]:
+                        (tmp / f["path"]).parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copy2(folder / f["path"], tmp / f["path"])
+                        q = tmp / f["path"]
+                        if q.stat().st_size != f["size"] or sha256_file(q) != f["sha256"]:
+                            raise damaged(folder / f["path"])
+                    shutil.copy2(folder / MANIFEST, tmp / MANIFEST)  # last: a folder with a manifest is whole
+                    os.replace(tmp, final)
+                    status = "imported"
+                except OSError as e:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+                except BaseException:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    raise
+    art = store.get(aid)
+    if status == "present":
+        problems = store.verify(art)
+        if problems:
+            raise UserError(
+                f"{final}: the store's copy of {stage}/{aid[:12]} is damaged ({problems[0]}); remove it "
+                f"(savla gc --broken) and import again"
+            )
+    for pm in provenance:
+        store.record_provenance(pm)
     store.set_ref(name, art)
-    inputs = folder / INPUTS_DIR
-    for p in sorted(inputs.glob("*.json")) if inputs.is_dir() else []:
-        store.record_provenance(_load_json(p))
     return art, status
 
 

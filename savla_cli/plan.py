@@ -239,6 +239,9 @@ class Runner:
         except (OSError, json.JSONDecodeError) as e:
             raise UserError(f"--import-from: {records_path} cannot be read ({e}); export the plan again") from None
         done = []
+        copied = [sid for sid, rec in records.items() if sid not in self.state and isinstance(rec, dict)]
+        for sid in copied:  # the other steps' records: what the imported ones came from, to check
+            self.state[sid] = records[sid]  # their commands against the plan's (`_unchanged`)
         for step in self.plan.steps:
             sub = folder / self.plan.artifact_name(step.id)
             rec = records.get(step.id)
@@ -259,10 +262,10 @@ class Runner:
             self.state[step.id] = rec
             done.append(step.id)
             self.log(f"--import-from: {step.id} {stage}/{aid[:12]} {status}")
-        if done:
+        if done or copied:
             self.folder.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.state_path, self.state)
-        else:
+        if not done:
             self.log(f"--import-from: no whole export of this plan's steps in {folder}")
         return done
 
@@ -369,18 +372,7 @@ class Runner:
         """Run every step (or those in `only` and what they need); True when all finished."""
         wanted = self._wanted()
         pending = [s for s in self.plan.steps if s.id in wanted]
-        for s in self.plan.steps:  # what was not needed still appears, with what it cost when built
-            rec = self.state.get(s.id)
-            if s.id in self.pruned and rec:
-                self.summary.append(
-                    {
-                        "step": s.id,
-                        "artifact": f"{rec.get('stage')}/{rec.get('artifact')}",
-                        "seconds": rec.get("seconds"),
-                        "skipped": True,
-                        "not_needed": True,
-                    }
-                )
+
         running: dict[str, tuple[subprocess.Popen, list[str], float, object]] = {}
         finished: set[str] = set()
         stopped = False
@@ -471,6 +463,18 @@ class Runner:
                 _signal_group(proc, signal.SIGKILL)  # what is left of the group: workers that outlived it
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
+        not_needed = [  # what was left out still appears, first, with what it cost when built
+            {
+                "step": s.id,
+                "artifact": f"{self.state[s.id].get('stage')}/{self.state[s.id].get('artifact')}",
+                "seconds": self.state[s.id].get("seconds"),
+                "skipped": True,
+                "not_needed": True,
+            }
+            for s in self.plan.steps
+            if s.id in self.pruned and s.id in self.state
+        ]
+        self.summary[:0] = not_needed
         write_json_atomic(
             self.folder / "summary.json",
             {"plan": str(self.plan.path), "scale": self.plan.scale, "knobs": self.plan.knobs, "steps": self.summary},
@@ -491,6 +495,7 @@ class Runner:
             named = {d for s in self.plan.steps for d in s.deps}
             roots = [s.id for s in self.plan.steps if s.id not in named]
         self._want: set[str] = set()
+        self._same: dict[str, bool] = {}
         self._visit(roots)
         if self.pruned:
             self.log(
@@ -510,15 +515,40 @@ class Runner:
             self.pruned.discard(sid)
             added.add(sid)
             step = self.plan.step(sid)
-            recorded = self._recorded(step)
+            made_from = None
+            if self._recorded(step):
+                made_from = set(self.store.resolve(self.plan.artifact_name(sid)).inputs.values())
             for d in step.deps:
-                if recorded and self.plan.step(d).kind == "run":
-                    if d not in self._want:
-                        self.pruned.add(d)
-                        self.values[d] = self.plan.artifact_name(d)  # what a run step stands for
+                if made_from is not None and d not in self._want and self._unchanged(d, made_from):
+                    self.pruned.add(d)
+                    self.values[d] = self.plan.artifact_name(d)  # what a run step stands for
                 else:
                     todo.append(d)
         return added
+
+    def _unchanged(self, sid: str, made_into: set[str] | None) -> bool:
+        """A run step may be left out for a consumer that finished before when its record is the
+        consumer's input (`made_into`: the ids its artifact was made from) and, all the way up, each
+        step's recorded command is what the plan expands to now: a knob changed upstream (more demos,
+        more training steps) brings the chain back. A step that names a choose or gate step is never
+        left out (their values are known only once they have run)."""
+        step = self.plan.step(sid)
+        rec = self.state.get(sid)
+        if step.kind != "run" or not rec or (made_into is not None and rec.get("artifact") not in made_into):
+            return False
+        if sid not in self._same:
+            same = all(self.plan.step(d).kind == "run" for d in step.deps)
+            same = same and rec.get("argv") == expand(
+                self.plan, step, {d: self.plan.artifact_name(d) for d in step.deps}
+            )
+            if same and step.deps:
+                try:  # what it was made from: its artifact, or the manifest an import kept
+                    inputs = set(self.store.lookup(rec["artifact"]).inputs.values())
+                except (UserError, KeyError, TypeError):
+                    inputs = None  # neither here: the commands alone are compared upstream
+                same = all(self._unchanged(d, inputs) for d in step.deps)
+            self._same[sid] = same
+        return self._same[sid]
 
     def _unprune(self, step: Step) -> set[str]:
         """`step` has to run after all: bring back the pruned steps it needs (and what they need)."""

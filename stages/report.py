@@ -114,13 +114,16 @@ def eval_step(head: Artifact, ev: Artifact) -> int | None:
     if ev.params.get("checkpoint") is not None:
         return int(ev.params["checkpoint"])
     meta = head.path / "head.json"
-    step = json.loads(meta.read_text()).get("step") if meta.is_file() else None
+    if meta.is_file():
+        step = json.loads(meta.read_text()).get("step")
+    else:  # a head the store knows only by its manifest (an imported eval's): its training steps
+        step = (head.params.get("train") or {}).get("steps")
     return int(step) if step is not None else None
 
 
 def provenance(store: Store, ev: Artifact) -> dict:
     """What made an eval: head kind, canon mode, features recipe, demo fraction, suite."""
-    head = store.get(ev.inputs["head"])
+    head = store.lookup(ev.inputs["head"])  # an imported eval's head may be known by its manifest only
     hp = head.params
     info = {
         "head": hp.get("head"),

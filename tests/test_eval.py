@@ -417,9 +417,18 @@ def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsy
         fake_eval(s, s.resolve("savla-a"), canon_mode="learned", canon=s.resolve("canon-a"), name="ev-whole")
         code, text, err = run_cli(["report", "ev-whole", "--name", "rep-whole", "--data-dir", str(s.root)], capsys)
         assert code == 0, err
-    reports = [s.resolve("rep-whole") for s in (store, other)]
-    assert reports[0].id == reports[1].id  # the same inputs, the same report: nothing read differs
-    assert (reports[0].path / "report.md").read_text() == (reports[1].path / "report.md").read_text()
+    # an eval imported alone: its head, canonicalizer and features known only by their manifests
+    code, _, err = run_cli(["export", "ev-whole", "--whole", "--to", str(out), "--data-dir", str(store.root)], capsys)
+    assert code == 0, err
+    alone = Store(tmp_path / "alone")
+    code, _, err = run_cli(["import", str(out / "ev-whole"), "--data-dir", str(alone.root)], capsys)
+    assert code == 0, err
+    assert not alone.artifacts("fit-head") and alone.lookup(head.id).params == head.params
+    code, _, err = run_cli(["report", "ev-whole", "--name", "rep-whole", "--data-dir", str(alone.root)], capsys)
+    assert code == 0, err
+    reports = [s.resolve("rep-whole") for s in (store, other, alone)]
+    assert len({r.id for r in reports}) == 1  # the same inputs, the same report: nothing read differs
+    assert len({(r.path / "report.md").read_text() for r in reports}) == 1
     p = evaluate.prepare(
         other, head, suite="libero_spatial", tasks=[0], rotations=[0.0], episodes_per_angle=1, n_exec=4
     )

@@ -149,6 +149,12 @@ def test_import_takes_whole_exports_only_and_never_writes_outside_the_store(tmp_
     (evil / "manifest.json").write_text((whole / "ev" / "manifest.json").read_text())
     (evil / "ARTIFACT").write_text("eval/" + "0" * 20 + "\n")
     refused(evil, "but manifest.json says eval/")
+    good = json.loads((whole / "ev" / "manifest.json").read_text())
+    for stage, aid in (("..", "escaped"), ("refs", art.id), ("eval", "../x")):  # agreeing, but not a store path
+        (evil / "ARTIFACT").write_text(f"{stage}/{aid}\n")
+        (evil / "manifest.json").write_text(json.dumps(dict(good, stage=stage, id=aid)))
+        refused(evil, "is not a stage and an artifact id")
+    assert not (tmp_path / "escaped").exists() and not (tmp_path / "two").exists()
     out = ok_cli(["import", str(whole), "--data-dir", str(tmp_path / "two")], capsys)
     assert f"eval {art.id[:12]} imported as ev" in out
     two = Store(tmp_path / "two")

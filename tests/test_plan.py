@@ -172,6 +172,13 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
     log = _plan_log(["plan", str(plan), "--set", "frac=0.3", *only, "--data-dir", str(data)], capsys)
     assert "sub-b: tiny-one-demos is not the artifact it was made from; rerun" in log
     (sub_b.path / "manifest.json").write_text(json.dumps(real_inputs))
+    # a command changed upstream of finished steps (as a knob would change it) is run, not left out
+    state_path = data / "plans" / "tiny-one" / "state.json"
+    state = json.loads(state_path.read_text())
+    state["demos"]["argv"] = [*state["demos"]["argv"], "--old-flag"]
+    state_path.write_text(json.dumps(state))
+    log = _plan_log(["plan", str(plan), "--set", "frac=0.3", "--data-dir", str(data)], capsys)
+    assert "not needed" not in log and "demos: savla import-demos" in log and log.count("done before") == 2
 
 
 def test_whole_exports_finish_a_plan_in_another_store(tmp_path, official_files, capsys):
