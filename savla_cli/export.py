@@ -27,7 +27,17 @@ from pathlib import Path
 from typing import Any
 
 from savla_cli.errors import UserError
-from savla_cli.store import MANIFEST, METRICS, Artifact, Store, check_manifest, sha256_file, swap_in_folder
+from savla_cli.store import (
+    MANIFEST,
+    METRICS,
+    RESERVED_DIRS,
+    Artifact,
+    Store,
+    check_manifest,
+    file_matches,
+    is_artifact_id,
+    swap_in_folder,
+)
 
 ID_FILE = "ARTIFACT"  # one line, "<stage>/<id>"
 EPISODES = "episodes.jsonl"
@@ -124,7 +134,7 @@ def export(
             (tmp / n).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(art.path / n, tmp / n)
         for f in listed:  # a damaged store file must not be committed as the artifact
-            if sha256_file(tmp / f["path"]) != f["sha256"]:
+            if not file_matches(tmp / f["path"], f):
                 raise UserError(
                     f"{art.path / f['path']}: its sha256 differs from the manifest's; the store's copy is "
                     f"damaged (savla verify {art.id[:12]}); rebuild it with --force"
@@ -165,13 +175,12 @@ def is_whole(folder: Path) -> bool:
 
 
 _STAGE_NAME = re.compile(r"^[a-z][a-z0-9-]*$")
-_NOT_STAGES = ("refs", "provenance", "plans")  # the store's own folders
 
 
 def _check_identity(folder: Path, stage: str, aid: str, m: dict) -> None:
     """The export's ARTIFACT line names a stage folder and an id the store can hold, and is the
     manifest's own: nothing an import writes can land outside `<store>/<stage>/<id>`."""
-    if not _STAGE_NAME.match(stage) or stage in _NOT_STAGES or not re.fullmatch(r"[0-9a-f]{20}", aid):
+    if not _STAGE_NAME.match(stage) or stage in RESERVED_DIRS or not is_artifact_id(aid):
         raise UserError(f"{folder / ID_FILE}: '{stage}/{aid}' is not a stage and an artifact id; export it again")
     if m.get("id") != aid or m.get("stage") != stage:
         raise UserError(
@@ -185,9 +194,8 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
     the manifests of its inputs (`inputs/`, `Store.record_provenance`); returns (artifact,
     "imported" | "present"). The files are checked against the manifest's sizes and sha256, copied
     into the store's temporary folder for that id and checked there again before the folder is
-    renamed into place;
-    an existing copy of the same id is kept once verified intact; the store's other artifacts are
-    never touched. Nothing is written, the name included, unless every check passes."""
+    renamed into place; an existing copy of the same id is kept once verified intact; the store's
+    other artifacts are never touched. Nothing is written, the name included, unless every check passes."""
     stage, aid = read_id(folder)
     found = whole_files(folder)
     if found is None:
@@ -213,9 +221,8 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
         )
 
     for f in m["files"]:  # the export is checked before the store is touched, the copies again below
-        p = folder / f["path"]
-        if p.stat().st_size != f["size"] or sha256_file(p) != f["sha256"]:
-            raise damaged(p)
+        if not file_matches(folder / f["path"], f):
+            raise damaged(folder / f["path"])
     sdir = store.root / stage
     final = sdir / aid
     status = "present"
@@ -236,8 +243,7 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
                     for f in m["files"]:
                         (tmp / f["path"]).parent.mkdir(parents=True, exist_ok=True)
                         shutil.copy2(folder / f["path"], tmp / f["path"])
-                        q = tmp / f["path"]
-                        if q.stat().st_size != f["size"] or sha256_file(q) != f["sha256"]:
+                        if not file_matches(tmp / f["path"], f):
                             raise damaged(folder / f["path"])
                     shutil.copy2(folder / MANIFEST, tmp / MANIFEST)  # last: a folder with a manifest is whole
                     os.replace(tmp, final)

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from savla_cli.errors import UserError
-from savla_cli.store import Store, write_json_atomic
+from savla_cli.store import PLANS, Artifact, Store, write_json_atomic
 from savla_cli.threads import default_threads
 
 STEP_ID = re.compile(r"^[a-z0-9][a-z0-9-]*$")
@@ -215,7 +215,7 @@ class Runner:
         if export_whole and export_dir is None:
             raise UserError("--export-whole: exports into the --export folder; give --export DIR too")
         self.program = program or [sys.executable, "-m", "savla_cli"]
-        self.folder = store.root / "plans" / plan.prefix
+        self.folder = store.root / PLANS / plan.prefix
         self.state_path = self.folder / "state.json"
         self.state: dict = json.loads(self.state_path.read_text()) if self.state_path.is_file() else {}
         self.values: dict[str, str] = {}
@@ -245,7 +245,7 @@ class Runner:
         for step in self.plan.steps:
             sub = folder / self.plan.artifact_name(step.id)
             rec = records.get(step.id)
-            if step.kind != "run" or not rec or not (sub / ex.ID_FILE).is_file() or not ex.is_whole(sub):
+            if step.kind != "run" or not rec or not ex.is_whole(sub):
                 continue
             stage, aid = ex.read_id(sub)
             if rec.get("artifact") != aid:
@@ -270,21 +270,22 @@ class Runner:
         return done
 
     # --- step kinds ---------------------------------------------------------------------
-    def _recorded(self, step: Step) -> bool:
-        """The step has a record and its name still points at the recorded artifact."""
+    def _recorded(self, step: Step) -> Artifact | None:
+        """The recorded artifact of a run step whose name still points at it, or None."""
         rec = self.state.get(step.id)
         if step.kind != "run" or not rec:
-            return False
+            return None
         try:
-            return self.store.resolve(self.plan.artifact_name(step.id)).id == rec.get("artifact")
+            art = self.store.resolve(self.plan.artifact_name(step.id))
         except UserError:
-            return False
+            return None
+        return art if art.id == rec.get("artifact") else None
 
     def _done_before(self, step: Step, argv: list[str], finished: set[str] = frozenset()) -> str | None:
         rec = self.state.get(step.id)
-        if not rec or rec.get("argv") != argv or not self._recorded(step):
+        art = self._recorded(step) if rec and rec.get("argv") == argv else None
+        if art is None:
             return None
-        art = self.store.resolve(self.plan.artifact_name(step.id))
         made_from = set(art.inputs.values())
         for d in step.deps:  # what ran upstream in this run must be what the artifact was made from
             if d in finished and self.plan.step(d).kind == "run":
@@ -372,7 +373,6 @@ class Runner:
         """Run every step (or those in `only` and what they need); True when all finished."""
         wanted = self._wanted()
         pending = [s for s in self.plan.steps if s.id in wanted]
-
         running: dict[str, tuple[subprocess.Popen, list[str], float, object]] = {}
         finished: set[str] = set()
         stopped = False
@@ -515,9 +515,8 @@ class Runner:
             self.pruned.discard(sid)
             added.add(sid)
             step = self.plan.step(sid)
-            made_from = None
-            if self._recorded(step):
-                made_from = set(self.store.resolve(self.plan.artifact_name(sid)).inputs.values())
+            art = self._recorded(step)
+            made_from = set(art.inputs.values()) if art is not None else None
             for d in step.deps:
                 if made_from is not None and d not in self._want and self._unchanged(d, made_from):
                     self.pruned.add(d)

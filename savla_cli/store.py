@@ -50,6 +50,8 @@ MANIFEST = "manifest.json"
 METRICS = "metrics.json"
 REFS = "refs"
 PROVENANCE = "provenance"
+PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
+RESERVED_DIRS = (REFS, PROVENANCE, PLANS)  # the store's own folders: never a stage
 _SKIP_DIRS = {REFS, PROVENANCE}
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
 _OLD_NAME = re.compile(rf"^\.old-([0-9a-f]{{{ID_LEN}}})-\d+$")
@@ -87,6 +89,16 @@ def _read_json(path: Path) -> Any:
         raise _Corrupt("is not valid JSON") from None
     except OSError as e:
         raise _Corrupt(f"cannot be read ({e.strerror or e})") from None
+
+
+def is_artifact_id(text: Any) -> bool:
+    """True for a full artifact id (`ID_LEN` lowercase hex characters)."""
+    return isinstance(text, str) and bool(_ID.match(text))
+
+
+def file_matches(path: Path, entry: dict) -> bool:
+    """True where the file at `path` has the size and sha256 its manifest entry records."""
+    return path.is_file() and path.stat().st_size == entry["size"] and sha256_file(path) == entry["sha256"]
 
 
 def check_manifest(m: Any, where: str) -> dict:
@@ -377,7 +389,7 @@ class Store:
         """The artifact with this id, or, where the store holds only its manifest (the input of an
         imported artifact, `record_provenance`), that manifest as an Artifact without files (`path`
         is the manifest's own file): for what made it (stage, params, inputs), never for its data."""
-        if not _ID.match(artifact_id_ or ""):
+        if not is_artifact_id(artifact_id_):
             raise UserError(f"artifact id '{artifact_id_}' is not a {ID_LEN}-hex id")
         try:
             return self.get(artifact_id_)
@@ -399,7 +411,7 @@ class Store:
         except _Corrupt as e:
             raise UserError(f"a provenance manifest {e}; export it again") from None
         aid = m.get("id")
-        if not isinstance(aid, str) or not _ID.match(aid) or not isinstance(m.get("stage"), str):
+        if not is_artifact_id(aid) or not isinstance(m.get("stage"), str):
             raise UserError(f"a provenance manifest without a valid id and stage ({aid!r}); export it again")
         p = self.root / PROVENANCE / f"{aid}.json"
         if p.is_file() or (self.root / m["stage"] / aid / MANIFEST).is_file():
@@ -633,7 +645,7 @@ class Store:
                 problems.append(f"temporary: {f['path']} (left by an interrupted write; rebuild with --force)")
             elif not p.is_file():
                 problems.append(f"missing: {f['path']}")
-            elif p.stat().st_size != f["size"] or sha256_file(p) != f["sha256"]:
+            elif not file_matches(p, f):
                 problems.append(f"changed: {f['path']}")
         for p in sorted(art.path.rglob("*")):
             rel = p.relative_to(art.path).as_posix()
