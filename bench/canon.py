@@ -12,6 +12,8 @@ python bench/canon.py frames --suite libero_object --tasks 0-4 --name canon-fram
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import json
 import os

@@ -5,6 +5,8 @@ python bench/collect.py --attempts 4 libero_object:0-9 libero_spatial:0-9 libero
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import json
 import time

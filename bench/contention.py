@@ -32,6 +32,8 @@ average says the machine is busy).
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import contextlib
 import json

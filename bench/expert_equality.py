@@ -11,6 +11,8 @@ its actions compared exactly.
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import sys
 

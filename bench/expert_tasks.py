@@ -7,6 +7,8 @@ attempt its success, steps, the stage that failed and why, and the stage trace o
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import json
 import time

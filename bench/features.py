@@ -12,6 +12,8 @@ per 10,000 frames. The converted DINOv2 checkpoint is reused from --weights-stor
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import json
 import sys

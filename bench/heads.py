@@ -9,6 +9,8 @@ time / FLOPs exposes waste in the equivariant operations). No optimizer step is 
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import ctypes
 import time

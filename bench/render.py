@@ -18,6 +18,8 @@ within 1.3x); rerender's pass is collect's plus a camera move (`place_camera`) p
 
 from __future__ import annotations
 
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 import argparse
 import json
 import os

@@ -4,4 +4,8 @@ The package is the library under the `savla` command: the artifact store, geomet
 backbones, the simulator layer and the data formats. Stages live in the top-level `stages/`.
 """
 
+from savla_cli import blas as _blas
+
+_blas.pin()  # before anything imports numpy: one BLAS kernel set on every x86-64 CPU (blas.py)
+
 __version__ = "0.1.0"

@@ -79,7 +79,10 @@ def _cpu_model() -> str | None:
 
 @functools.lru_cache(maxsize=1)
 def host() -> dict:
-    """{platform, cpus, cpu (model name), simd (numpy's widest run-time dispatch target)}."""
+    """{platform, cpus, cpu (model name), simd (numpy's widest run-time dispatch target), blas (the
+    kernel set numpy's OpenBLAS runs, pinned by `savla_cli.blas`)}."""
+    from savla_cli import blas
+
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as features
     except ImportError:  # numpy < 2
@@ -88,7 +91,13 @@ def host() -> dict:
         except ImportError:
             features = {}
     simd = next((k for k in _SIMD if features.get(k)), None)
-    return {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": _cpu_model(), "simd": simd}
+    return {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "cpu": _cpu_model(),
+        "simd": simd,
+        "blas": blas.core(),
+    }
 
 
 def simulator_versions() -> dict[str, str | None]:

@@ -19,6 +19,8 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs two workers: each 
         os.path.join(tempfile.gettempdir(), f"savla-libero-config-{os.environ['PYTEST_XDIST_WORKER']}"),
     )
 
+import savla_cli  # noqa: E402, F401  (before numpy: it pins numpy's BLAS kernels, savla_cli/blas.py)
+
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402

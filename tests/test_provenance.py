@@ -42,7 +42,7 @@ def test_every_manifest_records_the_software_and_the_cpu(tmp_path):
     assert art.manifest["software"] == json.loads(json.dumps(provenance.software_versions()))
     assert "simulator" not in art.manifest
     host = art.manifest["host"]
-    assert set(host) == {"platform", "cpus", "cpu", "simd"} and host["cpus"] >= 1
+    assert set(host) == {"platform", "cpus", "cpu", "simd", "blas"} and host["cpus"] >= 1
     assert host["simd"] in provenance._SIMD  # every CPU numpy 2 runs on has one of them
     assert host["cpu"]  # /proc/cpuinfo's model name on Linux
 

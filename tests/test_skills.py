@@ -60,11 +60,10 @@ def test_new_skill_succeeds_by_the_env_check(suite, task, attempt, skills):
 def test_pick_place_demos_are_unchanged(suite, task):
     """The expert, forced along demo 0's recorded states, takes the recorded actions (tests/expert_pins.py).
 
-    The pins replace action sums of closed-loop rollouts recorded on the first machine (Object 0:
-    119 steps, Spatial 4: 372), which another CPU does not reproduce: there the same code gives
-    other trajectories (docs/facts.md, "Reproduction across machines"). The states and actions
-    were recorded on the second machine (AMD EPYC, AVX2) with the expert that had just passed
-    the old sums on the first; forced, they equal its closed-loop actions bit for bit."""
+    The states and actions were recorded on an AVX2 machine (AMD EPYC); an AVX-512 machine gives
+    the same actions only with numpy's BLAS kernels pinned to that machine's (savla_cli/blas.py,
+    test_blas.py): unpinned, Object 0 differs at step 38 by 6e-6 and Spatial 4 from step 145 by
+    up to 5e-3 (docs/facts.md, "Reproduction across machines")."""
     pin = np.load(pin_path(suite, task))
     ep, success = forced(suite, task, pin["states"])
     assert ep.success and success and ep.steps == len(pin["actions"]), ep.reason

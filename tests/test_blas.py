@@ -1,0 +1,44 @@
+"""numpy's BLAS kernels are pinned (savla_cli/blas.py): in the tests, in the CLI, and a user's choice wins."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from savla_cli import blas, provenance
+
+_PROBE = "import os, {first}; from savla_cli import blas; print(os.environ.get('OPENBLAS_CORETYPE'), blas.core())"
+
+
+def _probe(first: str, **env: str) -> list[str]:
+    base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE.format(first=first)],
+        env={**base, **env},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return out.stdout.split()
+
+
+def test_the_tests_run_the_pinned_kernels_where_the_cpu_has_them():
+    if blas.pinnable():
+        assert blas.core() == blas.PINNED and provenance.host()["blas"] == blas.PINNED
+    else:  # another CPU: nothing set, and the manifest says what runs
+        assert os.environ.get("OPENBLAS_CORETYPE") is None
+
+
+def test_importing_savla_first_pins_them_and_numpy_first_cannot():
+    pinned = _probe("savla_cli, numpy")
+    assert pinned == ([blas.PINNED, blas.PINNED] if blas.pinnable() else ["None", str(blas.core())])
+    too_late = _probe("numpy, savla_cli")
+    assert too_late[0] == "None"  # numpy had loaded OpenBLAS: the environment is left as it was
+
+
+@pytest.mark.skipif(not blas.pinnable(), reason="Sandybridge's kernels need AVX: only tried where the pin applies")
+def test_a_kernel_set_the_user_chose_is_kept_and_reported():
+    assert _probe("savla_cli, numpy", OPENBLAS_CORETYPE="Sandybridge") == ["Sandybridge", "Sandybridge"]
