@@ -156,11 +156,14 @@ def run(
 
     def work(tmp: Path, ctx: BuildContext) -> dict:
         (tmp / "tasks").mkdir(exist_ok=True)
-        entries, frames, t0 = [], 0, time.time()
+        entries, frames, frames_now, resumed, t0 = [], 0, 0, 0, time.time()
         with ui.progress() as bar:
             for td, (suite, ti) in zip(tasks, resolved):
                 rel = f"tasks/{Path(td.file).stem.removesuffix('_demo')}_rerender.hdf5"
-                if not (tmp / rel).is_file():  # resume: finished task files are kept
+                n = sum(td.lengths.get(d, 0) for d in td.demos)
+                if (tmp / rel).is_file():  # resume: finished task files are kept
+                    resumed += 1
+                else:
                     b = bar.add_task(f"{suite} {ti} rerender", total=len(td.demos), info="")
                     rerender_task(
                         td,
@@ -172,7 +175,8 @@ def run(
                         random_deg=random_deg,
                         seed=seed,
                     )
-                frames += sum(td.lengths.get(d, 0) for d in td.demos)
+                    frames_now += n
+                frames += n
                 entries.append(
                     {
                         "file": rel,
@@ -187,7 +191,8 @@ def run(
         if random_deg is not None:
             index.update(mode="random", random_deg=params["random_deg"], seed=params["seed"])
         write_json_atomic(tmp / "index.json", index)
-        renders = frames if random_deg is not None else frames * len(rotations)
+        per_frame = 1 if random_deg is not None else len(rotations)
+        renders, renders_now = frames * per_frame, frames_now * per_frame
         secs = time.time() - t0
         return {
             "tasks": len(entries),
@@ -195,8 +200,10 @@ def run(
             "rotations": params["rotations_deg"],
             "random_deg": params.get("random_deg"),
             "renders": renders,
-            "seconds": round(secs, 1),
-            "renders_per_s": round(renders / max(secs, 1e-9), 2),
+            "seconds": round(secs, 1),  # this run's: a resumed run renders only the tasks it lacked
+            "renders_this_run": renders_now,
+            "resumed_tasks": resumed,
+            "renders_per_s": round(renders_now / max(secs, 1e-9), 2),
         }
 
     return store.build(

@@ -145,6 +145,47 @@ def test_collect_killed_while_rendering_resumes_without_the_half_written_file(tm
     assert not list(art.path.rglob("*.tmp-*")) and store.verify(art) == []
 
 
+def test_a_resumed_rerender_counts_its_rate_over_what_it_rendered(tmp_path, monkeypatch):
+    """A rerender killed after its first task keeps that task's file; the resumed run renders the
+    second task only, and its rate divides that run's renders by that run's seconds."""
+    import time
+
+    from conftest import make_official_file
+    from stages import import_demos, rerender
+
+    files = [
+        make_official_file(tmp_path / "a_demo.hdf5", demos=2, steps=5, size=16, seed=1),
+        make_official_file(
+            tmp_path / "b_demo.hdf5",
+            demos=1,
+            steps=7,
+            size=16,
+            seed=2,
+            language="pick up the ketchup and place it in the basket",
+        ),
+    ]
+    store = Store(tmp_path / "data")
+    demos = import_demos.run(store, files)
+    calls = []
+
+    def render(td, suite, task_index, rotations, out, **kw):
+        calls.append(out.name)
+        if len(calls) == 2:  # killed while rendering the second task
+            raise KeyboardInterrupt
+        time.sleep(0.5)  # long enough for the rate to be measured
+        out.write_bytes(b"rendered")
+
+    monkeypatch.setattr(rerender, "rerender_task", render)
+    with pytest.raises(KeyboardInterrupt):
+        rerender.run(store, demos, rotations=[0.0, 20.0])
+    art = rerender.run(store, demos, rotations=[0.0, 20.0])
+    m, (a, b) = art.metrics, [sum(td.lengths.values()) for td in D.load_demos(store, demos)]
+    assert len(calls) == 3 and calls[1] == calls[2] != calls[0] and art.manifest["resumed"]
+    assert m["frames"] == a + b and m["renders"] == 2 * m["frames"]
+    assert m["renders_this_run"] == 2 * b and m["resumed_tasks"] == 1
+    assert m["seconds"] >= 0.5 and m["renders_per_s"] == pytest.approx(2 * b / m["seconds"], rel=0.2)
+
+
 @pytest.mark.parametrize(
     "args,message",
     [
