@@ -1,10 +1,10 @@
 """What the pinned BLAS kernels cost: one scripted-expert episode on a demo layout, timed whole.
 
 savla pins numpy's OpenBLAS to its AVX2 kernels (savla_cli/blas.py). Time an episode under the
-pin against the CPU's own choice, side by side (the pin is skipped when OPENBLAS_CORETYPE is set):
+pin against the CPU's own choice, side by side (an empty OPENBLAS_CORETYPE: OpenBLAS chooses):
 
-    farm-bench -n 5 --timeout 600 -- python bench/blas.py \\
-        --vs "env OPENBLAS_CORETYPE=SkylakeX python bench/blas.py"
+    farm-bench -n 5 --timeout 600 --vs "env OPENBLAS_CORETYPE= python bench/blas.py" \\
+        -- python bench/blas.py
 
 It prints the kernels in use, the episode's steps, success and seconds, and a hash of its actions
 (equal hashes: the two kernel sets gave the same episode).

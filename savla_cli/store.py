@@ -51,6 +51,7 @@ METRICS = "metrics.json"
 REFS = "refs"
 PROVENANCE = "provenance"
 PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
+HOSTS = ".hosts.jsonl"  # in a resumable build's temporary folder: the host of each attempt
 RESERVED_DIRS = (REFS, PROVENANCE, PLANS)  # the store's own folders: never a stage
 _SKIP_DIRS = {REFS, PROVENANCE}
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
@@ -578,6 +579,10 @@ class Store:
             if tmp.exists() and not resumed:
                 shutil.rmtree(tmp)
             tmp.mkdir(exist_ok=True)
+            host = provenance.host()
+            if resumable:  # each attempt's host, so a build finished elsewhere says where it began
+                with open(tmp / HOSTS, "a") as f:
+                    f.write(json.dumps(host, sort_keys=True) + "\n")
             started = time.time()
             try:
                 metrics = work(tmp, BuildContext(self, stage, aid, resumed)) or {}
@@ -591,6 +596,13 @@ class Store:
                 self.log(
                     f"{stage} {aid[:12]}: dropped {len(dropped)} temporary file(s) of an interrupted attempt "
                     f"({', '.join(dropped[:3])}{', ...' if len(dropped) > 3 else ''})"
+                )
+            before = self._other_hosts(tmp, host) if resumable else []
+            if before:
+                self.warn(
+                    f"warning: {stage} {aid[:12]} was begun on another host or BLAS kernel set "
+                    f"({', '.join(str(h.get('blas')) for h in before)}; now {host.get('blas')}): its parts may "
+                    "differ in the last bits; the manifest lists them under hosts_before"
                 )
             write_json_atomic(tmp / METRICS, metrics)
             manifest = {
@@ -607,7 +619,8 @@ class Store:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "wall_s": round(wall, 3),
                 "resumed": resumed,
-                "host": provenance.host(),
+                "host": host,
+                **({"hosts_before": before} if before else {}),
                 "files": self._file_list(tmp),
             }
             write_json_atomic(tmp / MANIFEST, manifest)
@@ -620,6 +633,22 @@ class Store:
         if name:
             self.set_ref(name, art)
         return art
+
+    @staticmethod
+    def _other_hosts(tmp: Path, host: dict) -> list[dict]:
+        """The hosts of earlier attempts of this build that differ from `host` (CPU, kernels,
+        platform); removes the attempts' record, which is no file of the artifact."""
+        path = tmp / HOSTS
+        try:
+            seen = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        except (OSError, ValueError):
+            seen = []
+        path.unlink(missing_ok=True)
+        out: list[dict] = []
+        for h in seen:
+            if h != json.loads(json.dumps(host, sort_keys=True)) and h not in out:
+                out.append(h)
+        return out
 
     @staticmethod
     def _file_list(folder: Path) -> list[dict]:

@@ -8,3 +8,5 @@ flag) and whose `params(...)` is what the artifact id hashes, execution-only kno
 threads, progress) left out; `run(store, <input artifacts>, options=None, *, name=None,
 force=False, **knobs)` takes an Options or the same knobs as keywords, never both.
 """
+
+import savla_cli  # noqa: F401  (before any stage imports numpy: it pins numpy's BLAS kernels, savla_cli/blas.py)

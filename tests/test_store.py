@@ -188,6 +188,35 @@ def test_resumed_build_drops_the_interrupted_attempts_temp_files(store):
     assert not (art.path / "tasks" / ".a_demo.hdf5.tmp-4242").exists() and store.verify(art) == []
 
 
+def test_a_build_resumed_on_other_kernels_lists_where_it_began(tmp_path, monkeypatch):
+    """A resumable build begun under one BLAS kernel set and finished under another (a machine
+    lost mid-build, or OPENBLAS_CORETYPE changed) says so: a warning, and `hosts_before`."""
+    from savla_cli import provenance
+
+    said: list[str] = []
+    store = Store(tmp_path, warn=said.append)
+    here = provenance.host()
+    elsewhere = {**here, "blas": "SkylakeX" if here.get("blas") != "SkylakeX" else "Haswell"}
+
+    def killed(tmp: Path, ctx):
+        (tmp / "part-0").write_text("made elsewhere")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(provenance, "host", lambda: elsewhere)
+    with pytest.raises(KeyboardInterrupt):
+        store.build("toy", version=1, kind="toy", params={}, inputs={}, work=killed, resumable=True)
+    monkeypatch.setattr(provenance, "host", lambda: here)
+    art = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    assert art.manifest["hosts_before"] == [json.loads(json.dumps(elsewhere))]
+    assert art.manifest["host"] == here and len(said) == 1 and "hosts_before" in said[0]
+    assert {f["path"] for f in art.manifest["files"]} == {"metrics.json", "part-0"}  # the record is no file of it
+    # begun and finished on one host: nothing to say
+    with pytest.raises(KeyboardInterrupt):
+        store.build("toy", version=2, kind="toy", params={}, inputs={}, work=killed, resumable=True)
+    same = store.build("toy", version=2, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    assert same.manifest["resumed"] and "hosts_before" not in same.manifest and len(said) == 1
+
+
 def test_verify_flags_temporary_files_listed_or_not(store):
     from savla_cli.store import is_temp_name
 
