@@ -359,6 +359,9 @@ class Comparison:
     status: str = "same"  # same | differs | missing (no artifact of that id in the store)
     compared: dict = field(default_factory=dict)  # what was compared: metrics, episodes, files
     differences: list[str] = field(default_factory=list)
+    # {key: [export's, store's]} of the hosts' CPU, SIMD and BLAS kernels where they differ: not a
+    # difference of results, but where a rollout is expected to come out otherwise
+    hosts: dict = field(default_factory=dict)
 
     def as_json(self) -> dict:
         return {
@@ -368,6 +371,7 @@ class Comparison:
             "status": self.status,
             "compared": self.compared,
             "differences": self.differences,
+            "hosts": self.hosts,
         }
 
 
@@ -376,6 +380,16 @@ def _load_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise UserError(f"{path}: cannot be read as JSON ({e}); re-export it with 'savla export'") from None
+
+
+_HOST_KEYS = ("cpu", "simd", "blas")  # what decides a simulator rollout's last bits (docs/facts.md)
+
+
+def diff_hosts(a: dict | None, b: dict | None) -> dict:
+    """{key: [a's, b's]} for the CPU model, numpy's SIMD target and the BLAS kernels where both
+    manifests record them and they differ (a manifest made before a key existed says nothing)."""
+    a, b = a or {}, b or {}
+    return {k: [a[k], b[k]] for k in _HOST_KEYS if k in a and k in b and a[k] != b[k]}
 
 
 def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
@@ -397,9 +411,11 @@ def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
         c.compared["episodes"] = n
         c.differences += d
     if (folder / MANIFEST).is_file():
-        n, d = diff_files(_load_json(folder / MANIFEST), art.manifest)
+        exported = _load_json(folder / MANIFEST)
+        n, d = diff_files(exported, art.manifest)
         c.compared["files"] = n
         c.differences += d
+        c.hosts = diff_hosts(exported.get("host"), art.manifest.get("host"))
     if c.differences:
         c.status = "differs"
     return c

@@ -95,6 +95,25 @@ def test_compare_names_each_changed_episode_and_ignores_timings(tmp_path, capsys
     assert len(r["differences"]) == 1
 
 
+def test_compare_says_when_the_export_was_made_on_other_kernels(tmp_path, capsys):
+    rec = [{"task": 0, "angle": 0.0, "seed": 0, "init": 0, "success": True, "actions_sha256": "a"}]
+    art = _eval_like(tmp_path / "one", rec, seconds=1.0)
+    ok_cli(["export", "ev", "--to", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "one")], capsys)
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), "--json", "--data-dir", str(tmp_path / "one")], capsys)
+    assert code == 0 and json.loads(out)[0]["hosts"] == {}  # one host: nothing to say
+    path = tmp_path / "exp" / "ev" / "manifest.json"
+    m = json.loads(path.read_text())
+    here = art.manifest["host"]["blas"]
+    m["host"] = {**m["host"], "blas": "SkylakeX" if here != "SkylakeX" else "Haswell"}
+    del m["host"]["simd"]  # an older manifest without a key says nothing about it
+    path.write_text(json.dumps(m))
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), "--json", "--data-dir", str(tmp_path / "one")], capsys)
+    (r,) = json.loads(out)
+    assert code == 0 and r["status"] == "same" and r["hosts"] == {"blas": [m["host"]["blas"], here]}
+    code, out, _ = run_cli(["compare", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "one")], capsys)
+    assert code == 0 and f"blas {m['host']['blas']} there, {here} here" in " ".join(out.split())
+
+
 def test_export_replaces_an_older_export_whole(tmp_path, capsys):
     rec = [{"task": 0, "angle": 0.0, "seed": 0, "init": 0, "success": True}]
     _eval_like(tmp_path / "one", rec, seconds=1.0)

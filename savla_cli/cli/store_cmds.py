@@ -309,7 +309,8 @@ def compare_cmd(
     artifact of the same id is compared on its metrics (wall times, rates, thread counts and resume
     counts left out), its episodes record by record (success, steps, actions_sha256, θ̂, ...) and,
     where the export holds a manifest, every file's sha256. Exit 1 if any differs; an id the store
-    does not hold is listed as missing."""
+    does not hold is listed as missing. Where the two manifests name another CPU, SIMD target or
+    BLAS kernel set, a line says so (not itself a difference)."""
     from savla_cli import export as ex
 
     store = get_store(data_dir)
@@ -330,5 +331,13 @@ def compare_cmd(
         out.print(table)
         counts = {s: sum(r.status == s for r in results) for s in ("same", "differs", "missing")}
         out.print(", ".join(f"{n} {s}" for s, n in counts.items()), highlight=False)
+        for r in results:
+            if r.hosts:
+                what = ", ".join(f"{k} {x} there, {y} here" for k, (x, y) in r.hosts.items())
+                out.print(
+                    f"{r.folder.name}: made on another host ({what}); simulator rollouts are expected to "
+                    "differ across BLAS kernels (docs/facts.md, 'Reproduction across machines')",
+                    highlight=False,
+                )
     if any(r.status == "differs" for r in results):
         raise typer.Exit(1)
