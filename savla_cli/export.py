@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from savla_cli import provenance
 from savla_cli.errors import UserError
 from savla_cli.store import (
     MANIFEST,
@@ -382,16 +383,6 @@ def _load_json(path: Path) -> Any:
         raise UserError(f"{path}: cannot be read as JSON ({e}); re-export it with 'savla export'") from None
 
 
-_HOST_KEYS = ("cpu", "simd", "blas")  # what decides a simulator rollout's last bits (docs/facts.md)
-
-
-def diff_hosts(a: dict | None, b: dict | None) -> dict:
-    """{key: [a's, b's]} for the CPU model, numpy's SIMD target and the BLAS kernels where both
-    manifests record them and they differ (a manifest made before a key existed says nothing)."""
-    a, b = a or {}, b or {}
-    return {k: [a[k], b[k]] for k in _HOST_KEYS if k in a and k in b and a[k] != b[k]}
-
-
 def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
     """Compare an export folder with the store's artifact of the same id: metrics by value (execution
     keys left out), episodes record by record, and, where the export kept the manifest, every file's
@@ -415,7 +406,7 @@ def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
         n, d = diff_files(exported, art.manifest)
         c.compared["files"] = n
         c.differences += d
-        c.hosts = diff_hosts(exported.get("host"), art.manifest.get("host"))
+        c.hosts = provenance.host_differences(exported.get("host"), art.manifest.get("host"))
     if c.differences:
         c.status = "differs"
     return c

@@ -100,6 +100,17 @@ def host() -> dict:
     }
 
 
+# what of a host decides a simulator rollout's last bits (docs/facts.md, "Reproduction across machines")
+NUMERIC_HOST = ("cpu", "simd", "blas")
+
+
+def host_differences(a: dict | None, b: dict | None) -> dict[str, list]:
+    """{key: [a's, b's]} for the CPU model, numpy's SIMD target and the BLAS kernels where both
+    hosts record them and they differ (a manifest made before a key existed says nothing)."""
+    a, b = a or {}, b or {}
+    return {k: [a[k], b[k]] for k in NUMERIC_HOST if k in a and k in b and a[k] != b[k]}
+
+
 def simulator_versions() -> dict[str, str | None]:
     """What a simulator-dependent artifact id includes: {mujoco, robosuite, libero} versions and
     savla's own corrections of the simulator (`SIMULATOR_PATCHES`)."""

@@ -600,7 +600,7 @@ class Store:
             before = self._other_hosts(tmp, host) if resumable else []
             if before:
                 self.warn(
-                    f"warning: {stage} {aid[:12]} was begun on another host or BLAS kernel set "
+                    f"warning: {stage} {aid[:12]} was begun on another CPU or BLAS kernel set "
                     f"({', '.join(str(h.get('blas')) for h in before)}; now {host.get('blas')}): its parts may "
                     "differ in the last bits; the manifest lists them under hosts_before"
                 )
@@ -636,8 +636,9 @@ class Store:
 
     @staticmethod
     def _other_hosts(tmp: Path, host: dict) -> list[dict]:
-        """The hosts of earlier attempts of this build that differ from `host` (CPU, kernels,
-        platform); removes the attempts' record, which is no file of the artifact."""
+        """The hosts of earlier attempts of this build whose CPU, SIMD target or BLAS kernels
+        differ from `host` (`provenance.NUMERIC_HOST`); removes the attempts' record, which is no
+        file of the artifact."""
         path = tmp / HOSTS
         try:
             seen = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -646,7 +647,7 @@ class Store:
         path.unlink(missing_ok=True)
         out: list[dict] = []
         for h in seen:
-            if h != json.loads(json.dumps(host, sort_keys=True)) and h not in out:
+            if provenance.host_differences(h, host) and h not in out:
                 out.append(h)
         return out
 

@@ -215,6 +215,13 @@ def test_a_build_resumed_on_other_kernels_lists_where_it_began(tmp_path, monkeyp
         store.build("toy", version=2, kind="toy", params={}, inputs={}, work=killed, resumable=True)
     same = store.build("toy", version=2, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
     assert same.manifest["resumed"] and "hosts_before" not in same.manifest and len(said) == 1
+    # another VM of the same CPU and kernels (another kernel build in `platform`): nothing either
+    monkeypatch.setattr(provenance, "host", lambda: {**here, "platform": "Linux-another-build"})
+    with pytest.raises(KeyboardInterrupt):
+        store.build("toy", version=3, kind="toy", params={}, inputs={}, work=killed, resumable=True)
+    monkeypatch.setattr(provenance, "host", lambda: here)
+    vm = store.build("toy", version=3, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    assert vm.manifest["resumed"] and "hosts_before" not in vm.manifest and len(said) == 1
 
 
 def test_verify_flags_temporary_files_listed_or_not(store):
