@@ -1,8 +1,8 @@
 """One BLAS kernel set on every x86-64 machine, so that the same command gives the same numbers.
 
 numpy's OpenBLAS picks its kernels at load time by CPU (SkylakeX on an AVX-512 machine; on an
-AMD AVX2 one "Zen", which runs Haswell's), and the two sum in another order: the last bits of a matrix product differ. The
-simulator's controller and the scripted expert multiply small matrices every step, and contacts
+AMD AVX2 one "Zen", which runs Haswell's), and the two sum in another order: the last bits of a
+matrix product differ. The simulator's controller and the scripted expert multiply small matrices every step, and contacts
 amplify a last-bit difference into another trajectory within a few steps, so `collect` gave other
 demos on another CPU from the same seed and code (docs/facts.md, "Reproduction across machines").
 With the kernels pinned to Haswell's (AVX2 and FMA: most x86-64 CPUs since 2013, not every
@@ -34,28 +34,31 @@ _CORENAME = (  # the symbol by the OpenBLAS build: numpy >= 2 bundles scipy-open
 )
 
 
-def _cpu_flags() -> set[str]:
+def cpuinfo(field: str) -> str | None:
+    """The first `field : value` of /proc/cpuinfo ("model name", "flags"); None where there is none."""
     try:
-        text = Path("/proc/cpuinfo").read_text()
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(field):
+                    return line.partition(":")[2].strip()
     except OSError:
-        return set()
-    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
-    return set(line.partition(":")[2].split())
+        pass
+    return None
 
 
 def pinnable() -> bool:
     """True on Linux x86-64 with AVX2 and FMA: where OpenBLAS's Haswell kernels run."""
     if sys.platform != "linux" or platform.machine() not in ("x86_64", "AMD64"):
         return False
-    return {"avx2", "fma"} <= _cpu_flags()
+    return {"avx2", "fma"} <= set((cpuinfo("flags") or "").split())
 
 
 PINNED_HERE = False  # True once pin() set the variable in this process (not the user)
 
 
-def pin() -> str | None:
+def pin() -> None:
     """Set `OPENBLAS_CORETYPE` to `PINNED` unless set already, numpy is loaded (a warning) or the
-    CPU cannot run those kernels; returns the value now in the environment (None: none)."""
+    CPU cannot run those kernels."""
     global PINNED_HERE
     if "OPENBLAS_CORETYPE" not in os.environ and pinnable():
         if "numpy" in sys.modules:
@@ -67,7 +70,6 @@ def pin() -> str | None:
         else:
             os.environ["OPENBLAS_CORETYPE"] = PINNED
             PINNED_HERE = True
-    return os.environ.get("OPENBLAS_CORETYPE")
 
 
 def core() -> str | None:

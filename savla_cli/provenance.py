@@ -67,14 +67,9 @@ _SIMD = ("AVX512_SPR", "AVX512_ICL", "AVX512_SKX", "AVX512F", "AVX2", "FMA3", "A
 
 
 def _cpu_model() -> str | None:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or None
+    from savla_cli.blas import cpuinfo
+
+    return cpuinfo("model name") or platform.processor() or None
 
 
 @functools.lru_cache(maxsize=1)

@@ -196,31 +196,31 @@ def test_a_build_resumed_on_other_kernels_lists_where_it_began(tmp_path, monkeyp
     said: list[str] = []
     store = Store(tmp_path, warn=said.append)
     here = provenance.host()
-    elsewhere = {**here, "blas": "SkylakeX" if here.get("blas") != "SkylakeX" else "Haswell"}
 
     def killed(tmp: Path, ctx):
         (tmp / "part-0").write_text("made elsewhere")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(provenance, "host", lambda: elsewhere)
-    with pytest.raises(KeyboardInterrupt):
-        store.build("toy", version=1, kind="toy", params={}, inputs={}, work=killed, resumable=True)
-    monkeypatch.setattr(provenance, "host", lambda: here)
-    art = store.build("toy", version=1, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    def begun_on(host: dict, version: int):
+        """The build killed under `host`, then finished here."""
+        monkeypatch.setattr(provenance, "host", lambda: host)
+        with pytest.raises(KeyboardInterrupt):
+            store.build("toy", version=version, kind="toy", params={}, inputs={}, work=killed, resumable=True)
+        monkeypatch.setattr(provenance, "host", lambda: here)
+        return store.build(
+            "toy", version=version, kind="toy", params={}, inputs={}, work=lambda t, c: None, resumable=True
+        )
+
+    elsewhere = {**here, "blas": "SkylakeX" if here.get("blas") != "SkylakeX" else "Haswell"}
+    art = begun_on(elsewhere, 1)
     assert art.manifest["hosts_before"] == [json.loads(json.dumps(elsewhere))]
     assert art.manifest["host"] == here and len(said) == 1 and "hosts_before" in said[0]
     assert {f["path"] for f in art.manifest["files"]} == {"metrics.json", "part-0"}  # the record is no file of it
     # begun and finished on one host: nothing to say
-    with pytest.raises(KeyboardInterrupt):
-        store.build("toy", version=2, kind="toy", params={}, inputs={}, work=killed, resumable=True)
-    same = store.build("toy", version=2, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    same = begun_on(here, 2)
     assert same.manifest["resumed"] and "hosts_before" not in same.manifest and len(said) == 1
     # another VM of the same CPU and kernels (another kernel build in `platform`): nothing either
-    monkeypatch.setattr(provenance, "host", lambda: {**here, "platform": "Linux-another-build"})
-    with pytest.raises(KeyboardInterrupt):
-        store.build("toy", version=3, kind="toy", params={}, inputs={}, work=killed, resumable=True)
-    monkeypatch.setattr(provenance, "host", lambda: here)
-    vm = store.build("toy", version=3, kind="toy", params={}, inputs={}, work=lambda tmp, ctx: None, resumable=True)
+    vm = begun_on({**here, "platform": "Linux-another-build"}, 3)
     assert vm.manifest["resumed"] and "hosts_before" not in vm.manifest and len(said) == 1
 
 
