@@ -13,6 +13,13 @@ of the artifact (weights, checkpoints, videos), so that `savla import` (or `savl
 --import-from`) puts the very same artifact, verified file by file against its manifest, into
 another store: trained heads, canonicalizers, evals and reports outlive the machine that made
 them. Demos, re-renders and features (gigabytes, made again from the plan) are never exported whole.
+
+An *in-flight* snapshot (`savla export --in-flight`, `savla plan --snapshot-every`) carries what a
+training or an eval still running (or interrupted) has done so far: the store's `.tmp-<id>` folders
+of the resumable stages that are not data (fit-head, fit-canon, eval), with their resume states,
+under `EXPORT/in-flight/`. `savla import` (and `plan --import-from`) put them back where the store
+has neither the finished artifact nor a build of its own, so the same command, once its inputs are
+rebuilt under the same ids, resumes from the snapshot instead of from step 0 on another machine.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ from savla_cli.store import (
     check_manifest,
     file_matches,
     is_artifact_id,
+    is_temp_name,
+    sha256_file,
     swap_in_folder,
 )
 
@@ -47,6 +56,11 @@ MAX_BYTES = 4 << 20  # one file; an export is committed to git
 INPUTS_DIR = "inputs"  # a whole export's <id>.json: the manifests of what its artifact was made from
 WHOLE_MAX_BYTES = 128 << 20  # one whole artifact (a CPU-preset head with its checkpoints: ~32 MiB)
 DATA_KINDS = ("demos", "features", "rerender")  # rebuilt by their plan, never exported whole
+IN_FLIGHT = "in-flight"  # an export folder's snapshots of builds not yet finished
+SNAPSHOT = "SNAPSHOT.json"  # in each snapshot: stage, id, when, where, and every file's size and sha256
+# The resumable stages whose unfinished builds are worth carrying: hours of training or episodes.
+# The data stages' (collect, rerender, cache-features) are gigabytes, rebuilt instead.
+CARRIED_STAGES = ("fit-head", "fit-canon", "eval")
 
 # Metric keys that describe how a run went, not what it found: wall times and their shares, rates,
 # thread and worker counts, what a resumed run redid. Matched against the last key of a path.
@@ -410,3 +424,147 @@ def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
     if c.differences:
         c.status = "differs"
     return c
+
+
+# --- builds in flight ---------------------------------------------------------------------------
+def _in_flight_builds(store: Store) -> list[tuple[str, str, Path]]:
+    """(stage, id, folder) of every unfinished build of the carried stages in `store`."""
+    found = []
+    for stage in CARRIED_STAGES:
+        sdir = store.root / stage
+        if not sdir.is_dir():
+            continue
+        for tmp in sorted(sdir.iterdir()):
+            aid = tmp.name[len(".tmp-") :]
+            if tmp.name.startswith(".tmp-") and is_artifact_id(aid) and tmp.is_dir():
+                if not (sdir / aid / MANIFEST).is_file():  # not finished meanwhile
+                    found.append((stage, aid, tmp))
+    return found
+
+
+def _snapshot_files(src: Path) -> list[Path]:
+    """The files of a build folder to copy, its resume states first: a resume state is replaced
+    whole (written to a temporary name, then renamed), and every checkpoint up to its step was
+    written before it, so copied in this order the snapshot never holds a resume state newer than
+    the files it needs. Files written after it (a later checkpoint, episodes) are redone on resume."""
+    files = [p for p in src.rglob("*") if p.is_file() and not is_temp_name(p.name)]
+    return sorted(files, key=lambda p: (not p.name.startswith("resume"), str(p.relative_to(src))))
+
+
+def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_BYTES) -> list[dict]:
+    """Write `dest/in-flight/`, replacing an older one: a copy of every unfinished fit-head,
+    fit-canon and eval build in `store` (running or interrupted; one holding more than `max_bytes`
+    is left out), each with a SNAPSHOT.json listing its files' sizes and sha256. Returns one record
+    per build: stage, id, files, bytes, live (a process was building it), status ("copied", or why
+    not). With none in flight, `dest/in-flight/` is removed."""
+    from savla_cli import provenance as prov
+
+    records = []
+
+    def fill(tmp: Path) -> None:
+        for stage, aid, src in _in_flight_builds(store):
+            rec = {"stage": stage, "id": aid, "files": 0, "bytes": 0}
+            with store.build_lock(stage, aid) as idle:
+                rec["live"] = not idle
+                files = _snapshot_files(src)
+                size = sum(p.stat().st_size for p in files if p.exists())
+                if size > max_bytes:
+                    records.append(
+                        dict(rec, bytes=size, status=f"left out: {size / 2**20:.0f} MiB, over {max_bytes >> 20} MiB")
+                    )
+                    continue
+                sub = tmp / f"{stage}-{aid}"
+                entries = []
+                for p in files:
+                    rel = p.relative_to(src).as_posix()
+                    (sub / rel).parent.mkdir(parents=True, exist_ok=True)
+                    try:
+                        shutil.copy2(p, sub / rel)
+                    except FileNotFoundError:  # replaced or removed as it was copied: a resume redoes it
+                        continue
+                    entries.append({"path": rel, "size": (sub / rel).stat().st_size, "sha256": sha256_file(sub / rel)})
+                if not src.is_dir():  # it finished as it was copied: its artifact is exported instead
+                    shutil.rmtree(sub, ignore_errors=True)
+                    records.append(dict(rec, status="finished while it was copied; left out"))
+                    continue
+            snap = {
+                "stage": stage,
+                "id": aid,
+                "taken": _now(),
+                "live": rec["live"],
+                "host": prov.host(),
+                "files": entries,
+            }
+            (sub / SNAPSHOT).write_text(json.dumps(snap, indent=2, sort_keys=True) + "\n")
+            records.append(dict(rec, files=len(entries), bytes=sum(e["size"] for e in entries), status="copied"))
+
+    out = dest / IN_FLIGHT
+    try:
+        dest.mkdir(parents=True, exist_ok=True)
+        _atomic_folder(out, fill)
+        if not any(r["status"] == "copied" for r in records):
+            shutil.rmtree(out)
+    except OSError as e:
+        raise UserError(f"--to: cannot write {out} ({e.strerror or e}); choose a writable folder") from None
+    return records
+
+
+def _now() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def in_flight_snapshots(folder: Path) -> list[Path]:
+    """The snapshot folders under `folder/in-flight/` (an export folder's), in name order."""
+    d = folder / IN_FLIGHT
+    return sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.is_dir() else []
+
+
+def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
+    """Put one in-flight snapshot back as the store's unfinished build of its id, where the store
+    has neither the finished artifact nor a build of its own; returns (stage, id, status). Every
+    file is checked against SNAPSHOT.json's sizes and sha256 before the store is touched; the copy
+    lands under a temporary name and is renamed into place whole."""
+    try:
+        snap = check_manifest(json.loads((snap_dir / SNAPSHOT).read_text()), str(snap_dir / SNAPSHOT))
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{snap_dir / SNAPSHOT}: cannot be read ({e}); take the snapshot again") from None
+    stage, aid = snap.get("stage"), snap.get("id")
+    if stage not in CARRIED_STAGES or not is_artifact_id(aid):
+        raise UserError(f"{snap_dir / SNAPSHOT}: '{stage}/{aid}' is not a build savla carries; take the snapshot again")
+    for f in snap["files"]:
+        if not file_matches(snap_dir / f["path"], f):
+            raise UserError(
+                f"{snap_dir / f['path']}: its size or sha256 differs from {SNAPSHOT}'s; the snapshot is "
+                f"damaged, take it again"
+            )
+    sdir = store.root / stage
+    if (sdir / aid / MANIFEST).is_file():
+        return stage, aid, "finished here already; not restored"
+    try:
+        sdir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+    with store.build_lock(stage, aid) as idle:
+        if not idle:
+            return stage, aid, "being built here right now; kept the store's"
+        if (sdir / aid / MANIFEST).is_file():
+            return stage, aid, "finished here already; not restored"
+        if (sdir / f".tmp-{aid}").exists():
+            return stage, aid, "the store has its own unfinished build; kept it"
+        staged = sdir / f".tmp-{aid}.restoring"
+        shutil.rmtree(staged, ignore_errors=True)
+        try:
+            staged.mkdir()
+            for f in snap["files"]:
+                (staged / f["path"]).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(snap_dir / f["path"], staged / f["path"])
+            os.replace(staged, sdir / f".tmp-{aid}")
+        except OSError as e:
+            shutil.rmtree(staged, ignore_errors=True)
+            raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+        except BaseException:
+            shutil.rmtree(staged, ignore_errors=True)
+            raise
+    return stage, aid, f"restored ({len(snap['files'])} files, taken {snap.get('taken', '?')})"

@@ -205,6 +205,7 @@ class Runner:
         export_dir: Path | None = None,
         export_whole: bool = False,
         import_from: Path | None = None,
+        snapshot_every: float = 0.0,
     ):
         if jobs < 1:
             raise UserError("--jobs: must be at least 1")
@@ -214,6 +215,12 @@ class Runner:
         self.export_whole = export_whole  # ... and heads, canonicalizers, evals, reports whole
         if export_whole and export_dir is None:
             raise UserError("--export-whole: exports into the --export folder; give --export DIR too")
+        if snapshot_every < 0:
+            raise UserError("--snapshot-every: minutes, 0 (off) or more")
+        if snapshot_every and export_dir is None:
+            raise UserError("--snapshot-every: snapshots into the --export folder; give --export DIR too")
+        self.snapshot_every = snapshot_every  # minutes between in-flight snapshots into export_dir
+        self._snapped = time.time()
         self.program = program or [sys.executable, "-m", "savla_cli"]
         self.folder = store.root / PLANS / plan.prefix
         self.state_path = self.folder / "state.json"
@@ -265,9 +272,32 @@ class Runner:
         if done or copied:
             self.folder.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.state_path, self.state)
+        for snap in ex.in_flight_snapshots(folder):  # unfinished builds: resumed once their inputs are rebuilt
+            stage, aid, status = ex.restore_in_flight(self.store, snap)
+            self.log(f"--import-from: in flight: {stage} {aid[:12]} {status}")
         if not done:
             self.log(f"--import-from: no whole export of this plan's steps in {folder}")
         return done
+
+    def snapshot(self, why: str) -> None:
+        """Snapshot the store's unfinished trainings and evals into the export folder's in-flight/
+        (`savla export --in-flight`); a failure is logged, never raised."""
+        from savla_cli.export import snapshot_in_flight
+
+        self._snapped = time.time()
+        try:
+            recs = snapshot_in_flight(self.store, self.export_dir)
+        except (UserError, OSError) as e:
+            self.log(f"--snapshot-every: not taken ({e})")
+            return
+        copied = [r for r in recs if r["status"] == "copied"]
+        self.log(
+            f"in-flight snapshot ({why}): "
+            + (
+                ", ".join(f"{r['stage']} {r['id'][:12]} {r['bytes'] / 2**20:.1f} MiB" for r in copied)
+                or "nothing in flight"
+            )
+        )
 
     # --- step kinds ---------------------------------------------------------------------
     def _recorded(self, step: Step) -> Artifact | None:
@@ -448,11 +478,14 @@ class Runner:
                     finished.add(sid)
                 if stopped and not running:
                     break
+                if self.snapshot_every and running and time.time() - self._snapped >= 60 * self.snapshot_every:
+                    self.snapshot(f"every {self.snapshot_every:g} min")
                 if not progressed:
                     if not running:  # nothing can start and nothing runs: a dependency outside `only`
                         break
                     time.sleep(0.5)
         finally:
+            stopped_early = bool(running)
             for proc, *_ in running.values():
                 _signal_group(proc, signal.SIGTERM)
             for proc, *_ in running.values():
@@ -461,6 +494,8 @@ class Runner:
                 except subprocess.TimeoutExpired:
                     pass
                 _signal_group(proc, signal.SIGKILL)  # what is left of the group: workers that outlived it
+            if self.snapshot_every:  # the steps are stopped: a last snapshot of what they left
+                self.snapshot("stopped" if stopped_early else "end of run")
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
         not_needed = [  # what was left out still appears, first, with what it cost when built

@@ -179,3 +179,92 @@ def test_import_takes_whole_exports_only_and_never_writes_outside_the_store(tmp_
     two = Store(tmp_path / "two")
     assert two.resolve("ev").id == art.id and two.verify(two.resolve("ev")) == []
     assert "present" in ok_cli(["import", str(whole / "ev"), "--data-dir", str(tmp_path / "two")], capsys)
+
+
+def _tiny_features(root, official):
+    """A store at `root` with the tiny backbone's features of one official demo file: built the same
+    way in each store, so with the same id (what a plan rebuilds on another machine)."""
+    from conftest import plane_camera
+    from evalkit import C_WS
+    from stages import cache_features, import_demos
+
+    store = Store(root)
+    demos = import_demos.run(store, [official])
+    geometry = [{"c_ws": C_WS, "camera": plane_camera(16, C_WS).to_dict()}]
+    feats = cache_features.run(
+        store, demos, backbone="tiny", geometry=geometry, rows_per_part=8, batch_size=4, progress=False, bench_batches=1
+    )
+    return store, feats
+
+
+def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_snapshot(tmp_path, capsys, monkeypatch):
+    """`export --in-flight` carries an unfinished fit-head (its resume state and checkpoints);
+    `import` puts it back in a store whose features were rebuilt under the same id, where the same
+    command resumes at its last saved step and ends with the uninterrupted run's weights."""
+    import torch
+
+    from conftest import make_official_file
+    from evalkit import TINY
+    from savla_cli.heads_io import load_head
+    from stages import fit_head
+
+    (tmp_path / "off").mkdir()
+    official = make_official_file(tmp_path / "off" / "a_demo.hdf5", demos=2, steps=6, seed=1)
+    tc = fit_head.TrainConfig(steps=12, batch=4, save_every=4, checkpoints=[4])
+    train, seen = fit_head.train, []
+
+    def stopped_at_10(*args, **kw):
+        def on_step(step, loss):
+            seen.append(step)
+            if step == 10:  # after the resume state of step 8: steps 9-10 are redone
+                raise KeyboardInterrupt
+
+        return train(*args, on_step=on_step, **kw)
+
+    a, feats_a = _tiny_features(tmp_path / "a", official)
+    monkeypatch.setattr(fit_head, "train", stopped_at_10)
+    with pytest.raises(KeyboardInterrupt):
+        fit_head.run(a, feats_a, head="savla", config=TINY, train_config=tc, progress=False)
+    exp = tmp_path / "exp"
+    out = ok_cli(["export", "--in-flight", "--to", str(exp), "--data-dir", str(tmp_path / "a")], capsys)
+    assert "fit-head" in out and "interrupted" in out and "1 unfinished build(s)" in out
+    (snap,) = (exp / "in-flight").iterdir()
+    record = json.loads((snap / "SNAPSHOT.json").read_text())
+    paths = [f["path"] for f in record["files"]]
+    assert paths[0] == "resume.pt" and any(p.startswith("checkpoints/step_0000004/") for p in paths)
+    assert record["stage"] == "fit-head" and record["live"] is False and record["host"]["blas"]
+
+    b, feats_b = _tiny_features(tmp_path / "b", official)  # "another machine": inputs rebuilt, same ids
+    assert feats_b.id == feats_a.id
+    out = ok_cli(["import", str(exp), "--data-dir", str(tmp_path / "b")], capsys)
+    assert f"in flight: fit-head {record['id'][:12]} restored (" in out
+    seen.clear()
+    monkeypatch.setattr(fit_head, "train", lambda *a_, **kw: train(*a_, on_step=lambda s, _: seen.append(s), **kw))
+    resumed = fit_head.run(b, feats_b, head="savla", config=TINY, train_config=tc, progress=False)
+    assert seen[0] == 9 and resumed.id == record["id"]  # from step 8, not from 0
+    monkeypatch.setattr(fit_head, "train", train)
+    c, feats_c = _tiny_features(tmp_path / "c", official)
+    full = fit_head.run(c, feats_c, head="savla", config=TINY, train_config=tc, progress=False)
+    assert full.id == resumed.id
+    for ck in (None, "checkpoints/step_0000004"):
+        one, _, _ = load_head(resumed.path / ck if ck else resumed.path)
+        two, _, _ = load_head(full.path / ck if ck else full.path)
+        assert all(torch.equal(p, q) for p, q in zip(one.state_dict().values(), two.state_dict().values()))
+    out = ok_cli(["import", str(exp), "--data-dir", str(tmp_path / "b")], capsys)
+    assert "finished here already; not restored" in out
+
+    # a store with its own unfinished build of that id keeps it; a damaged snapshot is refused whole
+    (tmp_path / "d" / "fit-head" / f".tmp-{record['id']}").mkdir(parents=True)
+    out = ok_cli(["import", str(exp), "--data-dir", str(tmp_path / "d")], capsys)
+    assert "the store has its own unfinished build; kept it" in out
+    with open(snap / "resume.pt", "r+b") as f:
+        f.seek(100)
+        f.write(b"\0\1\2")
+    code, _, err = run_cli(["import", str(exp), "--data-dir", str(tmp_path / "e")], capsys)
+    assert code == 2 and "resume.pt: its size or sha256 differs from SNAPSHOT.json's" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "e" / "fit-head").exists()
+    # nothing left in flight: a new snapshot removes the old one
+    out = ok_cli(["export", "--in-flight", "--to", str(exp), "--data-dir", str(tmp_path / "c")], capsys)
+    assert "no unfinished build to snapshot" in out and not (exp / "in-flight").exists()
+    code, _, err = run_cli(["export", "--to", str(exp), "--data-dir", str(tmp_path / "c")], capsys)
+    assert code == 2 and "give --in-flight" in err

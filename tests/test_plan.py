@@ -484,3 +484,55 @@ def test_quickstart_summary_reads_its_plans_artifacts(tmp_path, store, capsys):
     assert "3.80 deg" in text and "demos 12, groot 0" in text
     verdict_line = [ln for ln in text.splitlines() if ln.startswith("verdict:")]
     assert len(verdict_line) == 1 and "SAVLA 75.0" in verdict_line[0] and "(n=8)" in verdict_line[0]
+
+
+def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(tmp_path, official_files, capsys):
+    """--snapshot-every: while a step runs, and once more after a SIGTERM has stopped it, the runner
+    copies the store's unfinished builds into EXPORT/in-flight/; --import-from restores them."""
+    import signal
+    import time
+
+    aid = "ab" * 10
+    plan = _tiny_plan(tmp_path, official_files)
+    step = tmp_path / "step.py"  # a stage that leaves an unfinished eval build, as an eval under way does
+    step.write_text(
+        "import fcntl, os, pathlib, sys, time\n"
+        "root = pathlib.Path(os.environ['SAVLA_DATA']) / 'eval'\n"
+        f"tmp = root / '.tmp-{aid}'\n"
+        "tmp.mkdir(parents=True, exist_ok=True)\n"
+        "lock = open(root / '.lock-" + aid + "', 'a+')\n"
+        "fcntl.flock(lock, fcntl.LOCK_EX)\n"
+        "(tmp / 'episodes.jsonl').write_text('{\"task\": 0}\\n')\n"
+        "time.sleep(120)\n"
+    )
+    exports = tmp_path / "exports"
+    driver = (
+        f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
+        f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), export_dir=__import__('pathlib').Path("
+        f"{str(exports)!r}), snapshot_every=0.005, program=[sys.executable, {str(step)!r}]).run()"
+    )
+    runner = subprocess.Popen([sys.executable, "-c", driver], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    snap = exports / "in-flight" / f"eval-{aid}" / "SNAPSHOT.json"
+    try:
+        deadline = time.time() + 60
+        while not snap.is_file() and time.time() < deadline:
+            time.sleep(0.2)
+        assert snap.is_file(), "no snapshot while the step ran"
+        assert json.loads(snap.read_text())["live"] is True
+        runner.send_signal(signal.SIGTERM)
+        logged, _ = runner.communicate(timeout=60)
+        assert runner.returncode == 128 + signal.SIGTERM
+    finally:
+        runner.kill()
+    assert "in-flight snapshot (stopped): eval " + aid[:12] in logged
+    record = json.loads(snap.read_text())
+    assert record["live"] is False and [f["path"] for f in record["files"]] == ["episodes.jsonl"]
+    log = _plan_log(
+        ["plan", str(plan), "--only", "demos", "--import-from", str(exports), "--data-dir", str(tmp_path / "o")],
+        capsys,
+    )
+    assert f"--import-from: in flight: eval {aid[:12]} restored (1 files" in log
+    assert (tmp_path / "o" / "eval" / f".tmp-{aid}" / "episodes.jsonl").read_text() == '{"task": 0}\n'
+    assert "--snapshot-every: snapshots into the --export folder" in _cli_error(
+        ["plan", str(plan), "--snapshot-every", "5", "--data-dir", str(tmp_path / "o")], capsys
+    )

@@ -92,6 +92,18 @@ def plan_cmd(
             show_default=False,
         ),
     ] = None,
+    snapshot_every: Annotated[
+        float,
+        typer.Option(
+            "--snapshot-every",
+            help="With --export: every this many minutes while steps run, and once when the run ends or "
+            "is stopped, snapshot the unfinished trainings and evals (resume states, checkpoints, "
+            "episodes so far) into EXPORT/in-flight/ ('savla export --in-flight'); --import-from puts "
+            "them back, so on another machine a head resumes at its last saved step once its features "
+            "are rebuilt. 0: off.",
+            min=0.0,
+        ),
+    ] = 0.0,
     data_dir: DataDir = None,
 ) -> None:
     """Run a whole experiment from a plan file: every stage command, only what is missing, then the report."""
@@ -154,6 +166,7 @@ def plan_cmd(
         export_dir=export,
         export_whole=export_whole,
         import_from=import_from,
+        snapshot_every=snapshot_every,
     )
     complete = runner.run()
     out.print(

@@ -195,10 +195,6 @@ def gc(
 
 @app.command("export", rich_help_panel=STORE)
 def export_cmd(
-    refs: Annotated[
-        list[str],
-        typer.Argument(help="Artifacts: names, full ids or unambiguous id prefixes.", show_default=False),
-    ],
     to: Annotated[
         Path,
         typer.Option(
@@ -208,6 +204,13 @@ def export_cmd(
             show_default=False,
         ),
     ],
+    refs: Annotated[
+        Optional[list[str]],
+        typer.Argument(
+            help="Artifacts: names, full ids or unambiguous id prefixes (none with --in-flight alone).",
+            show_default=False,
+        ),
+    ] = None,
     strip_prefix: Annotated[
         str, typer.Option("--strip-prefix", help="Drop this prefix from the sub-folders' names, e.g. 'spatial-full-'.")
     ] = "",
@@ -221,6 +224,16 @@ def export_cmd(
             "re-renders and features are refused (they are rebuilt, not carried).",
         ),
     ] = False,
+    in_flight: Annotated[
+        bool,
+        typer.Option(
+            "--in-flight",
+            help="Also snapshot every unfinished fit-head, fit-canon and eval build of the store (running "
+            "or interrupted: its resume state, checkpoints and episodes so far) into TO/in-flight/, "
+            "replacing an older snapshot; 'savla import TO' puts them back in another store, where the "
+            "same command then resumes instead of starting at step 0. Safe while the builds run.",
+        ),
+    ] = False,
     data_dir: DataDir = None,
 ) -> None:
     """Copy artifacts' small results into a folder to commit: ARTIFACT (stage/id), manifest.json
@@ -230,8 +243,10 @@ def export_cmd(
     folder."""
     from savla_cli import export as ex
 
+    if not refs and not in_flight:
+        raise UserError("REF: name at least one artifact to export, or give --in-flight")
     store = get_store(data_dir)
-    arts = [(r, store.resolve(r, flag="REF")) for r in refs]  # every ref checked before anything is written
+    arts = [(r, store.resolve(r, flag="REF")) for r in refs or []]  # every ref checked before anything is written
     for ref, art in arts:
         names = store.names_of(art.id)
         folder = ref if ref in names else (names[0] if names else art.id)
@@ -239,6 +254,20 @@ def export_cmd(
             folder = folder[len(strip_prefix) :]
         written = ex.export(art, to / folder, whole=whole, store=store)
         out.print(f"{art.stage} {art.id[:12]} -> {to / folder} ({len(written)} files)", highlight=False, soft_wrap=True)
+    if in_flight:
+        records = ex.snapshot_in_flight(store, to)
+        for r in records:
+            out.print(
+                f"in flight: {r['stage']} {r['id'][:12]} ({'running' if r['live'] else 'interrupted'}) "
+                f"{r['status']}"
+                + (f": {r['files']} files, {r['bytes'] / 2**20:.1f} MiB" if r["status"] == "copied" else ""),
+                highlight=False,
+                soft_wrap=True,
+            )
+        copied = sum(r["status"] == "copied" for r in records)
+        out.print(
+            f"{copied} unfinished build(s) -> {to / ex.IN_FLIGHT}" if copied else "no unfinished build to snapshot"
+        )
 
 
 @app.command("import", rich_help_panel=STORE)
@@ -264,16 +293,29 @@ def import_cmd(
     """Put exported artifacts into the store as they were made: every file is checked against the
     export's manifest (sha256) before anything is written, the artifact keeps its id, and the name is
     set. An artifact the store already holds is verified and kept. Its inputs (the demos and features
-    a head was trained on) need not be in the store: eval runs a head without them."""
+    a head was trained on) need not be in the store: eval runs a head without them. A folder's
+    in-flight snapshots ('savla export --in-flight') are put back as unfinished builds, checked the
+    same way, where the store has neither the artifact nor a build of its own."""
     from savla_cli import export as ex
 
     store = get_store(data_dir)
+    snaps = [s for p in exports for s in ex.in_flight_snapshots(p)]
     direct = [p for p in exports if (p / ex.ID_FILE).is_file()]
-    folders = ex.export_folders(exports)
+    try:
+        folders = ex.export_folders(exports)
+    except UserError:
+        if not snaps:  # a folder of in-flight snapshots alone is fine
+            raise
+        folders = []
     whole = [f for f in folders if f in direct or ex.is_whole(f)]
     skipped = [f for f in folders if f not in whole]
     if name is not None and len(whole) != 1:
         raise UserError(f"--name: names one artifact, but {len(whole)} export folders were given")
+    for snap in snaps:
+        stage, aid, status = ex.restore_in_flight(store, snap)
+        out.print(f"in flight: {stage} {aid[:12]} {status}", highlight=False, soft_wrap=True)
+    if not whole and snaps:
+        return
     if not whole:
         raise UserError(
             f"EXPORT: none of the {len(folders)} export folders is whole (weights included); "
