@@ -24,6 +24,8 @@ rebuilt under the same ids, resumes from the snapshot instead of from step 0 on 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
@@ -36,9 +38,11 @@ from typing import Any
 from savla_cli import provenance
 from savla_cli.errors import UserError
 from savla_cli.store import (
+    ID_LEN,
     MANIFEST,
     METRICS,
     RESERVED_DIRS,
+    RESTORING,
     Artifact,
     Store,
     check_manifest,
@@ -427,14 +431,20 @@ def compare(store: Store, folder: Path, *, rtol: float = 0.0) -> Comparison:
 
 
 # --- builds in flight ---------------------------------------------------------------------------
+class _KeepOlder(Exception):
+    """The new copy of a build is worse than the snapshot already taken of it; keep that one."""
+
+
 def _in_flight_builds(store: Store) -> list[tuple[str, str, Path]]:
     """(stage, id, folder) of every unfinished build of the carried stages in `store`."""
     found = []
     for stage in CARRIED_STAGES:
         sdir = store.root / stage
-        if not sdir.is_dir():
+        try:
+            entries = sorted(sdir.iterdir()) if sdir.is_dir() else []
+        except OSError:
             continue
-        for tmp in sorted(sdir.iterdir()):
+        for tmp in entries:
             aid = tmp.name[len(".tmp-") :]
             if tmp.name.startswith(".tmp-") and is_artifact_id(aid) and tmp.is_dir():
                 if not (sdir / aid / MANIFEST).is_file():  # not finished meanwhile
@@ -442,70 +452,131 @@ def _in_flight_builds(store: Store) -> list[tuple[str, str, Path]]:
     return found
 
 
-def _snapshot_files(src: Path) -> list[Path]:
-    """The files of a build folder to copy, its resume states first: a resume state is replaced
-    whole (written to a temporary name, then renamed), and every checkpoint up to its step was
-    written before it, so copied in this order the snapshot never holds a resume state newer than
-    the files it needs. Files written after it (a later checkpoint, episodes) are redone on resume."""
-    files = [p for p in src.rglob("*") if p.is_file() and not is_temp_name(p.name)]
-    return sorted(files, key=lambda p: (not p.name.startswith("resume"), str(p.relative_to(src))))
+def _build_files(src: Path) -> list[Path]:
+    """The files of a build folder, temporary names left out; a folder that vanishes as it is
+    walked (a part folded in, the build landing) is skipped, not an error."""
+    out = []
+    for dirpath, _, names in os.walk(src):
+        out += [Path(dirpath) / n for n in names if not is_temp_name(n)]
+    return sorted(out)
+
+
+def _is_resume(rel: str) -> bool:
+    return "/" not in rel and rel.startswith("resume")
+
+
+def _copy_build(src: Path, dest: Path) -> list[dict]:
+    """Copy the build folder `src` into `dest`, its resume states first and then every other file,
+    listed afresh after them: a resume state is replaced whole (written to a temporary name, then
+    renamed) and every checkpoint up to its step is written before it, so the copy holds every file
+    the copied resume state needs; files written later (a newer checkpoint, more episodes) are
+    redone on resume. Returns the files' entries; FileNotFoundError where `src` went away."""
+    entries: list[dict] = []
+
+    def copy(p: Path) -> None:
+        rel = p.relative_to(src).as_posix()
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            shutil.copy2(p, dest / rel)
+        except FileNotFoundError:
+            if not src.is_dir():
+                raise
+            return  # removed as it was copied (a part folded in): what it held is elsewhere or redone
+        entries.append({"path": rel, "size": (dest / rel).stat().st_size, "sha256": sha256_file(dest / rel)})
+
+    first = [p for p in _build_files(src) if _is_resume(p.relative_to(src).as_posix())]
+    for p in first:
+        copy(p)
+    for p in _build_files(src):
+        if p not in first:
+            copy(p)
+    if not src.is_dir():
+        raise FileNotFoundError(src)
+    return entries
+
+
+def _snapshot_one(src: Path, sub: Path, snap: dict, max_bytes: int) -> dict:
+    """Replace the snapshot `sub` of one build by a new copy of `src`; returns files, bytes, status."""
+    files = _build_files(src)
+    size = 0
+    for p in files:
+        with contextlib.suppress(FileNotFoundError):
+            size += p.stat().st_size
+    had = sub / SNAPSHOT
+    if size > max_bytes:
+        kept = "; kept the older copy" if had.is_file() else ""
+        return {"bytes": size, "status": f"left out: {size / 2**20:.0f} MiB, over {max_bytes >> 20} MiB{kept}"}
+    if not files:
+        return {"status": "nothing saved yet; left out"}
+    old_resume = False
+    if had.is_file():
+        with contextlib.suppress(OSError, ValueError):
+            old_resume = any(_is_resume(f.get("path", "")) for f in json.loads(had.read_text()).get("files", []))
+    entries: list[dict] = []
+
+    def fill(tmp: Path) -> None:
+        entries.extend(_copy_build(src, tmp))
+        if old_resume and not any(_is_resume(e["path"]) for e in entries):
+            raise _KeepOlder  # a training removes its resume state as it lands: the older copy resumes
+        (tmp / SNAPSHOT).write_text(json.dumps(dict(snap, files=entries), indent=2, sort_keys=True) + "\n")
+
+    try:
+        _atomic_folder(sub, fill)
+    except _KeepOlder:
+        return {"status": "holds no resume state now (it is landing); kept the older copy"}
+    return {"files": len(entries), "bytes": sum(e["size"] for e in entries), "status": "copied"}
+
+
+@contextlib.contextmanager
+def _export_lock(folder: Path):
+    """One snapshot writer at a time in an export folder's in-flight/."""
+    with open(folder / ".lock", "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
+def _snapshot_id(name: str) -> tuple[str, str]:
+    """(stage, id) from a snapshot folder's name, `<stage>-<id>`."""
+    return name[: -ID_LEN - 1], name[-ID_LEN:]
 
 
 def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_BYTES) -> list[dict]:
-    """Write `dest/in-flight/`, replacing an older one: a copy of every unfinished fit-head,
-    fit-canon and eval build in `store` (running or interrupted; one holding more than `max_bytes`
-    is left out), each with a SNAPSHOT.json listing its files' sizes and sha256. Returns one record
-    per build: stage, id, files, bytes, live (a process was building it), status ("copied", or why
-    not). With none in flight, `dest/in-flight/` is removed."""
+    """Snapshot every unfinished fit-head, fit-canon and eval build in `store` (running or
+    interrupted) into `dest/in-flight/<stage>-<id>/`, each with a SNAPSHOT.json listing its files'
+    sizes and sha256, and each replaced whole and on its own. A build holding more than `max_bytes`,
+    or one changing as it was copied, keeps its older snapshot; the snapshot of a build this store
+    has finished is removed (its artifact is exported instead); snapshots of builds this store knows
+    nothing of (another machine's, not yet imported) are kept. Returns one record per build: stage,
+    id, live (a process was building it), files, bytes, status ("copied", or why not)."""
     from savla_cli import provenance as prov
 
+    root = dest / IN_FLIGHT
     records = []
-
-    def fill(tmp: Path) -> None:
-        for stage, aid, src in _in_flight_builds(store):
-            rec = {"stage": stage, "id": aid, "files": 0, "bytes": 0}
-            with store.build_lock(stage, aid) as idle:
-                rec["live"] = not idle
-                files = _snapshot_files(src)
-                size = sum(p.stat().st_size for p in files if p.exists())
-                if size > max_bytes:
-                    records.append(
-                        dict(rec, bytes=size, status=f"left out: {size / 2**20:.0f} MiB, over {max_bytes >> 20} MiB")
-                    )
-                    continue
-                sub = tmp / f"{stage}-{aid}"
-                entries = []
-                for p in files:
-                    rel = p.relative_to(src).as_posix()
-                    (sub / rel).parent.mkdir(parents=True, exist_ok=True)
-                    try:
-                        shutil.copy2(p, sub / rel)
-                    except FileNotFoundError:  # replaced or removed as it was copied: a resume redoes it
-                        continue
-                    entries.append({"path": rel, "size": (sub / rel).stat().st_size, "sha256": sha256_file(sub / rel)})
-                if not src.is_dir():  # it finished as it was copied: its artifact is exported instead
-                    shutil.rmtree(sub, ignore_errors=True)
-                    records.append(dict(rec, status="finished while it was copied; left out"))
-                    continue
-            snap = {
-                "stage": stage,
-                "id": aid,
-                "taken": _now(),
-                "live": rec["live"],
-                "host": prov.host(),
-                "files": entries,
-            }
-            (sub / SNAPSHOT).write_text(json.dumps(snap, indent=2, sort_keys=True) + "\n")
-            records.append(dict(rec, files=len(entries), bytes=sum(e["size"] for e in entries), status="copied"))
-
-    out = dest / IN_FLIGHT
     try:
-        dest.mkdir(parents=True, exist_ok=True)
-        _atomic_folder(out, fill)
-        if not any(r["status"] == "copied" for r in records):
-            shutil.rmtree(out)
+        root.mkdir(parents=True, exist_ok=True)
+        with _export_lock(root):
+            builds = _in_flight_builds(store)
+            for stage, aid, src in builds:
+                rec = {"stage": stage, "id": aid, "files": 0, "bytes": 0}
+                with store.build_lock(stage, aid) as idle:
+                    rec["live"] = not idle
+                    snap = {"stage": stage, "id": aid, "taken": _now(), "live": not idle, "host": prov.host()}
+                    try:
+                        rec.update(_snapshot_one(src, root / f"{stage}-{aid}", snap, max_bytes))
+                    except FileNotFoundError:
+                        rec["status"] = "changed or finished as it was copied; left out"
+                records.append(rec)
+            current = {f"{stage}-{aid}" for stage, aid, _ in builds}
+            for old in in_flight_snapshots(dest):
+                stage, aid = _snapshot_id(old.name)
+                if old.name not in current and (store.root / stage / aid / MANIFEST).is_file():
+                    shutil.rmtree(old)
+                    records.append({"stage": stage, "id": aid, "live": False, "files": 0, "bytes": 0,
+                                    "status": "finished in this store; its snapshot removed"})  # fmt: skip
+        if not in_flight_snapshots(dest):
+            shutil.rmtree(root, ignore_errors=True)
     except OSError as e:
-        raise UserError(f"--to: cannot write {out} ({e.strerror or e}); choose a writable folder") from None
+        raise UserError(f"--to: cannot write {root} ({e.strerror or e}); choose a writable folder") from None
     return records
 
 
@@ -516,29 +587,44 @@ def _now() -> str:
 
 
 def in_flight_snapshots(folder: Path) -> list[Path]:
-    """The snapshot folders under `folder/in-flight/` (an export folder's), in name order."""
-    d = folder / IN_FLIGHT
-    return sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.is_dir() else []
+    """The snapshot folders of an export folder's in-flight/ (or of `folder` itself where it is an
+    in-flight/ folder or one snapshot), in name order."""
+    if (folder / SNAPSHOT).is_file():
+        return [folder]
+    d = folder if folder.name == IN_FLIGHT else folder / IN_FLIGHT
+    try:
+        subs = sorted(d.iterdir()) if d.is_dir() else []
+    except OSError:
+        return []
+    return [p for p in subs if p.is_dir() and not p.name.startswith(".") and (p / SNAPSHOT).is_file()]
+
+
+def _read_snapshot(snap_dir: Path) -> dict:
+    where = snap_dir / SNAPSHOT
+    try:
+        snap = check_manifest(json.loads(where.read_text()), str(where))
+    except (OSError, ValueError) as e:
+        raise UserError(f"{where}: cannot be read ({e}); take the snapshot again") from None
+    stage, aid = snap.get("stage"), snap.get("id")
+    if stage not in CARRIED_STAGES or not is_artifact_id(aid):
+        raise UserError(f"{where}: '{stage}/{aid}' is not a build savla carries; take the snapshot again")
+    return snap
+
+
+def _same_file(path: Path, entry: dict) -> bool:
+    try:
+        return file_matches(path, entry)
+    except OSError:
+        return False
 
 
 def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
     """Put one in-flight snapshot back as the store's unfinished build of its id, where the store
-    has neither the finished artifact nor a build of its own; returns (stage, id, status). Every
-    file is checked against SNAPSHOT.json's sizes and sha256 before the store is touched; the copy
-    lands under a temporary name and is renamed into place whole."""
-    try:
-        snap = check_manifest(json.loads((snap_dir / SNAPSHOT).read_text()), str(snap_dir / SNAPSHOT))
-    except (OSError, json.JSONDecodeError) as e:
-        raise UserError(f"{snap_dir / SNAPSHOT}: cannot be read ({e}); take the snapshot again") from None
-    stage, aid = snap.get("stage"), snap.get("id")
-    if stage not in CARRIED_STAGES or not is_artifact_id(aid):
-        raise UserError(f"{snap_dir / SNAPSHOT}: '{stage}/{aid}' is not a build savla carries; take the snapshot again")
-    for f in snap["files"]:
-        if not file_matches(snap_dir / f["path"], f):
-            raise UserError(
-                f"{snap_dir / f['path']}: its size or sha256 differs from {SNAPSHOT}'s; the snapshot is "
-                f"damaged, take it again"
-            )
+    has neither the finished artifact nor a build of its own; returns (stage, id, status). Only
+    then is every file checked against SNAPSHOT.json's sizes and sha256, copied under a temporary
+    name, checked again there and the folder renamed into place whole."""
+    snap = _read_snapshot(snap_dir)
+    stage, aid = snap["stage"], snap["id"]
     sdir = store.root / stage
     if (sdir / aid / MANIFEST).is_file():
         return stage, aid, "finished here already; not restored"
@@ -553,13 +639,24 @@ def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
             return stage, aid, "finished here already; not restored"
         if (sdir / f".tmp-{aid}").exists():
             return stage, aid, "the store has its own unfinished build; kept it"
-        staged = sdir / f".tmp-{aid}.restoring"
+
+        def damaged(path: Path) -> UserError:
+            return UserError(
+                f"{path}: its size or sha256 differs from {SNAPSHOT}'s; the snapshot is damaged, take it again"
+            )
+
+        for f in snap["files"]:
+            if not _same_file(snap_dir / f["path"], f):
+                raise damaged(snap_dir / f["path"])
+        staged = sdir / f".tmp-{aid}{RESTORING}"
         shutil.rmtree(staged, ignore_errors=True)
         try:
             staged.mkdir()
             for f in snap["files"]:
                 (staged / f["path"]).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(snap_dir / f["path"], staged / f["path"])
+                if not _same_file(staged / f["path"], f):  # changed since it was checked
+                    raise damaged(snap_dir / f["path"])
             os.replace(staged, sdir / f".tmp-{aid}")
         except OSError as e:
             shutil.rmtree(staged, ignore_errors=True)

@@ -273,7 +273,11 @@ class Runner:
             self.folder.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.state_path, self.state)
         for snap in ex.in_flight_snapshots(folder):  # unfinished builds: resumed once their inputs are rebuilt
-            stage, aid, status = ex.restore_in_flight(self.store, snap)
+            try:
+                stage, aid, status = ex.restore_in_flight(self.store, snap)
+            except UserError as e:  # that build starts over; the plan itself can still run
+                self.log(f"--import-from: in flight: {snap.name} not restored ({e})")
+                continue
             self.log(f"--import-from: in flight: {stage} {aid[:12]} {status}")
         if not done:
             self.log(f"--import-from: no whole export of this plan's steps in {folder}")
@@ -290,11 +294,14 @@ class Runner:
         except (UserError, OSError) as e:
             self.log(f"--snapshot-every: not taken ({e})")
             return
-        copied = [r for r in recs if r["status"] == "copied"]
         self.log(
             f"in-flight snapshot ({why}): "
             + (
-                ", ".join(f"{r['stage']} {r['id'][:12]} {r['bytes'] / 2**20:.1f} MiB" for r in copied)
+                "; ".join(
+                    f"{r['stage']} {r['id'][:12]} "
+                    + (f"{r['bytes'] / 2**20:.1f} MiB" if r["status"] == "copied" else r["status"])
+                    for r in recs
+                )
                 or "nothing in flight"
             )
         )
@@ -494,7 +501,9 @@ class Runner:
                 except subprocess.TimeoutExpired:
                     pass
                 _signal_group(proc, signal.SIGKILL)  # what is left of the group: workers that outlived it
-            if self.snapshot_every:  # the steps are stopped: a last snapshot of what they left
+            if self.snapshot_every:  # the steps are stopped: a last snapshot of what they left,
+                if _main_thread():  # not cut short by a second SIGTERM
+                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
                 self.snapshot("stopped" if stopped_early else "end of run")
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)

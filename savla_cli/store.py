@@ -52,6 +52,8 @@ REFS = "refs"
 PROVENANCE = "provenance"
 PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
 HOSTS = ".hosts.jsonl"  # in a resumable build's temporary folder: the host of each attempt
+INPUTS_SEEN = ".inputs.json"  # ... and the file hashes of its inputs when it began (`_inputs_digest`)
+RESTORING = ".restoring"  # `.tmp-<id>.restoring`: an in-flight snapshot being put back (savla import)
 RESERVED_DIRS = (REFS, PROVENANCE, PLANS)  # the store's own folders: never a stage
 _SKIP_DIRS = {REFS, PROVENANCE}
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
@@ -580,9 +582,17 @@ class Store:
                 shutil.rmtree(tmp)
             tmp.mkdir(exist_ok=True)
             host = provenance.host()
+            changed: list[str] = []
             if resumable:  # each attempt's host, so a build finished elsewhere says where it began
                 with open(tmp / HOSTS, "a") as f:
                     f.write(json.dumps(host, sort_keys=True) + "\n")
+                changed = self._inputs_changed(tmp, inputs)
+                if changed:
+                    self.warn(
+                        f"warning: {stage} {aid[:12]} resumes on input(s) {', '.join(changed)} whose files differ "
+                        "from those it began on (rebuilt, not reproduced): its parts come from both; the "
+                        "manifest lists them under inputs_changed"
+                    )
             started = time.time()
             try:
                 metrics = work(tmp, BuildContext(self, stage, aid, resumed)) or {}
@@ -621,6 +631,7 @@ class Store:
                 "resumed": resumed,
                 "host": host,
                 **({"hosts_before": before} if before else {}),
+                **({"inputs_changed": changed} if changed else {}),
                 "files": self._file_list(tmp),
             }
             write_json_atomic(tmp / MANIFEST, manifest)
@@ -635,6 +646,26 @@ class Store:
         return art
 
     @staticmethod
+    def _inputs_changed(tmp: Path, inputs: dict[str, Artifact]) -> list[str]:
+        """The inputs whose files (sizes and sha256, from their manifests) differ from those the
+        build's first attempt had: an id names a recipe, so an input rebuilt elsewhere (a lost
+        store, a restored in-flight snapshot) has the same id but may be another draw. The first
+        attempt's hashes are kept in the temporary folder; `_other_hosts` removes them."""
+        now = {
+            k: hashlib.sha256(canonical_json(a.manifest.get("files", [])).encode()).hexdigest()
+            for k, a in inputs.items()
+        }
+        path = tmp / INPUTS_SEEN
+        try:
+            first = json.loads(path.read_text())
+        except (OSError, ValueError):
+            first = None
+        if not isinstance(first, dict):
+            write_json_atomic(path, now)
+            return []
+        return sorted(k for k, v in now.items() if k in first and first[k] != v)
+
+    @staticmethod
     def _other_hosts(tmp: Path, host: dict) -> list[dict]:
         """The hosts of earlier attempts of this build whose CPU, SIMD target or BLAS kernels
         differ from `host` (`provenance.NUMERIC_HOST`); removes the attempts' record, which is no
@@ -645,6 +676,7 @@ class Store:
         except (OSError, ValueError):
             seen = []
         path.unlink(missing_ok=True)
+        (tmp / INPUTS_SEEN).unlink(missing_ok=True)  # no file of the artifact either
         out: list[dict] = []
         for h in seen:
             if provenance.host_differences(h, host) and h not in out:
@@ -709,8 +741,8 @@ class Store:
         out = []
         for sd in self._stage_dirs():
             for p in self._listdir(sd):
-                if p.name.startswith(".tmp-"):
-                    with self._idle_lock(sd, p.name[5:]) as idle:
+                if p.name.startswith(".tmp-"):  # `.tmp-<id>.restoring` shares the lock of `<id>`
+                    with self._idle_lock(sd, p.name[5:].removesuffix(RESTORING)) as idle:
                         if idle:
                             out.append(p)
         return out
@@ -775,5 +807,5 @@ class Store:
         except OSError as e:
             raise self._write_error(e) from None
         lock = path.parent / f".lock-{path.name.removeprefix('.tmp-')}"
-        if lock.exists() and not path.name.startswith(".old-"):
+        if lock.exists() and not path.name.startswith(".old-") and not path.name.endswith(RESTORING):
             lock.unlink(missing_ok=True)

@@ -53,7 +53,7 @@ import numpy as np
 
 from savla_cli import ui
 from savla_cli.errors import UserError
-from savla_cli.store import Artifact, BuildContext, Store
+from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
 from savla_cli.threads import one_thread
 from savla_cli.options import options_from
 
@@ -789,7 +789,7 @@ def _run(
         for ck in sorted((tmp / "checkpoints").glob("step_*")):  # checkpoints carry the same provenance
             m = json.loads((ck / "head.json").read_text())
             m.update({k: v for k, v in meta.items() if k != "step"})
-            (ck / "head.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
+            write_json_atomic(ck / "head.json", m)  # whole or not at all: a kill here must leave it readable
         (tmp / RESUME).unlink(missing_ok=True)
         st = res["state"]
         steps, losses = zip(*st["losses"]) if st["losses"] else ((), ())

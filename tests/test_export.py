@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
 from conftest import cli_result as run_cli
 from conftest import ok_cli
-from savla_cli.export import diff_json, is_execution_key
+from savla_cli.export import diff_json, in_flight_snapshots, is_execution_key
 from savla_cli.store import Store
 
 
@@ -228,7 +229,7 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
     exp = tmp_path / "exp"
     out = ok_cli(["export", "--in-flight", "--to", str(exp), "--data-dir", str(tmp_path / "a")], capsys)
     assert "fit-head" in out and "interrupted" in out and "1 unfinished build(s)" in out
-    (snap,) = (exp / "in-flight").iterdir()
+    (snap,) = in_flight_snapshots(exp)
     record = json.loads((snap / "SNAPSHOT.json").read_text())
     paths = [f["path"] for f in record["files"]]
     assert paths[0] == "resume.pt" and any(p.startswith("checkpoints/step_0000004/") for p in paths)
@@ -236,6 +237,8 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
 
     b, feats_b = _tiny_features(tmp_path / "b", official)  # "another machine": inputs rebuilt, same ids
     assert feats_b.id == feats_a.id
+    code, _, err = run_cli(["import", str(exp), str(tmp_path / "typo"), "--data-dir", str(tmp_path / "b")], capsys)
+    assert code == 2 and "typo is not a folder" in err and not (tmp_path / "b" / "fit-head").exists()
     out = ok_cli(["import", str(exp), "--data-dir", str(tmp_path / "b")], capsys)
     assert f"in flight: fit-head {record['id'][:12]} restored (" in out
     seen.clear()
@@ -262,9 +265,88 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
         f.write(b"\0\1\2")
     code, _, err = run_cli(["import", str(exp), "--data-dir", str(tmp_path / "e")], capsys)
     assert code == 2 and "resume.pt: its size or sha256 differs from SNAPSHOT.json's" in err
-    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "e" / "fit-head").exists()
+    assert len(err.strip().splitlines()) == 1 and not list((tmp_path / "e" / "fit-head").glob(".tmp-*"))
     # nothing left in flight: a new snapshot removes the old one
     out = ok_cli(["export", "--in-flight", "--to", str(exp), "--data-dir", str(tmp_path / "c")], capsys)
     assert "no unfinished build to snapshot" in out and not (exp / "in-flight").exists()
     code, _, err = run_cli(["export", "--to", str(exp), "--data-dir", str(tmp_path / "c")], capsys)
     assert code == 2 and "give --in-flight" in err
+
+
+def _interrupted(store, stage: str, files: dict[str, str]):
+    """An unfinished resumable build of `stage` in `store` holding `files` (path -> text)."""
+
+    def work(tmp, ctx):
+        for rel, text in files.items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / rel).write_text(text)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        store.build(stage, version=1, kind="x", params=dict(files), inputs={}, work=work, resumable=True)
+    (tmp,) = [p for p in (store.root / stage).iterdir() if p.name.startswith(".tmp-")]
+    return tmp, tmp.name[len(".tmp-") :]
+
+
+def test_a_snapshot_never_holds_a_resume_state_without_the_checkpoints_before_it(tmp_path, monkeypatch):
+    """A training saves checkpoint N, then its resume state at N. Should both land after the
+    snapshot listed the folder and before it copied the resume state, the copy still holds the
+    checkpoint: the other files are listed again once the resume states are copied."""
+    from savla_cli import export as ex
+
+    store = Store(tmp_path / "s")
+    tmp, aid = _interrupted(store, "fit-head", {"resume.pt": "step 4", "checkpoints/step_4/w": "4"})
+    copy2, landed = shutil.copy2, []
+
+    def training_goes_on(src, dst, **kw):
+        if Path(src).name == "resume.pt" and not landed:
+            (tmp / "checkpoints" / "step_8").mkdir()
+            (tmp / "checkpoints" / "step_8" / "w").write_text("8")
+            (tmp / "resume.pt").write_text("step 8")
+            landed.append(1)
+        return copy2(src, dst, **kw)
+
+    monkeypatch.setattr(ex.shutil, "copy2", training_goes_on)
+    (rec,) = ex.snapshot_in_flight(store, tmp_path / "exp")
+    snap = tmp_path / "exp" / "in-flight" / f"fit-head-{aid}"
+    assert rec["status"] == "copied" and (snap / "resume.pt").read_text() == "step 8"
+    assert (snap / "checkpoints" / "step_8" / "w").read_text() == "8"
+    names = [f["path"] for f in json.loads((snap / "SNAPSHOT.json").read_text())["files"]]
+    assert names[0] == "resume.pt" and "checkpoints/step_4/w" in names
+
+    # landing, a training removes its resume state: the older snapshot, which has one, is kept
+    monkeypatch.setattr(ex.shutil, "copy2", copy2)
+    (tmp / "resume.pt").unlink()
+    (rec,) = ex.snapshot_in_flight(store, tmp_path / "exp")
+    assert rec["status"].startswith("holds no resume state now") and (snap / "resume.pt").read_text() == "step 8"
+    # a build that saved nothing yet is left out, the others still snapshotted
+    for p in sorted(tmp.rglob("*"), reverse=True):
+        p.unlink() if p.is_file() else p.rmdir()
+    other, other_id = _interrupted(store, "eval", {"episodes.jsonl": '{"task": 0}\n'})
+    recs = {r["stage"]: r["status"] for r in ex.snapshot_in_flight(store, tmp_path / "exp")}
+    assert recs == {"fit-head": "nothing saved yet; left out", "eval": "copied"}
+    assert (tmp_path / "exp" / "in-flight" / f"eval-{other_id}" / "episodes.jsonl").is_file()
+    assert (snap / "resume.pt").is_file()  # the older copy of the one left out stays
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda m: m["files"].append({"path": "../x", "size": 1, "sha256": "0" * 64}), "malformed 'files' entry"),
+        (lambda m: m.update(stage="collect"), "is not a build savla carries"),
+        (lambda m: m.update(id="../../x"), "is not a build savla carries"),
+    ],
+)
+def test_a_snapshot_that_could_write_outside_its_build_is_refused(tmp_path, capsys, change, message):
+    from savla_cli import export as ex
+
+    store = Store(tmp_path / "s")
+    _interrupted(store, "eval", {"episodes.jsonl": "{}\n"})
+    ex.snapshot_in_flight(store, tmp_path / "exp")
+    (snap,) = in_flight_snapshots(tmp_path / "exp")
+    m = json.loads((snap / "SNAPSHOT.json").read_text())
+    change(m)
+    (snap / "SNAPSHOT.json").write_text(json.dumps(m))
+    code, _, err = run_cli(["import", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "t")], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "t" / "eval").exists() and not (tmp_path / "x").exists()

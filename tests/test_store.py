@@ -224,6 +224,48 @@ def test_a_build_resumed_on_other_kernels_lists_where_it_began(tmp_path, monkeyp
     assert vm.manifest["resumed"] and "hosts_before" not in vm.manifest and len(said) == 1
 
 
+def test_a_build_resumed_on_inputs_rebuilt_with_other_files_says_so(tmp_path):
+    """An input's id names its recipe: rebuilt after a lost store (as another draw) it keeps the id
+    but not its files. A resumable build begun on the first and finished on the second warns and
+    lists it under inputs_changed; resumed on the same files it says nothing."""
+    said: list[str] = []
+    store = Store(tmp_path, warn=said.append)
+
+    def source(text: str):
+        return store.build("src", version=1, kind="toy", params={}, inputs={}, work=_writer(text), force=True)
+
+    def killed(tmp: Path, ctx):
+        (tmp / "part-0").write_text("from the first draw")
+        raise KeyboardInterrupt
+
+    def resumed_on(version: int, first: str, then: str):
+        with pytest.raises(KeyboardInterrupt):
+            store.build("toy", version=version, kind="toy", params={}, inputs={"src": source(first)}, work=killed,
+                        resumable=True)  # fmt: skip
+        again = source(then)
+        return store.build(
+            "toy", version=version, kind="toy", params={}, inputs={"src": again}, work=lambda t, c: None, resumable=True
+        )
+
+    art = resumed_on(1, "draw one", "draw two")
+    assert art.manifest["inputs_changed"] == ["src"] and len(said) == 1 and "inputs_changed" in said[0]
+    assert {f["path"] for f in art.manifest["files"]} == {"metrics.json", "part-0"}  # its record is no file of it
+    same = resumed_on(2, "draw one", "draw one")
+    assert same.manifest["resumed"] and "inputs_changed" not in same.manifest and len(said) == 1
+
+
+def test_gc_leaves_an_in_flight_restore_alone_while_it_holds_its_lock(store):
+    from savla_cli.store import RESTORING
+
+    aid = "cd" * 10
+    (store.root / "eval").mkdir(parents=True)
+    staged = store.root / "eval" / f".tmp-{aid}{RESTORING}"
+    staged.mkdir()
+    with store.build_lock("eval", aid) as idle:  # as restore_in_flight holds it while it copies
+        assert idle and store.leftovers() == []
+    assert store.leftovers() == [staged]  # an interrupted restore is a leftover like any other
+
+
 def test_verify_flags_temporary_files_listed_or_not(store):
     from savla_cli.store import is_temp_name
 

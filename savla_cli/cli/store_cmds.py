@@ -299,26 +299,23 @@ def import_cmd(
     from savla_cli import export as ex
 
     store = get_store(data_dir)
-    snaps = [s for p in exports for s in ex.in_flight_snapshots(p)]
-    direct = [p for p in exports if (p / ex.ID_FILE).is_file()]
-    try:
-        folders = ex.export_folders(exports)
-    except UserError:
-        if not snaps:  # a folder of in-flight snapshots alone is fine
+    whole, skipped, snaps = [], [], []
+    for p in exports:  # each path on its own: a folder of snapshots alone is fine, a wrong path is not
+        found = ex.in_flight_snapshots(p)
+        snaps += found
+        try:
+            folders = ex.export_folders([p])
+        except UserError:
+            if found:
+                continue
             raise
-        folders = []
-    whole = [f for f in folders if f in direct or ex.is_whole(f)]
-    skipped = [f for f in folders if f not in whole]
+        for f in folders:
+            (whole if f == p or ex.is_whole(f) else skipped).append(f)
     if name is not None and len(whole) != 1:
         raise UserError(f"--name: names one artifact, but {len(whole)} export folders were given")
-    for snap in snaps:
-        stage, aid, status = ex.restore_in_flight(store, snap)
-        out.print(f"in flight: {stage} {aid[:12]} {status}", highlight=False, soft_wrap=True)
-    if not whole and snaps:
-        return
-    if not whole:
+    if not whole and not snaps:
         raise UserError(
-            f"EXPORT: none of the {len(folders)} export folders is whole (weights included); "
+            f"EXPORT: none of the {len(skipped)} export folders is whole (weights included); "
             f"export them with 'savla export --whole'"
         )
     for f in whole:
@@ -328,6 +325,9 @@ def import_cmd(
             highlight=False,
             soft_wrap=True,
         )
+    for snap in snaps:  # after the whole exports: a build they finish needs no restoring
+        stage, aid, status = ex.restore_in_flight(store, snap)
+        out.print(f"in flight: {stage} {aid[:12]} {status}", highlight=False, soft_wrap=True)
     if skipped:
         warn(f"not whole, not imported ({len(skipped)}): " + ", ".join(f.name for f in skipped))
 
