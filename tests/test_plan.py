@@ -45,6 +45,8 @@ def test_spatial_plan_expands_every_step(scale, capsys):
     sweep = plan.step("sw-savla-s0")
     assert "gate" in sweep.deps and "ck-savla-s0" in sweep.deps
     assert f"--init-states {plan.knobs['screen_inits']}" in plan.step("scr-savla-s0-end").text
+    order = [s.id for s in plan.steps]  # a free core takes the first step that can start: the gate's first
+    assert order.index("gate-groot-s0") < order.index("groot-canon-s0") < order.index("groot-s1")
     from savla_cli.specs import parse_indices
 
     screen = set(parse_indices(str(plan.knobs["screen_inits"]), "x"))
