@@ -229,8 +229,9 @@ def export_cmd(
         typer.Option(
             "--in-flight",
             help="Also snapshot every unfinished fit-head, fit-canon and eval build of the store (running "
-            "or interrupted: its resume state, checkpoints and episodes so far) into TO/in-flight/, "
-            "replacing an older snapshot; 'savla import TO' puts them back in another store, where the "
+            "or interrupted: its resume state, checkpoints and episodes so far) into TO/in-flight/, each "
+            "replacing its older snapshot (kept where a new copy cannot be made; removed once the store "
+            "holds the finished artifact); 'savla import TO' puts them back in another store, where the "
             "same command then resumes instead of starting at step 0. Safe while the builds run.",
         ),
     ] = False,
