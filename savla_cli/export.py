@@ -208,6 +208,20 @@ def _check_identity(folder: Path, stage: str, aid: str, m: dict) -> None:
         )
 
 
+def _store_unwritable(store: Store, e: OSError) -> UserError:
+    return UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})")
+
+
+def _stage_dir(store: Store, stage: str) -> Path:
+    """The store's folder of `stage`, made if missing (an import's or a restore's first write)."""
+    sdir = store.root / stage
+    try:
+        sdir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _store_unwritable(store, e) from None
+    return sdir
+
+
 def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tuple[Artifact, str]:
     """Put a whole export's artifact into `store` under `name` (default: the folder's name), and keep
     the manifests of its inputs (`inputs/`, `Store.record_provenance`); returns (artifact,
@@ -246,10 +260,7 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
     final = sdir / aid
     status = "present"
     if not (final / MANIFEST).is_file():
-        try:
-            sdir.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+        _stage_dir(store, stage)
         with store.build_lock(stage, aid) as idle:
             if not idle:
                 raise UserError(f"{stage}/{aid[:12]} is being built in {store.root} right now; import it later")
@@ -269,7 +280,7 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
                     status = "imported"
                 except OSError as e:
                     shutil.rmtree(tmp, ignore_errors=True)
-                    raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+                    raise _store_unwritable(store, e) from None
                 except BaseException:
                     shutil.rmtree(tmp, ignore_errors=True)
                     raise
@@ -548,8 +559,6 @@ def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_B
     has finished is removed (its artifact is exported instead); snapshots of builds this store knows
     nothing of (another machine's, not yet imported) are kept. Returns one record per build: stage,
     id, live (a process was building it), files, bytes, status ("copied", or why not)."""
-    from savla_cli import provenance as prov
-
     root = dest / IN_FLIGHT
     records = []
     try:
@@ -560,7 +569,7 @@ def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_B
                 rec = {"stage": stage, "id": aid, "files": 0, "bytes": 0}
                 with store.build_lock(stage, aid) as idle:
                     rec["live"] = not idle
-                    snap = {"stage": stage, "id": aid, "taken": _now(), "live": not idle, "host": prov.host()}
+                    snap = {"stage": stage, "id": aid, "taken": _now(), "live": not idle, "host": provenance.host()}
                     try:
                         rec.update(_snapshot_one(src, root / f"{stage}-{aid}", snap, max_bytes))
                     except FileNotFoundError:
@@ -628,10 +637,7 @@ def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
     sdir = store.root / stage
     if (sdir / aid / MANIFEST).is_file():
         return stage, aid, "finished here already; not restored"
-    try:
-        sdir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+    _stage_dir(store, stage)
     with store.build_lock(stage, aid) as idle:
         if not idle:
             return stage, aid, "being built here right now; kept the store's"
@@ -660,7 +666,7 @@ def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
             os.replace(staged, sdir / f".tmp-{aid}")
         except OSError as e:
             shutil.rmtree(staged, ignore_errors=True)
-            raise UserError(f"--data-dir: cannot write to the store {store.root} ({e.strerror or e})") from None
+            raise _store_unwritable(store, e) from None
         except BaseException:
             shutil.rmtree(staged, ignore_errors=True)
             raise
