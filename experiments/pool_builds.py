@@ -22,7 +22,10 @@ that build's baseline and no other; without names, a method with one row and no 
 elsewhere is paired with a method of one row, as `savla report` does. The folders of one row must
 be evals of one suite, head kind and canonicalization mode.
 Methods are named as the report names them ("SAVLA", "GR00T N1.5", ...) so that the paper's
-numbers and the reference methods apply.
+numbers and the reference methods apply; a row whose evals the report names otherwise is refused,
+and so are the folders of one row that whole exports (their manifests) show to come from other
+heads or settings, and a method and replicate given twice. With named replicates, a replicate that
+a comparison leaves out (its reference has no replicate of that name) is said on stderr.
 """
 
 from __future__ import annotations
@@ -39,14 +42,14 @@ from savla_cli import stats  # noqa: E402
 from savla_cli.errors import UserError  # noqa: E402
 from savla_cli.plots import plot_success  # noqa: E402
 from savla_cli.specs import parse_rotations  # noqa: E402
-from stages.report import comparisons, comparisons_table, pooled  # noqa: E402
+from stages.report import METHOD_NAMES, METHOD_PARAMS, compared, comparisons, comparisons_table, pooled  # noqa: E402
 
 SWEEP = parse_rotations("-30:30:5")  # the paper's 13 angles
 
 
 def read_row(method: str, folders: list[Path], replicate: int | str) -> dict:
     """A report-style row: the episodes of a head's folders, `head_seed` set to the replicate."""
-    records, kinds = [], {}
+    records, kinds, makers = [], {}, {}
     for f in folders:
         try:
             m = json.loads((f / "metrics.json").read_text())
@@ -54,17 +57,61 @@ def read_row(method: str, folders: list[Path], replicate: int | str) -> dict:
         except (OSError, json.JSONDecodeError) as e:
             raise UserError(f"--row: {f} is not an exported eval (metrics.json, episodes.jsonl): {e}") from None
         kinds[f] = (m.get("suite"), m.get("head"), m.get("canon_mode"))
+        if (f / "manifest.json").is_file():  # a whole export: the head and settings that made it
+            man = json.loads((f / "manifest.json").read_text())
+            params = man.get("params", {})
+            makers[f] = json.dumps({"inputs": man.get("inputs"), **{k: params.get(k) for k in METHOD_PARAMS}})
         records += [json.loads(x) for x in lines if x.strip()]
     if len(set(kinds.values())) > 1:
         seen = "; ".join(f"{f.name}: {'/'.join(map(str, k))}" for f, k in kinds.items())
         raise UserError(f"--row {method}: its folders are evals of different suites, heads or canon modes ({seen})")
+    if len(set(makers.values())) > 1:
+        raise UserError(
+            f"--row {method}: its folders are evals of different heads, canonicalizers or settings "
+            f"(their manifests' inputs and {', '.join(METHOD_PARAMS)} differ: {', '.join(f.name for f in makers)}); "
+            "join only the evals of one head"
+        )
     suite, head, canon_mode = next(iter(kinds.values()))
+    check_method(method, head, canon_mode, folders[0])
     records, dropped = stats.unique_episodes(records)
     if dropped:
         raise UserError(f"--row {method}: {dropped} episode(s) held twice in {', '.join(map(str, folders))}")
     info = {"suite": suite, "head": head, "canon_mode": canon_mode, "head_seed": replicate}
     label = f"{method} (replicate {replicate}: {'+'.join(f.name for f in folders)})"
     return {"label": label, "method": method, "info": info, "records": records, "summary": stats.summarize(records)}
+
+
+def check_method(method: str, head: str, canon_mode: str, folder: Path) -> None:
+    """The row's method must be the report's name of its evals' (head, canon mode), so that the
+    paper's numbers and the references apply to the right rows: the longest report name the method
+    starts with is that one (a suffix such as ' + rotation aug. (warped)' may follow)."""
+    want = METHOD_NAMES.get((head, canon_mode))
+    if want is None:
+        return
+    given = [n for n in METHOD_NAMES.values() if method == n or method.startswith(n + " ")]
+    if max(given, key=len, default=None) != want:
+        raise UserError(
+            f"--row {method}: {folder} is an eval of a {head} head with --canon-mode {canon_mode}, "
+            f"which the report names '{want}'; name the row so"
+        )
+
+
+def unpaired(rows: list[dict], comps: list[dict]) -> list[str]:
+    """Notes for named replicates that a comparison the rows call for leaves out: a replicate with
+    no row of the same name in the reference, or one whose rows share no episode at -30..30."""
+    paired = {
+        (c["suite"], c["a"], c["b"]): {x["head_seeds"][0] for x in c["per_seed_pair"] if x["matched"]} for c in comps
+    }
+    notes = []
+    for suite, method, a_rows, ref, ref_rows in compared(rows):
+        have = {r["info"]["head_seed"] for r in ref_rows}
+        for r in a_rows:
+            tag = r["info"]["head_seed"]
+            if tag in paired.get((suite, method, ref), set()):
+                continue
+            why = f"{ref} has no replicate {tag}" if tag not in have else "no matched episode at -30..30"
+            notes.append(f"note: {method}@{tag} vs {ref}: left out of the comparison ({why})")
+    return notes
 
 
 def parse_row(spec: str) -> tuple[str, str | None, list[Path]]:
@@ -94,6 +141,13 @@ def main(argv: list[str] | None = None) -> int:
         tagged = [tag is not None for _, tag, _ in specs]
         if any(tagged) and not all(tagged):
             raise UserError("--row: name the replicate of every row (METHOD@REPLICATE=...) or of none")
+        named = [(method, tag) for method, tag, _ in specs if tag is not None]
+        twice = sorted({f"{m}@{t}" for m, t in named if named.count((m, t)) > 1})
+        if twice:
+            raise UserError(
+                f"--row: {', '.join(twice)} given twice; one row per method and replicate "
+                "(join one head's folders with +)"
+            )
         for method, tag, folders in specs:
             rows.append(read_row(method, folders, count[method] if tag is None else tag))
             count[method] += 1
@@ -111,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         {"method": p["method"], "replicates": len(p["seeds"]), **p["summary"]["mean_in_range_30"]} for p in pooled(rows)
     ]
     comps = comparisons(rows, pair_unmatched=not any(tagged))
+    for note in unpaired(rows, comps) if any(tagged) else []:
+        print(note, file=sys.stderr)
     for c in [] if any(tagged) else comps:  # unnamed rows pair by order: rows beyond the other's count stay out
         if len(c["head_seeds"]) < max(count[c["a"]], count[c["b"]]):
             print(

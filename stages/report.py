@@ -23,9 +23,11 @@ and head seed: seed 0 with seed 0, ...): the success rates on those matched epis
 (the paper's headline, SAVLA / GR00T N1.5 = 81.8 / 40.5 = 2.02 on Spatial) and difference with
 95 % paired-bootstrap intervals (stats.paired_bootstrap), the discordant counts and the exact
 McNemar p-value. The bootstrap is given twice: over matched episodes, as if each were independent,
-and over scenes (the pairs of one head-seed pair, task and init state resampled together: their
-angles share a scene and both heads, so they are not independent evidence), which is the wider and
-the honest one for a sweep. Neither covers the spread between head seeds beyond those run.
+and over scenes (every pair of one task and init state resampled together, under every head-seed
+pair: a scene's angles share it and both heads, and the head-seed pairs of a pooled comparison
+play the same scenes, so a hard scene is one piece of evidence, not one per seed pair), which is
+the wider and the honest one for a sweep. Neither covers the spread between head seeds beyond those
+run.
 
 Checkpoint screening (`screening`): evals of several checkpoints of one head on init states kept
 apart from the reported ones. Per head the checkpoint with the highest screening success rate
@@ -48,11 +50,12 @@ from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.options import options_from
 
 STAGE = "report"
-VERSION = 7  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
+VERSION = 8  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
 # 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening;
 # 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours; 6: rows in ROW_ORDER;
 # 7: 10,000 bootstrap draws (2,000 left the second decimal of an interval to Monte Carlo noise),
-# the ratio also resampled by scene
+# the ratio also resampled by scene; 8: the scene bootstrap draws a scene with all its head-seed pairs
+# (v7 drew each (seed pair, scene) on its own: 2 seed pairs x 20 scenes = 40 clusters where 20 scenes were played)
 SCREENING_RULE = (
     "per head, the checkpoint with the highest screening success rate (successes / episodes over "
     "its screening evals); ties go to the later step"
@@ -357,11 +360,10 @@ def _outcomes_in_range(row: dict) -> dict[str, bool]:
     return {stats.episode_key(x): bool(x["success"]) for x in row["records"] if abs(x["angle"]) <= 30}
 
 
-def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
-    """Paired comparisons over matched episodes at -30..30 (module docstring): every method against
-    each reference in REFERENCES present in its suite (SAVLA: only methods of a SAVLA head).
-    `pair_unmatched`: as in `_pairs`."""
-    out = []
+def compared(rows: list[dict]):
+    """(suite, method, its rows, reference, the reference's rows) for every comparison the rows call
+    for: each method against each reference in REFERENCES present in its suite (SAVLA: only methods
+    of a SAVLA head)."""
     for suite in sorted({r["info"]["suite"] for r in rows}):
         methods: dict = defaultdict(list)
         for r in rows:
@@ -374,53 +376,59 @@ def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
             for method, a_rows in methods.items():
                 if method == ref or (ref_head == "savla" and a_rows[0]["info"]["head"] != "savla"):
                     continue
-                pairs = _pairs(a_rows, methods[ref], pair_unmatched)
-                a, b, seeds, scenes, per_pair = [], [], [], [], []
-                for j, (ra, rb) in enumerate(pairs):
-                    ea, eb = _outcomes_in_range(ra), _outcomes_in_range(rb)
-                    keys = sorted(set(ea) & set(eb))
-                    a += [ea[k] for k in keys]
-                    b += [eb[k] for k in keys]
-                    scenes += [(j, *_scene(k)) for k in keys]
-                    seeds.append([ra["info"]["head_seed"], rb["info"]["head_seed"]])
-                    ka, kb = sum(ea[k] for k in keys), sum(eb[k] for k in keys)
-                    per_pair.append(
-                        {"head_seeds": seeds[-1], "matched": len(keys), "a_successes": ka, "b_successes": kb}
-                        | {"ratio": (ka / kb) if kb else None}
-                    )
-                if not a:
-                    continue
-                only_a = sum(x and not y for x, y in zip(a, b))
-                only_b = sum(y and not x for x, y in zip(a, b))
-                both = sum(x and y for x, y in zip(a, b))
-                ka, kb, n = sum(a), sum(b), len(a)
-                paper_a, paper_b = PAPER_MEAN_13.get((suite, method)), PAPER_MEAN_13.get((suite, ref))
-                out.append(
-                    {
-                        "a": method,
-                        "b": ref,
-                        "suite": suite,
-                        "head_seeds": seeds,
-                        "per_seed_pair": per_pair,
-                        "matched": n,
-                        "a_successes": ka,
-                        "b_successes": kb,
-                        "a_rate": ka / n,
-                        "b_rate": kb / n,
-                        "ratio": (ka / kb) if kb else None,
-                        "diff": (ka - kb) / n,
-                        "both": both,
-                        "only_a": only_a,
-                        "only_b": only_b,
-                        "neither": n - both - only_a - only_b,
-                        "mcnemar_p": stats.mcnemar_exact(only_a, only_b),
-                        "bootstrap": stats.paired_bootstrap(a, b, draws=BOOTSTRAP_DRAWS, seed=0),
-                        "bootstrap_by_scene": stats.paired_bootstrap(
-                            a, b, draws=BOOTSTRAP_DRAWS, seed=0, clusters=scenes
-                        ),
-                        "paper_ratio": (paper_a / paper_b) if paper_a and paper_b else None,
-                    }
-                )
+                yield suite, method, a_rows, ref, methods[ref]
+
+
+def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
+    """Paired comparisons over matched episodes at -30..30 (module docstring), one per `compared`
+    entry whose rows share episodes. `pair_unmatched`: as in `_pairs`."""
+    out = []
+    for suite, method, a_rows, ref, ref_rows in compared(rows):
+        pairs = _pairs(a_rows, ref_rows, pair_unmatched)
+        a, b, seeds, scenes, per_pair = [], [], [], [], []
+        for ra, rb in pairs:
+            ea, eb = _outcomes_in_range(ra), _outcomes_in_range(rb)
+            keys = sorted(set(ea) & set(eb))
+            a += [ea[k] for k in keys]
+            b += [eb[k] for k in keys]
+            scenes += [_scene(k) for k in keys]
+            seeds.append([ra["info"]["head_seed"], rb["info"]["head_seed"]])
+            ka, kb = sum(ea[k] for k in keys), sum(eb[k] for k in keys)
+            per_pair.append(
+                {"head_seeds": seeds[-1], "matched": len(keys), "a_successes": ka, "b_successes": kb}
+                | {"ratio": (ka / kb) if kb else None}
+            )
+        if not a:
+            continue
+        only_a = sum(x and not y for x, y in zip(a, b))
+        only_b = sum(y and not x for x, y in zip(a, b))
+        both = sum(x and y for x, y in zip(a, b))
+        ka, kb, n = sum(a), sum(b), len(a)
+        paper_a, paper_b = PAPER_MEAN_13.get((suite, method)), PAPER_MEAN_13.get((suite, ref))
+        out.append(
+            {
+                "a": method,
+                "b": ref,
+                "suite": suite,
+                "head_seeds": seeds,
+                "per_seed_pair": per_pair,
+                "matched": n,
+                "a_successes": ka,
+                "b_successes": kb,
+                "a_rate": ka / n,
+                "b_rate": kb / n,
+                "ratio": (ka / kb) if kb else None,
+                "diff": (ka - kb) / n,
+                "both": both,
+                "only_a": only_a,
+                "only_b": only_b,
+                "neither": n - both - only_a - only_b,
+                "mcnemar_p": stats.mcnemar_exact(only_a, only_b),
+                "bootstrap": stats.paired_bootstrap(a, b, draws=BOOTSTRAP_DRAWS, seed=0),
+                "bootstrap_by_scene": stats.paired_bootstrap(a, b, draws=BOOTSTRAP_DRAWS, seed=0, clusters=scenes),
+                "paper_ratio": (paper_a / paper_b) if paper_a and paper_b else None,
+            }
+        )
     return out
 
 

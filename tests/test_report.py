@@ -211,7 +211,7 @@ def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_epis
     assert c["paper_ratio"] == pytest.approx(81.8 / 40.5)
     lo, hi = c["bootstrap"]["ratio_ci95"]
     assert lo <= 3.0 <= hi
-    assert c["bootstrap_by_scene"]["clusters"] == 2 * 4  # seed pairs x (task 0) x init states 0-3
+    assert c["bootstrap_by_scene"]["clusters"] == 4  # (task 0) x init states 0-3: each with both seed pairs
     assert [(x["head_seeds"], x["matched"], x["ratio"]) for x in c["per_seed_pair"]] == [
         ([0, 0], 12, 3.0),
         ([1, 1], 12, 3.0),
