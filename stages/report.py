@@ -447,7 +447,7 @@ def _ratio_cell(ratio: float | None, bs: dict | None) -> str:
 def comparisons_table(comps: list[dict]) -> dict:
     t = {
         "title": "Paired comparisons over matched episodes at -30..30 (A vs B; 95 % paired bootstrap "
-        "resampling episodes, or scenes: a head-seed pair's task and init state with all its angles)",
+        "resampling episodes, or scenes: a task and init state with all its angles and head-seed pairs)",
         "columns": [
             "A vs B",
             "suite",
