@@ -48,6 +48,7 @@ from savla_cli.store import (
     check_manifest,
     file_matches,
     is_artifact_id,
+    is_execution_key,
     is_temp_name,
     sha256_file,
     swap_in_folder,
@@ -65,19 +66,7 @@ SNAPSHOT = "SNAPSHOT.json"  # in each snapshot: stage, id, when, where, and ever
 # The resumable stages whose unfinished builds are worth carrying: hours of training or episodes.
 # The data stages' (collect, rerender, cache-features) are gigabytes, rebuilt instead.
 CARRIED_STAGES = ("fit-head", "fit-canon", "eval")
-
-# Metric keys that describe how a run went, not what it found: wall times and their shares, rates,
-# thread and worker counts, what a resumed run redid. Matched against the last key of a path.
-_EXECUTION = re.compile(
-    r"^(seconds.*|.*_s|.*_per_s|.*per_hour.*|.*per_10k.*|.*fraction|.*_this_run|resumed.*|threads|workers"
-    r"|throughput_ratio.*|raw_bench.*|profile|phases_s|wall_s)$"
-)
 _EPISODE_KEY = ("task", "angle", "seed", "init")
-
-
-def is_execution_key(key: str) -> bool:
-    """True for a metric that depends on the machine or the run's history, not on the result."""
-    return bool(_EXECUTION.match(key))
 
 
 def _atomic_folder(dest: Path, fill) -> None:
@@ -143,12 +132,14 @@ def export(
         listed = []
         names = [p.name for p in exported_files(art)]
     chain = store.provenance_chain(art) if whole and store is not None else []
+    kept = _kept_inputs(dest, art) if whole else {}
+    records = {**{m["id"]: json.dumps(m, indent=2, sort_keys=True) + "\n" for m in chain}, **kept}
 
     def fill(tmp: Path) -> None:
         (tmp / ID_FILE).write_text(f"{art.stage}/{art.id}\n")
-        for m in chain:
+        for aid, text in sorted(records.items()):
             (tmp / INPUTS_DIR).mkdir(exist_ok=True)
-            (tmp / INPUTS_DIR / f"{m['id']}.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
+            (tmp / INPUTS_DIR / f"{aid}.json").write_text(text)
         for n in names:
             (tmp / n).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(art.path / n, tmp / n)
@@ -164,7 +155,30 @@ def export(
         _atomic_folder(dest, fill)
     except OSError as e:
         raise UserError(f"--to: cannot write {dest} ({e.strerror or e}); choose a writable folder") from None
-    return [ID_FILE, *names, *(f"{INPUTS_DIR}/{m['id']}.json" for m in chain)]
+    return [ID_FILE, *names, *(f"{INPUTS_DIR}/{aid}.json" for aid in sorted(records))]
+
+
+def _kept_inputs(dest: Path, art: Artifact) -> dict[str, str]:
+    """{id: text} of the `inputs/` records an earlier whole export of `art` at `dest` holds. They
+    are the manifests of the inputs it was made from; the store may since hold inputs rebuilt under
+    the same ids (a lost store rebuilt: other wall times, another host), which must not overwrite
+    them. Records that are not an artifact's manifest of their file's id are not kept."""
+    try:
+        if (dest / ID_FILE).read_text().strip() != f"{art.stage}/{art.id}":
+            return {}
+        paths = sorted((dest / INPUTS_DIR).glob("*.json"))
+    except OSError:
+        return {}
+    kept = {}
+    for p in paths:
+        try:
+            text = p.read_text()
+            ok = is_artifact_id(p.stem) and json.loads(text).get("id") == p.stem
+        except (OSError, ValueError, AttributeError):
+            ok = False
+        if ok:
+            kept[p.stem] = text
+    return kept
 
 
 def read_id(folder: Path) -> tuple[str, str]:

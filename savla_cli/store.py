@@ -52,13 +52,61 @@ REFS = "refs"
 PROVENANCE = "provenance"
 PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
 HOSTS = ".hosts.jsonl"  # in a resumable build's temporary folder: the host of each attempt
-INPUTS_SEEN = ".inputs.json"  # ... and the file hashes of its inputs when it began (`_inputs_digest`)
+INPUTS_SEEN = ".inputs.json"  # ... and the digests of its inputs when it began (`input_digest`)
+INPUTS_SEEN_VERSION = 2  # its form: {"v": 2, "inputs": {name: digest}}; the first form was {name: digest}
 RESTORING = ".restoring"  # `.tmp-<id>.restoring`: an in-flight snapshot being put back (savla import)
 RESERVED_DIRS = (REFS, PROVENANCE, PLANS)  # the store's own folders: never a stage
 _SKIP_DIRS = {REFS, PROVENANCE}
+# Metric keys that describe how a run went, not what it found: wall times and their shares, rates,
+# thread and worker counts, what a resumed run redid. Matched against the last key of a path.
+_EXECUTION = re.compile(
+    r"^(seconds.*|.*_s|.*_per_s|.*per_hour.*|.*per_10k.*|.*fraction|.*_this_run|resumed.*|threads|workers"
+    r"|throughput_ratio.*|raw_bench.*|profile|phases_s|wall_s)$"
+)
 _TEMP_NAME = re.compile(r"^\.[^/]*\.tmp(-\d+)?(\.[A-Za-z0-9]+)?$")
 _OLD_NAME = re.compile(rf"^\.old-([0-9a-f]{{{ID_LEN}}})-\d+$")
 _ID = re.compile(rf"^[0-9a-f]{{{ID_LEN}}}$")
+
+
+def is_execution_key(key: str) -> bool:
+    """True for a metric that depends on the machine or the run's history, not on the result."""
+    return bool(_EXECUTION.match(key))
+
+
+def without_execution(value: Any) -> Any:
+    """`value` (parsed JSON) with every execution key (`is_execution_key`) left out, at any depth."""
+    if isinstance(value, dict):
+        return {k: without_execution(v) for k, v in value.items() if not is_execution_key(str(k))}
+    if isinstance(value, list):
+        return [without_execution(v) for v in value]
+    return value
+
+
+def _file_list_digest(art: Artifact) -> str:
+    """The first form of an `INPUTS_SEEN` digest: one hash of the manifest's file list."""
+    return hashlib.sha256(canonical_json(art.manifest.get("files", [])).encode()).hexdigest()
+
+
+def input_digest(art: Artifact) -> str:
+    """One hash of what `art` holds as a result: each file's path with its sha256, but its JSON
+    files (metrics, progress, indexes) and JSON-lines files (episodes) by value, their execution
+    keys left out (`without_execution`), so two builds that differ only in wall times, rates or
+    thread counts hash alike."""
+    parts = []
+    for f in sorted(art.manifest.get("files", []), key=lambda f: f.get("path", "")):
+        rel = str(f.get("path", ""))
+        value: Any = f.get("sha256")
+        if rel.endswith((".json", ".jsonl")):
+            try:
+                text = (art.path / rel).read_text()
+                if rel.endswith(".json"):
+                    value = {"json": without_execution(json.loads(text))}
+                else:
+                    value = {"jsonl": [without_execution(json.loads(x)) for x in text.splitlines() if x.strip()]}
+            except (OSError, ValueError):
+                pass  # unreadable: its listed hash stands for it
+        parts.append([rel, value])
+    return hashlib.sha256(canonical_json(parts).encode()).hexdigest()
 
 
 def is_temp_name(name: str) -> bool:
@@ -647,23 +695,31 @@ class Store:
 
     @staticmethod
     def _inputs_changed(tmp: Path, inputs: dict[str, Artifact]) -> list[str]:
-        """The inputs whose files (sizes and sha256, from their manifests) differ from those the
-        build's first attempt had: an id names a recipe, so an input rebuilt elsewhere (a lost
-        store, a restored in-flight snapshot) has the same id but may be another draw. The first
-        attempt's hashes are kept in the temporary folder; `_other_hosts` removes them."""
-        now = {
-            k: hashlib.sha256(canonical_json(a.manifest.get("files", [])).encode()).hexdigest()
-            for k, a in inputs.items()
-        }
+        """The inputs whose files differ from those the build's first attempt had: an id names a
+        recipe, so an input rebuilt elsewhere (a lost store, a restored in-flight snapshot) has the
+        same id but may be another draw. Compared as results (`input_digest`): a rebuild that only
+        took other wall times is the same input. The first attempt's digests are kept in the
+        temporary folder (`INPUTS_SEEN`); `_other_hosts` removes them. A record of the first form
+        (one hash of each input's manifest file list, timings included) is compared in that form,
+        and replaced by the current form when it matches."""
         path = tmp / INPUTS_SEEN
         try:
             first = json.loads(path.read_text())
         except (OSError, ValueError):
             first = None
+        now = {k: input_digest(a) for k, a in inputs.items()}
+        record = {"v": INPUTS_SEEN_VERSION, "inputs": now}
         if not isinstance(first, dict):
-            write_json_atomic(path, now)
+            write_json_atomic(path, record)
             return []
-        return sorted(k for k, v in now.items() if k in first and first[k] != v)
+        if first.get("v") == INPUTS_SEEN_VERSION and isinstance(first.get("inputs"), dict):
+            seen = first["inputs"]
+            return sorted(k for k, v in now.items() if k in seen and seen[k] != v)
+        old = {k: _file_list_digest(a) for k, a in inputs.items()}  # the first form
+        changed = sorted(k for k, v in old.items() if k in first and first[k] != v)
+        if not changed:
+            write_json_atomic(path, record)
+        return changed
 
     @staticmethod
     def _other_hosts(tmp: Path, host: dict) -> list[dict]:

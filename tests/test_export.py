@@ -126,6 +126,48 @@ def test_export_replaces_an_older_export_whole(tmp_path, capsys):
     assert [p.name for p in (tmp_path / "exp").iterdir()] == ["ev"]  # no temporary folder left
 
 
+def test_a_whole_export_done_again_keeps_the_input_records_it_was_made_from(tmp_path):
+    """`inputs/` holds the manifests of what an artifact was made from. Exported again after its
+    inputs were rebuilt under the same ids (a lost store: other wall times, another host), it keeps
+    the first records; a record that is not its file's manifest is made again from the store."""
+    from savla_cli.export import export
+
+    store = Store(tmp_path / "store")
+    walls = iter([1.0, 2.0])
+
+    def source():
+        def work(tmp: Path, ctx) -> dict:
+            (tmp / "data.bin").write_bytes(b"same bytes")
+            return {"seconds": next(walls)}
+
+        return store.build("src", version=1, kind="toy", params={}, inputs={}, work=work, force=True)
+
+    def head(tmp: Path, ctx) -> dict:
+        (tmp / "head.json").write_text("{}")
+        return {}
+
+    src = source()
+    art = store.build("toy", version=1, kind="toy", params={}, inputs={"src": src}, work=head)
+    dest = tmp_path / "exp" / "toy"
+    assert export(art, dest, whole=True, store=store)[-1] == f"inputs/{src.id}.json"
+    record = dest / "inputs" / f"{src.id}.json"
+    first = record.read_text()
+    assert json.loads(first)["wall_s"] == src.manifest["wall_s"]
+    again = source()  # the same id, rebuilt
+    assert again.id == src.id and store.get(src.id).manifest != json.loads(first)
+    export(art, dest, whole=True, store=store)
+    assert record.read_text() == first
+    record.write_text(json.dumps({"id": "not this one"}))
+    export(art, dest, whole=True, store=store)
+    assert json.loads(record.read_text()) == store.get(src.id).manifest
+    other = tmp_path / "exp" / "other"  # another artifact's folder at that path: nothing of it kept
+    shutil.copytree(dest, other)
+    (other / "ARTIFACT").write_text(f"toy/{'ab' * 10}\n")
+    (other / "inputs" / f"{src.id}.json").write_text(first)
+    export(art, other, whole=True, store=store)
+    assert json.loads((other / "inputs" / f"{src.id}.json").read_text()) == store.get(src.id).manifest
+
+
 @pytest.mark.parametrize(
     "args,message",
     [

@@ -230,9 +230,17 @@ def test_a_build_resumed_on_inputs_rebuilt_with_other_files_says_so(tmp_path):
     lists it under inputs_changed; resumed on the same files it says nothing."""
     said: list[str] = []
     store = Store(tmp_path, warn=said.append)
+    rebuilds = iter(range(1, 100))
+
+    def timed(text: str):  # each rebuild records another wall time, which is no part of its result
+        def work(tmp: Path, ctx) -> dict:
+            (tmp / "out.txt").write_text(text)
+            return {"chars": len(text), "seconds": float(next(rebuilds)), "per_task": [{"rate_per_s": 1.0 / 3}]}
+
+        return work
 
     def source(text: str):
-        return store.build("src", version=1, kind="toy", params={}, inputs={}, work=_writer(text), force=True)
+        return store.build("src", version=1, kind="toy", params={}, inputs={}, work=timed(text), force=True)
 
     def killed(tmp: Path, ctx):
         (tmp / "part-0").write_text("from the first draw")
@@ -252,6 +260,39 @@ def test_a_build_resumed_on_inputs_rebuilt_with_other_files_says_so(tmp_path):
     assert {f["path"] for f in art.manifest["files"]} == {"metrics.json", "part-0"}  # its record is no file of it
     same = resumed_on(2, "draw one", "draw one")
     assert same.manifest["resumed"] and "inputs_changed" not in same.manifest and len(said) == 1
+
+
+def test_a_first_form_inputs_record_is_compared_in_its_form_and_then_upgraded(tmp_path):
+    """A build begun by an older savla kept one hash of each input's manifest file list; resumed,
+    it is compared in that form (it cannot tell timings from results) and rewritten in the new
+    form when it matches, so a later resume elsewhere compares results only."""
+    from savla_cli.store import INPUTS_SEEN, INPUTS_SEEN_VERSION, _file_list_digest, input_digest
+
+    said: list[str] = []
+    store = Store(tmp_path, warn=said.append)
+    src = store.build("src", version=1, kind="toy", params={}, inputs={}, work=_writer("one"))
+
+    def killed(tmp: Path, ctx):
+        raise KeyboardInterrupt
+
+    def first_form_kept(version: int, digest: str) -> tuple:
+        with pytest.raises(KeyboardInterrupt):
+            store.build("toy", version=version, kind="toy", params={}, inputs={"src": src}, work=killed, resumable=True)
+        (folder,) = [p for p in (store.root / "toy").iterdir() if p.name.startswith(".tmp-")]
+        (folder / INPUTS_SEEN).write_text(json.dumps({"src": digest}))  # as an older savla wrote it
+        seen = {}
+
+        def look(t: Path, ctx):
+            seen.update(json.loads((t / INPUTS_SEEN).read_text()))
+
+        art = store.build("toy", version=version, kind="toy", params={}, inputs={"src": src}, work=look, resumable=True)
+        return art, seen
+
+    art, seen = first_form_kept(1, _file_list_digest(src))
+    assert "inputs_changed" not in art.manifest and said == []
+    assert seen == {"v": INPUTS_SEEN_VERSION, "inputs": {"src": input_digest(src)}}
+    art, seen = first_form_kept(2, "0" * 64)  # another draw's file list: flagged, the old record kept
+    assert art.manifest["inputs_changed"] == ["src"] and len(said) == 1 and seen == {"src": "0" * 64}
 
 
 def test_gc_leaves_an_in_flight_restore_alone_while_it_holds_its_lock(store):
