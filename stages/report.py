@@ -17,8 +17,9 @@ is Wilson's over all their episodes: it covers episode sampling, not the spread 
 which the per-seed rows show. A second figure, success_vs_angle_pooled.png, draws one curve per
 method with its seeds pooled.
 
-Paired comparisons (`comparisons`): each method against GR00T N1.5 and each SAVLA-head method
-against SAVLA, over the episodes both ran at -30..30 (same task, angle, episode seed, init state,
+Paired comparisons (`comparisons`): each method against GR00T N1.5, each SAVLA-head method
+against SAVLA, and SAVLA against the wrapper (GR00T N1.5 + canonicalization (full), the paper's
+other baseline: on Goal 90.4 against 63.5), over the episodes both ran at -30..30 (same task, angle, episode seed, init state,
 and head seed: seed 0 with seed 0, ...): the success rates on those matched episodes, their ratio
 (the paper's headline, SAVLA / GR00T N1.5 = 81.8 / 40.5 = 2.02 on Spatial) and difference with
 95 % paired-bootstrap intervals (stats.paired_bootstrap), the discordant counts and the exact
@@ -50,12 +51,13 @@ from savla_cli.store import Artifact, BuildContext, Store
 from savla_cli.options import options_from
 
 STAGE = "report"
-VERSION = 8  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
+VERSION = 9  # 2: Table 5 keeps recipes apart; 3: labels name a canonicalizer other than the features';
 # 4: rows merge by episode identity, front-end mismatches are labelled, checkpoint screening;
 # 5: head seeds label and pool rows, paired comparisons, the paper's means beside ours; 6: rows in ROW_ORDER;
 # 7: 10,000 bootstrap draws (2,000 left the second decimal of an interval to Monte Carlo noise),
 # the ratio also resampled by scene; 8: the scene bootstrap draws a scene with all its head-seed pairs
-# (v7 drew each (seed pair, scene) on its own: 2 seed pairs x 20 scenes = 40 clusters where 20 scenes were played)
+# (v7 drew each (seed pair, scene) on its own: 2 seed pairs x 20 scenes = 40 clusters where 20 scenes were played);
+# 9: SAVLA is compared against the wrapper too
 SCREENING_RULE = (
     "per head, the checkpoint with the highest screening success rate (successes / episodes over "
     "its screening evals); ties go to the later step"
@@ -103,7 +105,8 @@ ROW_ORDER = (  # rows and curves in this order (the paper's method, its baseline
     ("groot", "oracle-angle"),
     ("groot", "oracle-view"),
 )
-REFERENCES = ("GR00T N1.5", "SAVLA")  # what `comparisons` compares each method against
+BASELINE, METHOD, WRAPPER = (METHOD_NAMES[k] for k in (("groot", "none"), ("savla", "learned"), ("groot", "learned")))
+REFERENCES = (BASELINE, METHOD, WRAPPER)  # what `comparisons` compares against (`_compared_to`)
 BOOTSTRAP_DRAWS = 10000
 
 
@@ -362,8 +365,7 @@ def _outcomes_in_range(row: dict) -> dict[str, bool]:
 
 def compared(rows: list[dict]):
     """(suite, method, its rows, reference, the reference's rows) for every comparison the rows call
-    for: each method against each reference in REFERENCES present in its suite (SAVLA: only methods
-    of a SAVLA head)."""
+    for: each method against each reference in REFERENCES present in its suite (`_compared_to`)."""
     for suite in sorted({r["info"]["suite"] for r in rows}):
         methods: dict = defaultdict(list)
         for r in rows:
@@ -372,11 +374,20 @@ def compared(rows: list[dict]):
         for ref in REFERENCES:
             if ref not in methods:
                 continue
-            ref_head = methods[ref][0]["info"]["head"]
             for method, a_rows in methods.items():
-                if method == ref or (ref_head == "savla" and a_rows[0]["info"]["head"] != "savla"):
-                    continue
-                yield suite, method, a_rows, ref, methods[ref]
+                if method != ref and _compared_to(ref, method, a_rows[0]["info"]["head"]):
+                    yield suite, method, a_rows, ref, methods[ref]
+
+
+def _compared_to(ref: str, method: str, head: str) -> bool:
+    """Whether `method` (its rows of head kind `head`) is compared against the reference `ref`: every
+    method against the plain baseline, SAVLA's ablations and oracles against SAVLA, and SAVLA itself
+    against the wrapper."""
+    if ref == BASELINE:
+        return True
+    if ref == METHOD:
+        return head == "savla"
+    return method == METHOD
 
 
 def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:

@@ -59,15 +59,20 @@ def test_replicates_pool_and_pair_in_order_and_extra_angles_stay_out(tmp_path, c
     res = json.loads(out.read_text())
     pools = {p["method"]: (p["successes"], p["n"], p["replicates"]) for p in res["pooled"]}
     assert pools == {"SAVLA": (15, 24, 2), "GR00T N1.5": (7, 24, 2)}
-    c, w = res["comparisons"]
+    c, w, sw = res["comparisons"]
     assert (w["a"], w["b"], w["head_seeds"], w["matched"]) == (WRAP, "GR00T N1.5", [[0, 0]], 12)
+    assert (sw["a"], sw["b"], sw["head_seeds"], sw["matched"]) == ("SAVLA", WRAP, [[0, 0]], 12)
+    assert (sw["only_a"], sw["only_b"], sw["both"]) == (6, 0, 3)  # SAVLA tasks 0-2 against the wrapper's task 1
     assert (c["a"], c["b"], c["head_seeds"], c["matched"]) == ("SAVLA", "GR00T N1.5", [[0, 0], [1, 1]], 24)
     # replicate 0 (SAVLA tasks 0-2, GR00T 0 deg): both 3, only SAVLA 6, only GR00T 1 (task 3 at 0 deg);
     # replicate 1 (SAVLA tasks 0-1, GR00T task 0): both 3, only SAVLA 3 (task 1)
     assert (c["only_a"], c["only_b"], c["both"]) == (9, 1, 6)
     out, err = capsys.readouterr()
     assert "pooled SAVLA (2 replicates): 15/24" in out
-    assert err == f"note: {WRAP} vs GR00T N1.5: 1 and 2 rows, only the 1 of equal order paired\n"
+    assert err == (
+        f"note: {WRAP} vs GR00T N1.5: 1 and 2 rows, only the 1 of equal order paired\n"
+        f"note: SAVLA vs {WRAP}: 2 and 1 rows, only the 1 of equal order paired\n"
+    )
 
 
 def test_a_bad_row_is_one_line_exit_2(tmp_path, capsys):

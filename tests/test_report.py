@@ -230,3 +230,36 @@ def test_head_seeds_label_and_pool_rows_and_methods_are_compared_on_matched_epis
     )
     t5 = {r[0] for r in data["tables"]["table5"]["rows"]}
     assert {"SAVLA (seed 0)", "SAVLA (seed 1)"} <= t5  # one row per seed, not one overwriting the other
+
+
+def test_savla_is_compared_against_the_wrapper_and_nothing_else_is(kit):
+    """The wrapper (GR00T N1.5 trained on canonical views, the canonicalizer around it at test) is the
+    paper's other baseline: SAVLA is paired against it as against the plain baseline; SAVLA's oracle
+    is not (it meets SAVLA and the plain baseline), and the wrapper meets the plain baseline."""
+    store, k = kit
+    grid = dict(angles=(-30.0, 0.0, 30.0), inits=(0, 1))
+    learned = dict(canon_mode="learned", canon=k["canon-a"])
+    evals = [
+        fake_eval(store, k["savla-a"], successes=lambda r: r["init"] == 0, **learned, **grid),
+        fake_eval(store, k["groot-a"], successes=lambda r: True, **learned, **grid),
+        fake_eval(store, k["groot-raw"], successes=lambda r: r["angle"] == 0, **grid),
+        fake_eval(store, k["savla-a"], canon_mode="oracle-view", successes=lambda r: True, **grid),
+    ]
+    rows = report.merge(store, evals)
+    assert [r["method"] for r in rows] == [
+        "SAVLA",
+        "GR00T N1.5",
+        "GR00T N1.5 + canonicalization (full)",
+        "SAVLA + true canonical view",
+    ]
+    comps = {(c["a"], c["b"]): c for c in report.comparisons(rows)}
+    assert set(comps) == {
+        ("SAVLA", "GR00T N1.5"),
+        ("GR00T N1.5 + canonicalization (full)", "GR00T N1.5"),
+        ("SAVLA + true canonical view", "GR00T N1.5"),
+        ("SAVLA + true canonical view", "SAVLA"),
+        ("SAVLA", "GR00T N1.5 + canonicalization (full)"),
+    }
+    c = comps[("SAVLA", "GR00T N1.5 + canonicalization (full)")]
+    assert c["matched"] == 6 and (c["a_successes"], c["b_successes"], c["only_a"], c["only_b"]) == (3, 6, 0, 3)
+    assert c["ratio"] == 0.5 and c["paper_ratio"] is None  # the paper gives the wrapper's mean on Goal only

@@ -550,7 +550,7 @@ def test_report_params(kit, monkeypatch):
     c = built(store, monkeypatch, report.run, [b, a])
     assert (c.stage, c.version, c.params, c.inputs) == (
         "report",
-        8,
+        9,
         {"evals": sorted([a.id, b.id])},
         ["eval0", "eval1"],
     )
