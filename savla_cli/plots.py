@@ -27,10 +27,11 @@ def _save(fig, path: Path) -> None:
 
 
 def plot_success(path: Path, curves: dict[str, dict]) -> None:
-    """Success (%) vs scene rotation (deg), one curve per metrics dict, Wilson 95 % bars."""
+    """Success (%) vs scene rotation (deg), one curve per metrics dict, Wilson 95 % bars; the legend
+    below the axes, where it covers no curve (the figure grows by a line per curve)."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     n = len(curves)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6 + 0.2 * n), dpi=120)
     for i, (label, m) in enumerate(curves.items()):
         pa = m["per_angle"]
         angles = sorted(pa, key=float)
@@ -44,7 +45,7 @@ def plot_success(path: Path, curves: dict[str, dict]) -> None:
     ax.set_ylabel("success (%)")
     ax.set_ylim(-3, 103)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     fig.tight_layout()
     _save(fig, path)
 
