@@ -39,8 +39,10 @@ def report_cmd(
     force: Force = False,
 ) -> None:
     """Paper-style tables (markdown + JSON) beside the paper's means, head seeds labelled and
-    pooled, paired comparisons on matched episodes against GR00T N1.5 and SAVLA (ratio, difference,
-    exact McNemar p), and success-vs-angle figures (one curve per row; one per method, seeds pooled)."""
+    pooled, paired comparisons on matched episodes (every method against GR00T N1.5, SAVLA's
+    ablations and oracles against SAVLA, SAVLA against the canonicalization wrapper: ratio,
+    difference, exact McNemar p), and success-vs-angle figures (one curve per row; one per method,
+    seeds pooled)."""
     from stages import report as stage
 
     store = get_store(data_dir)
