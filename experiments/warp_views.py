@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import savla_cli  # noqa: E402,F401  first: pins numpy's BLAS kernels before numpy loads (savla_cli/blas.py)
 from savla_cli.errors import UserError  # noqa: E402
+from savla_cli.plots import plot_image_grid  # noqa: E402
 from savla_cli.specs import parse_rotations  # noqa: E402
 
 COLUMNS = ("rotated render", "warped back by the true angle", "true canonical view")
@@ -56,32 +56,6 @@ def views(suite: str, task: int, init: int, angles: list[float], size: int) -> l
     return out
 
 
-def figure(path: Path, rows: list[tuple], angles: list[float], title: str) -> None:
-    """The grid, a row per angle and COLUMNS as columns, written to a temporary name and renamed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(rows), 3, figsize=(6.6, 2.2 * len(rows) + 0.4), dpi=120, squeeze=False)
-    for r, (angle, images) in enumerate(zip(angles, rows)):
-        for c, im in enumerate(images):
-            ax = axes[r][c]
-            ax.imshow(im, interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if r == 0:
-                ax.set_title(COLUMNS[c], fontsize=8)
-            if c == 0:
-                ax.set_ylabel(f"θ = {angle:+g}°", fontsize=9)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", default="libero_spatial", help="LIBERO suite (default libero_spatial)")
@@ -106,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     title = f"{args.suite} task {args.task}, init state {args.init}, {args.image_size} px"
-    figure(args.out, rows, angles, title)
+    plot_image_grid(args.out, rows, [f"θ = {a:+g}°" for a in angles], COLUMNS, title)
     print(f"{args.out}: {len(angles)} angles x {len(COLUMNS)} views")
     return 0
 

@@ -98,3 +98,24 @@ def plot_train_val(path: Path, train: tuple[list[int], list[float]], val_curve: 
     ax1.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_image_grid(path: Path, rows: list[tuple], row_labels: list[str], columns: tuple, title: str) -> None:
+    """uint8 images in a grid, a row per entry of `rows` (one image per column), shown pixel for pixel
+    (no smoothing), column titles on top and row labels on the left."""
+    plt = _pyplot()
+    size = (2.2 * len(columns), 2.2 * len(rows) + 0.4)
+    fig, axes = plt.subplots(len(rows), len(columns), figsize=size, dpi=120, squeeze=False)
+    for r, (label, images) in enumerate(zip(row_labels, rows)):
+        for c, im in enumerate(images):
+            ax = axes[r][c]
+            ax.imshow(im, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(columns[c], fontsize=8)
+            if c == 0:
+                ax.set_ylabel(label, fontsize=9)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)

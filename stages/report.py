@@ -19,8 +19,8 @@ method with its seeds pooled.
 
 Paired comparisons (`comparisons`): each method against GR00T N1.5, each SAVLA-head method
 against SAVLA, and SAVLA against the wrapper (GR00T N1.5 + canonicalization (full), the paper's
-other baseline: on Goal 90.4 against 63.5), over the episodes both ran at -30..30 (same task, angle, episode seed, init state,
-and head seed: seed 0 with seed 0, ...): the success rates on those matched episodes, their ratio
+other baseline: on Goal 90.4 against 63.5), over the episodes both ran at -30..30 (same task,
+angle, episode seed, init state, and head seed: seed 0 with seed 0, ...): the success rates on those matched episodes, their ratio
 (the paper's headline, SAVLA / GR00T N1.5 = 81.8 / 40.5 = 2.02 on Spatial) and difference with
 95 % paired-bootstrap intervals (stats.paired_bootstrap), the discordant counts and the exact
 McNemar p-value. The bootstrap is given twice: over matched episodes, as if each were independent,
@@ -105,8 +105,14 @@ ROW_ORDER = (  # rows and curves in this order (the paper's method, its baseline
     ("groot", "oracle-angle"),
     ("groot", "oracle-view"),
 )
-BASELINE, METHOD, WRAPPER = (METHOD_NAMES[k] for k in (("groot", "none"), ("savla", "learned"), ("groot", "learned")))
-REFERENCES = (BASELINE, METHOD, WRAPPER)  # what `comparisons` compares against (`_compared_to`)
+_METHOD = METHOD_NAMES[("savla", "learned")]
+# What `comparisons` compares against, in this order, and which methods (name, head kind) meet each:
+# every method the plain baseline, SAVLA's ablations and oracles SAVLA, SAVLA itself the wrapper.
+REFERENCES = {
+    METHOD_NAMES[("groot", "none")]: lambda method, head: True,
+    _METHOD: lambda method, head: head == "savla",
+    METHOD_NAMES[("groot", "learned")]: lambda method, head: method == _METHOD,
+}
 BOOTSTRAP_DRAWS = 10000
 
 
@@ -365,29 +371,18 @@ def _outcomes_in_range(row: dict) -> dict[str, bool]:
 
 def compared(rows: list[dict]):
     """(suite, method, its rows, reference, the reference's rows) for every comparison the rows call
-    for: each method against each reference in REFERENCES present in its suite (`_compared_to`)."""
+    for: each method against each reference in REFERENCES present in its suite that takes it."""
     for suite in sorted({r["info"]["suite"] for r in rows}):
         methods: dict = defaultdict(list)
         for r in rows:
             if r["info"]["suite"] == suite:
                 methods[r["method"]].append(r)
-        for ref in REFERENCES:
+        for ref, takes in REFERENCES.items():
             if ref not in methods:
                 continue
             for method, a_rows in methods.items():
-                if method != ref and _compared_to(ref, method, a_rows[0]["info"]["head"]):
+                if method != ref and takes(method, a_rows[0]["info"]["head"]):
                     yield suite, method, a_rows, ref, methods[ref]
-
-
-def _compared_to(ref: str, method: str, head: str) -> bool:
-    """Whether `method` (its rows of head kind `head`) is compared against the reference `ref`: every
-    method against the plain baseline, SAVLA's ablations and oracles against SAVLA, and SAVLA itself
-    against the wrapper."""
-    if ref == BASELINE:
-        return True
-    if ref == METHOD:
-        return head == "savla"
-    return method == METHOD
 
 
 def comparisons(rows: list[dict], pair_unmatched: bool = True) -> list[dict]:
