@@ -41,12 +41,14 @@ from savla_cli.store import (
     ID_LEN,
     MANIFEST,
     METRICS,
+    RECIPE,
     RESERVED_DIRS,
     RESTORING,
     Artifact,
     Store,
     check_manifest,
     file_matches,
+    id_mismatch,
     is_artifact_id,
     is_execution_key,
     is_temp_name,
@@ -249,6 +251,8 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
         raise UserError(f"{folder}: no {MANIFEST}; only a whole export ('savla export --whole') can be imported")
     m, missing = found
     _check_identity(folder, stage, aid, m)
+    if why := id_mismatch(m, aid):  # a relabelled export would be a cache hit for another recipe
+        raise UserError(f"{folder / MANIFEST} {why}; not imported: export it again from the store that built it")
     if missing:
         raise UserError(
             f"{folder}: not a whole export ({len(missing)} of the artifact's {len(m['files'])} files missing, "
@@ -261,6 +265,11 @@ def import_whole(store: Store, folder: Path, *, name: str | None = None) -> tupl
         check_manifest(_load_json(p), str(p))
         for p in (sorted(inputs_dir.glob("*.json")) if inputs_dir.is_dir() else [])
     ]
+    for pm in provenance:  # record_provenance checks each again; here, before anything is written
+        if why := id_mismatch(pm, str(pm.get("id"))):
+            raise UserError(
+                f"the provenance manifest of {pm.get('stage')}/{str(pm.get('id'))[:12]} {why}; export it again"
+            )
 
     def damaged(path: Path) -> UserError:
         return UserError(
@@ -641,6 +650,24 @@ def _same_file(path: Path, entry: dict) -> bool:
         return False
 
 
+def _check_recipe(snap_dir: Path, stage: str, aid: str) -> None:
+    """The snapshot's RECIPE (written by `Store.build` as the build began) is what its id hashes:
+    a snapshot relabelled with another recipe's id would resume that recipe from foreign weights."""
+    where = snap_dir / RECIPE
+    try:
+        recipe = json.loads(where.read_text())
+    except (OSError, ValueError, RecursionError):
+        raise UserError(
+            f"{where}: missing or unreadable (a snapshot of savla before recipes were carried, or damaged); "
+            "take the snapshot again"
+        ) from None
+    why = (
+        id_mismatch(recipe, aid) if isinstance(recipe, dict) and recipe.get("stage") == stage else "names another stage"
+    )
+    if why:
+        raise UserError(f"{where} {why}; not restored: take the snapshot again from the store that built it")
+
+
 def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
     """Put one in-flight snapshot back as the store's unfinished build of its id, where the store
     has neither the finished artifact nor a build of its own; returns (stage, id, status). Only
@@ -668,6 +695,7 @@ def restore_in_flight(store: Store, snap_dir: Path) -> tuple[str, str, str]:
         for f in snap["files"]:
             if not _same_file(snap_dir / f["path"], f):
                 raise damaged(snap_dir / f["path"])
+        _check_recipe(snap_dir, stage, aid)
         staged = sdir / f".tmp-{aid}{RESTORING}"
         shutil.rmtree(staged, ignore_errors=True)
         try:

@@ -53,6 +53,7 @@ PROVENANCE = "provenance"
 PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
 HOSTS = ".hosts.jsonl"  # in a resumable build's temporary folder: the host of each attempt
 INPUTS_SEEN = ".inputs.json"  # ... and the digests of its inputs when it began (`input_digest`)
+RECIPE = "recipe.json"  # ... and what its id hashes (`recipe_id`): an in-flight snapshot carries it
 INPUTS_SEEN_VERSION = 2  # its form: {"v": 2, "inputs": {name: digest}}; the first form was {name: digest}
 RESTORING = ".restoring"  # `.tmp-<id>.restoring`: an in-flight snapshot being put back (savla import)
 RESERVED_DIRS = (REFS, PROVENANCE, PLANS)  # the store's own folders: never a stage
@@ -223,6 +224,26 @@ def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str], 
     return hashlib.sha256(payload.encode()).hexdigest()[:ID_LEN]
 
 
+def recipe_id(m: dict) -> str | None:
+    """The id that a manifest's (or an in-flight build's `RECIPE`'s) stage, format version, params,
+    inputs and simulator versions hash to, as `artifact_id` made it; None where a field is missing
+    or cannot be hashed. An id that is not this hash was relabelled or its recipe edited."""
+    try:
+        sim = m.get("simulator")
+        return artifact_id(m["stage"], m["format_version"], m["params"], m["inputs"], sim)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
+def id_mismatch(m: dict, aid: str) -> str | None:
+    """Why `aid` is not the id of what manifest `m` says made it, or None where it is."""
+    got = recipe_id(m)
+    if got == aid:
+        return None
+    what = f"hash to {got[:12]}" if got else "are incomplete"
+    return f"says its id is {aid[:12]} but its stage, format version, params and inputs {what} (relabelled or edited)"
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON to a temporary name beside `path`, then rename it into place."""
     path = Path(path)
@@ -390,6 +411,10 @@ class Store:
 
     def _load(self, stage: str, path: Path, cached: bool = False) -> Artifact:
         manifest = _check_manifest(_read_json(path / MANIFEST))
+        if manifest.get("stage") != stage or manifest.get("id") != path.name:
+            raise _Corrupt(f"names {manifest.get('stage')}/{manifest.get('id')}, not the folder {stage}/{path.name}")
+        if why := id_mismatch(manifest, path.name):  # a forged id would make a wrong cache hit
+            raise _Corrupt(why)
         return Artifact(stage=stage, id=path.name, path=path, manifest=manifest, cached=cached)
 
     def _ref_scan(self) -> tuple[dict[str, str], list[Broken]]:
@@ -464,6 +489,8 @@ class Store:
         aid = m.get("id")
         if not is_artifact_id(aid) or not isinstance(m.get("stage"), str):
             raise UserError(f"a provenance manifest without a valid id and stage ({aid!r}); export it again")
+        if why := id_mismatch(m, aid):
+            raise UserError(f"the provenance manifest of {m['stage']}/{aid[:12]} {why}; export it again")
         p = self.root / PROVENANCE / f"{aid}.json"
         if p.is_file() or (self.root / m["stage"] / aid / MANIFEST).is_file():
             return False
@@ -632,6 +659,8 @@ class Store:
             host = provenance.host()
             changed: list[str] = []
             if resumable:  # each attempt's host, so a build finished elsewhere says where it began
+                recipe = {"stage": stage, "id": aid, "format_version": version, "params": params, "inputs": input_ids}
+                write_json_atomic(tmp / RECIPE, {**recipe, **({"simulator": simulator} if simulator else {})})
                 with open(tmp / HOSTS, "a") as f:
                     f.write(json.dumps(host, sort_keys=True) + "\n")
                 changed = self._inputs_changed(tmp, inputs)
@@ -732,7 +761,8 @@ class Store:
         except (OSError, ValueError):
             seen = []
         path.unlink(missing_ok=True)
-        (tmp / INPUTS_SEEN).unlink(missing_ok=True)  # no file of the artifact either
+        (tmp / INPUTS_SEEN).unlink(missing_ok=True)  # no files of the artifact either
+        (tmp / RECIPE).unlink(missing_ok=True)
         out: list[dict] = []
         for h in seen:
             if provenance.host_differences(h, host) and h not in out:

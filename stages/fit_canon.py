@@ -33,7 +33,7 @@ from savla_cli.options import options_from
 STAGE = "fit-canon"
 KIND = CANON_KIND  # the kind `savla_cli.canon.require_canonicalizer` checks
 VERSION = 5  # 2: candidates from the anti-aliased source; 3: calibration range a parameter; 4: seeded init, one-thread backward; 5: seeded view resets
-RESUME = "resume.pt"  # the training state an interrupted build resumes from (removed before the build lands)
+RESUME = "resume.safetensors"  # the training state an interrupted build resumes from (removed before the build lands)
 SAVE_EVERY = 250  # steps between saves of that state (~5 min at 3,000 steps on one loaded core)
 CAL_DEG = 30.0  # calibration angles ~ U(-CAL_DEG, CAL_DEG): the paper's evaluation range -30..30
 SWEEP_DEG = [float(a) for a in range(-45, 50, 5)]  # the held-out sweep of the report

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli import ui
+from savla_cli import trainstate, ui
 from savla_cli.errors import UserError
 from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
 from savla_cli.threads import one_thread
@@ -60,7 +60,7 @@ from savla_cli.options import options_from
 STAGE = "fit-head"
 VERSION = 1
 KIND = "head"
-RESUME = "resume.pt"
+RESUME = "resume.safetensors"  # the training state (savla_cli.trainstate: no pickle)
 
 
 @dataclass
@@ -408,7 +408,7 @@ def train(
     resume_path = out / RESUME if out is not None else None
     saved = None
     if resume and resume_path is not None and resume_path.exists():
-        saved = torch.load(resume_path, map_location=device, weights_only=False)
+        saved = trainstate.load(resume_path)  # on the CPU; load_state_dict puts each tensor where it belongs
     if world > 1:  # rank 0 alone owns the resume state: hand it to every rank
         import torch.distributed as dist
 
@@ -433,9 +433,7 @@ def train(
 
     def save_resume():
         if rank == 0 and out is not None:
-            tmp = out / f".{RESUME}.tmp"
-            torch.save({"model": head.state_dict(), "opt": opt.state_dict(), "state": state}, tmp)
-            os.replace(tmp, resume_path)
+            trainstate.save(resume_path, {"model": head.state_dict(), "opt": opt.state_dict(), "state": state})
 
     head.train()
     t_last, s_last = time.perf_counter(), state["step"]

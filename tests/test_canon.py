@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from savla_cli.canon import geometry as G
+from savla_cli import trainstate
 from savla_cli.canon import scorer as S
 from savla_cli.geometry import rz
 
@@ -283,10 +284,10 @@ def test_training_interrupted_and_resumed_gives_the_uninterrupted_weights(cam, t
         if step == 4:
             raise Stop
 
-    path = tmp_path / "resume.pt"
+    path = tmp_path / "resume.safetensors"
     with pytest.raises(Stop):
         S.train(S.Canonicalizer(cfg), *args, seed=3, pairs=pairs, resume_path=path, save_every=2, on_step=stop_at_5)
-    assert torch.load(path, weights_only=False)["step"] == 4
+    assert trainstate.load(path)["step"] == 4
     resumed = S.Canonicalizer(cfg)
     got = S.train(resumed, *args, seed=3, pairs=pairs, resume_path=path, save_every=2)
     assert got == want

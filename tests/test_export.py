@@ -274,7 +274,7 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
     (snap,) = in_flight_snapshots(exp)
     record = json.loads((snap / "SNAPSHOT.json").read_text())
     paths = [f["path"] for f in record["files"]]
-    assert paths[0] == "resume.pt" and any(p.startswith("checkpoints/step_0000004/") for p in paths)
+    assert paths[0] == "resume.safetensors" and any(p.startswith("checkpoints/step_0000004/") for p in paths)
     assert record["stage"] == "fit-head" and record["live"] is False and record["host"]["blas"]
 
     b, feats_b = _tiny_features(tmp_path / "b", official)  # "another machine": inputs rebuilt, same ids
@@ -302,11 +302,11 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
     (tmp_path / "d" / "fit-head" / f".tmp-{record['id']}").mkdir(parents=True)
     out = ok_cli(["import", str(exp), "--data-dir", str(tmp_path / "d")], capsys)
     assert "the store has its own unfinished build; kept it" in out
-    with open(snap / "resume.pt", "r+b") as f:
+    with open(snap / "resume.safetensors", "r+b") as f:
         f.seek(100)
         f.write(b"\0\1\2")
     code, _, err = run_cli(["import", str(exp), "--data-dir", str(tmp_path / "e")], capsys)
-    assert code == 2 and "resume.pt: its size or sha256 differs from SNAPSHOT.json's" in err
+    assert code == 2 and "resume.safetensors: its size or sha256 differs from SNAPSHOT.json's" in err
     assert len(err.strip().splitlines()) == 1 and not list((tmp_path / "e" / "fit-head").glob(".tmp-*"))
     # nothing left in flight: a new snapshot removes the old one
     out = ok_cli(["export", "--in-flight", "--to", str(exp), "--data-dir", str(tmp_path / "c")], capsys)
@@ -392,3 +392,79 @@ def test_a_snapshot_that_could_write_outside_its_build_is_refused(tmp_path, caps
     code, _, err = run_cli(["import", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "t")], capsys)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "t" / "eval").exists() and not (tmp_path / "x").exists()
+
+
+def _build(root, p: int, text: str = "w"):
+    def work(tmp, ctx):
+        (tmp / "weights.bin").write_text(f"{text}{p}")
+        return {"p": p}
+
+    return Store(root).build("eval", version=1, kind="eval", params={"p": p}, inputs={}, work=work, name=f"e{p}")
+
+
+def test_a_relabelled_or_edited_export_is_refused_and_a_forged_store_entry_is_no_cache_hit(tmp_path, capsys):
+    """Security class 2: an id is the hash of its stage, format version, params and inputs, and
+    import, provenance records, the cache and verify recompute it (savla before this checked only
+    the files' sha256: a relabelled export became another recipe's cache hit, verify said intact)."""
+    one = tmp_path / "one"
+    x, y = _build(one, 1), _build(one, 2)
+    whole = tmp_path / "whole"
+    ok_cli(["export", "e1", "--whole", "--to", str(whole), "--data-dir", str(one)], capsys)
+
+    def refused(folder, message):
+        code, _, err = run_cli(["import", str(folder), "--data-dir", str(tmp_path / "two")], capsys)
+        assert code == 2 and message in err, err
+        assert len(err.strip().splitlines()) == 1 and not (tmp_path / "two" / "eval").exists()
+
+    forged = tmp_path / "forged" / "e1"
+    shutil.copytree(whole / "e1", forged)
+    m = json.loads((forged / "manifest.json").read_text())
+    (forged / "ARTIFACT").write_text(f"eval/{y.id}\n")  # x's files under y's recipe id
+    (forged / "manifest.json").write_text(json.dumps(dict(m, id=y.id)))
+    refused(forged, f"says its id is {y.id[:12]} but its stage, format version, params and inputs hash to {x.id[:12]}")
+    (forged / "ARTIFACT").write_text(f"eval/{x.id}\n")  # params that lie under the old id
+    (forged / "manifest.json").write_text(json.dumps(dict(m, params={"p": 2})))
+    refused(forged, f"says its id is {x.id[:12]} but")
+    (forged / "manifest.json").write_text(json.dumps(m))
+    inputs = forged / "inputs"
+    inputs.mkdir(exist_ok=True)
+    ym = json.loads((y.path / "manifest.json").read_text())
+    (inputs / f"{y.id}.json").write_text(json.dumps(dict(ym, params={"p": 3})))  # a lying provenance record
+    refused(forged, f"the provenance manifest of eval/{y.id[:12]} says its id is")
+    shutil.rmtree(inputs)
+    assert "imported as e1" in ok_cli(["import", str(forged), "--data-dir", str(tmp_path / "two")], capsys)
+
+    # in the store itself: an entry whose manifest was edited (its files intact) is broken for
+    # verify, and the recipe it claims is rebuilt rather than returned
+    (y.path / "manifest.json").write_text(json.dumps(dict(ym, params={"p": 9})))
+    code, out, _ = run_cli(["verify", "--data-dir", str(one)], capsys)
+    out = " ".join(out.split())  # the console wraps long lines at its width
+    assert code == 1 and f"broken artifact eval/{y.id}" in out and "relabelled or edited" in out
+    again = _build(one, 2, text="v")
+    assert not again.cached and (again.path / "weights.bin").read_text() == "v2"
+    assert ok_cli(["verify", "--data-dir", str(one)], capsys)
+
+
+def test_a_relabelled_in_flight_snapshot_is_not_restored(tmp_path, capsys):
+    """An in-flight snapshot carries its build's recipe (recipe.json): one moved under another
+    recipe's id would resume that recipe from foreign weights, so restoring recomputes the id."""
+    from savla_cli import export as ex
+
+    store = Store(tmp_path / "a")
+    tmp, aid = _interrupted(store, "fit-head", {"resume.safetensors": "s4"})
+    assert json.loads((tmp / "recipe.json").read_text())["id"] == aid
+    ex.snapshot_in_flight(store, tmp_path / "exp")
+    (snap,) = in_flight_snapshots(tmp_path / "exp")
+    other = "1" * 20
+    moved = snap.parent / f"fit-head-{other}"
+    snap.rename(moved)
+    record = json.loads((moved / "SNAPSHOT.json").read_text())
+    (moved / "SNAPSHOT.json").write_text(json.dumps(dict(record, id=other)))
+    code, _, err = run_cli(["import", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "b")], capsys)
+    assert code == 2 and f"says its id is {other[:12]}" in err and len(err.strip().splitlines()) == 1
+    assert not list((tmp_path / "b").glob("fit-head/.tmp-*"))
+    (moved / "recipe.json").unlink()
+    record["files"] = [f for f in record["files"] if f["path"] != "recipe.json"]
+    (moved / "SNAPSHOT.json").write_text(json.dumps(dict(record, id=other)))
+    code, _, err = run_cli(["import", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "b")], capsys)
+    assert code == 2 and "recipe.json: missing or unreadable" in err

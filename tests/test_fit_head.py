@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from conftest import make_official_file, plane_camera
+from savla_cli.errors import UserError
 from savla_cli.features import FeatureReader
 from savla_cli.heads_io import load_head
 from stages import cache_features, fit_head, import_demos
@@ -39,13 +40,12 @@ def test_fit_head_trains_writes_checkpoints_and_is_cached(store, features, kind)
     assert np.mean(losses[-2:]) < 0.95 * losses[0]  # it learns something (random demo actions: a high floor)
     assert 0 < m["compute_fraction"] <= 1
     assert m["checkpoints"] == ["step_0000010", "step_0000060"]
-    assert (art.path / "loss.png").stat().st_size > 0 and not (art.path / "resume.pt").exists()
+    assert (art.path / "loss.png").stat().st_size > 0 and not (art.path / fit_head.RESUME).exists()
     head, meta, norm = load_head(art.path)
     assert meta["head"] == kind and meta["features"] == features.id and meta["backbone"]["name"] == "tiny"
     assert meta["image_size"] == 16
     again = fit_head.run(store, features, head=kind, config=TINY, train_config=tc, progress=False)
     assert again.cached and again.id == art.id
-    from savla_cli.errors import UserError
     from stages.evaluate import head_folder
 
     early, _, _ = load_head(head_folder(art, 10))  # what eval --checkpoint 10 runs
@@ -103,6 +103,28 @@ def test_resumed_training_equals_uninterrupted(store, features, tmp_path):
     # state, 9-10 redone) averages the same per-step losses as the uninterrupted run's
     assert [s for s, _ in full["state"]["losses"]] == [10, 12]
     assert resumed["state"]["losses"] == full["state"]["losses"]
+
+
+class _Payload:
+    """Unpickling this runs code: it creates the file `marker` (a stand-in for any payload)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_crafted_pickle_as_resume_state_is_refused_and_never_run(features, tmp_path):
+    """A resume state arrives from elsewhere (an in-flight export, `savla import`): a pickle in its
+    place must not run when the next fit-head resumes (savla before trainstate ran it)."""
+    r = FeatureReader(features.path)
+    cfg = fit_head.head_config(r, TINY)
+    marker = tmp_path / "payload-ran"
+    torch.save({"model": _Payload(marker)}, tmp_path / fit_head.RESUME)
+    with pytest.raises(UserError, match=r"is a pickle .* never loaded") as e:
+        fit_head.train(r, "savla", cfg, fit_head.TrainConfig(steps=4, batch=4), tmp_path, progress=False)
+    assert not marker.exists() and "\n" not in str(e.value)
 
 
 def _ddp_rank(rank: int, world: int, port: int, features_path: str, out: str) -> None:

@@ -147,7 +147,7 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
     that has to run again brings back what it needs, and a rebuilt input reruns its consumers."""
     import shutil
 
-    from savla_cli.store import REFS, Store
+    from savla_cli.store import REFS, Store, recipe_id
 
     data = tmp_path / "data"
     plan = _tiny_plan(tmp_path, official_files)
@@ -168,8 +168,14 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
     # a consumer whose recorded input is not the artifact that name now holds runs again
     sub_b = store.resolve("tiny-one-sub-b")
     real_inputs = json.loads((sub_b.path / "manifest.json").read_text())
-    fake = dict(real_inputs, inputs={"demos": "0" * 20})  # as if made from other demos
-    (sub_b.path / "manifest.json").write_text(json.dumps(fake))
+    fake = dict(real_inputs, inputs={"demos": "0" * 20})  # as if made from other demos: another recipe,
+    fake["id"] = recipe_id(fake)  # so another id (an id is recomputed from its recipe wherever it is read)
+    sub_b.path.rename(sub_b.path.with_name(fake["id"]))
+    (sub_b.path.with_name(fake["id"]) / "manifest.json").write_text(json.dumps(fake))
+    store.set_ref("tiny-one-sub-b", store.get(fake["id"]))
+    state_path = data / "plans" / "tiny-one" / "state.json"
+    state = json.loads(state_path.read_text())
+    state_path.write_text(json.dumps(dict(state, **{"sub-b": dict(state["sub-b"], artifact=fake["id"])})))
     only = ["--only", "demos,sub-b"]  # the demos step is visited, so what it holds is checked
     log = _plan_log(["plan", str(plan), "--set", "frac=0.3", *only, "--data-dir", str(data)], capsys)
     assert "sub-b: tiny-one-demos is not the artifact it was made from; rerun" in log
@@ -494,7 +500,10 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
     import signal
     import time
 
-    aid = "ab" * 10
+    from savla_cli.store import artifact_id
+
+    recipe = {"stage": "eval", "format_version": 1, "params": {"x": 1}, "inputs": {}}
+    aid = artifact_id("eval", 1, {"x": 1}, {})
     plan = _tiny_plan(tmp_path, official_files)
     step = tmp_path / "step.py"  # a stage that leaves an unfinished eval build, as an eval under way does
     step.write_text(
@@ -505,6 +514,7 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
         "lock = open(root / '.lock-" + aid + "', 'a+')\n"
         "fcntl.flock(lock, fcntl.LOCK_EX)\n"
         "(tmp / 'episodes.jsonl').write_text('{\"task\": 0}\\n')\n"
+        f"(tmp / 'recipe.json').write_text({json.dumps(dict(recipe, id=aid))!r})\n"
         "time.sleep(120)\n"
     )
     exports = tmp_path / "exports"
@@ -528,12 +538,12 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
         runner.kill()
     assert "in-flight snapshot (stopped): eval " + aid[:12] in logged
     record = json.loads(snap.read_text())
-    assert record["live"] is False and [f["path"] for f in record["files"]] == ["episodes.jsonl"]
+    assert record["live"] is False and [f["path"] for f in record["files"]] == ["episodes.jsonl", "recipe.json"]
     log = _plan_log(
         ["plan", str(plan), "--only", "demos", "--import-from", str(exports), "--data-dir", str(tmp_path / "o")],
         capsys,
     )
-    assert f"--import-from: in flight: eval {aid[:12]} restored (1 files" in log
+    assert f"--import-from: in flight: eval {aid[:12]} restored (2 files" in log
     assert (tmp_path / "o" / "eval" / f".tmp-{aid}" / "episodes.jsonl").read_text() == '{"task": 0}\n'
     assert "--snapshot-every: snapshots into the --export folder" in _cli_error(
         ["plan", str(plan), "--snapshot-every", "5", "--data-dir", str(tmp_path / "o")], capsys

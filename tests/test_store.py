@@ -132,13 +132,20 @@ def test_refs_full_ids_and_prefixes_resolve_and_ambiguity_is_reported(store):
     # a name that looks like a short prefix still resolves as the name
     store.set_ref(a.id[:1], arts[7])
     assert store.resolve(a.id[:1]).id == arts[7].id
-    # a 6-character prefix two ids share is ambiguous (a copy of an artifact under a crafted id)
-    import shutil
+    # a 6-character prefix two ids share is ambiguous: two real recipes whose ids share one (a
+    # birthday search over the ids' 24-bit prefixes; a copy under a crafted id is broken instead)
+    from savla_cli.store import artifact_id
 
-    twin = a.id[:6] + "f" * (len(a.id) - 6) if a.id[6] != "f" else a.id[:6] + "0" * (len(a.id) - 6)
-    shutil.copytree(a.path, a.path.parent / twin)
+    seen: dict[str, int] = {}
+    for i in range(100, 1_000_000):
+        p6 = artifact_id("toy", 1, {"i": i}, {})[:6]
+        if p6 in seen:
+            break
+        seen[p6] = i
+    for j in (seen[p6], i):
+        store.build("toy", version=1, kind="toy", params={"i": j}, inputs={}, work=_writer(str(j)))
     with pytest.raises(UserError, match="ambiguous"):
-        store.resolve(a.id[:6], flag="--demos")
+        store.resolve(p6, flag="--demos")
     with pytest.raises(UserError, match="no artifact named"):
         store.resolve("nosuchthing", flag="--demos")
     with pytest.raises(UserError, match="is a toy artifact"):

@@ -27,7 +27,6 @@ default, CPU float32, is the code path of before, bit for bit.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from savla_cli import trainstate
 from savla_cli.canon.geometry import PlaneCamera, max_disk_radius, plane_disk_mask, warp, warp_torch
 from savla_cli.threads import one_thread
 
@@ -369,17 +369,15 @@ def train(
     model.train()
     losses, start = [], 0
     if resume_path is not None and Path(resume_path).exists():
-        saved = torch.load(resume_path, map_location="cpu", weights_only=False)
+        saved = trainstate.load(resume_path)
         model.scorer.load_state_dict(saved["scorer"])
         opt.load_state_dict(saved["opt"])
         rng.bit_generator.state = saved["rng"]
         losses, start = list(saved["losses"]), int(saved["step"])
 
     def save_resume(step: int) -> None:
-        tmp = Path(resume_path).with_name(f".{Path(resume_path).name}.tmp")
         state = {"scorer": model.scorer.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state}
-        torch.save({**state, "losses": losses, "step": step}, tmp)
-        os.replace(tmp, resume_path)
+        trainstate.save(Path(resume_path), {**state, "losses": losses, "step": step})
 
     n_pair = int(round(pair_frac * cfg.batch)) if pairs is not None else 0
     for step in range(start, cfg.steps):
