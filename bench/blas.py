@@ -1,6 +1,6 @@
 """What the pinned BLAS kernels cost: one scripted-expert episode on a demo layout, timed whole.
 
-savla pins numpy's OpenBLAS to its AVX2 kernels (savla_cli/blas.py). Time an episode under the
+savla pins numpy's OpenBLAS to its AVX2 kernels (savla_cli/infra/blas.py). Time an episode under the
 pin against the CPU's own choice, side by side (an empty OPENBLAS_CORETYPE: OpenBLAS chooses):
 
     farm-bench -n 5 --timeout 600 --vs "env OPENBLAS_CORETYPE= python bench/blas.py" \\
@@ -12,7 +12,7 @@ It prints the kernels in use, the episode's steps, success and seconds, and a ha
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import hashlib
@@ -20,7 +20,7 @@ import time
 
 
 def main() -> None:
-    from savla_cli import blas
+    from savla_cli.infra import blas
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import ScriptedExpert
     from stages.collect import demo_layout, episode_seed

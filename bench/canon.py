@@ -12,7 +12,7 @@ python bench/canon.py frames --suite libero_object --tasks 0-4 --name canon-fram
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import json
@@ -32,7 +32,8 @@ TRAIN_SEED = 20_000  # layouts for training frames; fit-canon calibrates on 10_0
 
 def render_task(suite: str, task: int, episodes: int, steps: int, every: int, out: Path) -> None:
     """One task's frames as a LIBERO-layout file (runs in its own process)."""
-    from savla_cli.demos import LiberoFileWriter, bottom_up
+    from savla_cli.formats.demos import LiberoFileWriter
+    from savla_cli.formats.orientation import bottom_up
     from savla_cli.sim import make_env
 
     env = make_env(suite, task, render=True)
@@ -72,8 +73,8 @@ def render_task(suite: str, task: int, episodes: int, steps: int, every: int, ou
 
 
 def frames(args) -> None:
-    from savla_cli.specs import parse_indices
-    from savla_cli.store import Store
+    from savla_cli.infra.specs import parse_indices
+    from savla_cli.infra.store import Store
     from stages import import_demos
 
     tasks = parse_indices(args.tasks)
@@ -106,12 +107,12 @@ def frames(args) -> None:
 def speed(args) -> None:
     import torch
 
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
     from savla_cli.canon.scorer import CanonConfig, Canonicalizer, load
 
     torch.set_num_threads(args.threads)
     if args.canon:
-        from savla_cli.store import Store
+        from savla_cli.infra.store import Store
 
         model, cams = load(Store(args.data_dir).resolve(args.canon, kind="canon", flag="--canon").path)
         cam = next(iter(cams.values()))
@@ -138,7 +139,7 @@ def reeval(args) -> None:
     import torch
 
     from savla_cli.canon.scorer import load
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages.fit_canon import SimViews, accuracy_report
 
     torch.set_num_threads(args.threads)

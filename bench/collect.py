@@ -5,7 +5,7 @@ python bench/collect.py --attempts 4 libero_object:0-9 libero_spatial:0-9 libero
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import json
@@ -17,7 +17,7 @@ import numpy as np
 def main() -> None:
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import ScriptedExpert
-    from savla_cli.specs import parse_indices
+    from savla_cli.infra.specs import parse_indices
     from stages.collect import demo_layout, episode_seed
 
     ap = argparse.ArgumentParser()

@@ -1,6 +1,6 @@
 """Each stage's throughput ALONE and BESIDE ONE BUSY single-thread process, at 1 and 2 threads.
 
-Why: a torch process with one thread per core collapses on a shared CPU (savla_cli/threads.py:
+Why: a torch process with one thread per core collapses on a shared CPU (savla_cli/infra/threads.py:
 10-20x slower at 2 threads beside one busy process on 2 cores, ~2x at 1 thread), and the stages'
 thread defaults are chosen from that. This bench measures it per workload. Each measurement runs
 in its own subprocess, with OMP_NUM_THREADS, MKL_NUM_THREADS and LP_NUM_THREADS set before torch
@@ -32,7 +32,7 @@ average says the machine is busy).
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import contextlib
@@ -65,13 +65,13 @@ WORKLOADS = {
 
 
 def head_step(kind: str, toggle: bool = False):
-    """fit-head's step (stages.fit_head.train) on one seeded batch of random inputs."""
+    """fit-head's step (savla_cli.train.loop.train) on one seeded batch of random inputs."""
     import torch
 
     from bench.heads import inputs
     from savla_cli.cli.head import PRESETS
     from savla_cli.models import HEADS
-    from savla_cli.threads import one_thread
+    from savla_cli.infra.threads import one_thread
     from stages.fit_head import TrainConfig, head_config
 
     sizes = dict(PRESETS["cpu-fair"])
@@ -99,7 +99,7 @@ def head_step(kind: str, toggle: bool = False):
 
 def canon_step():
     """One step of the canonicalizer's scorer training (`train` with steps=1, continuing)."""
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
     from savla_cli.canon.scorer import CanonConfig, Canonicalizer, prepare, train
 
     K = np.array([[154.51, 0, 63.5], [0, 154.51, 63.5], [0, 0, 1]])  # LIBERO's agentview at 128 px
@@ -122,7 +122,7 @@ def canon_step():
 def backbone_forward(data_dir: str):
     """cache-features' `bb.encode` of a batch of 16 frame pairs (the instruction's tokens cached)."""
     from savla_cli.backbones import get_backbone
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     bb = get_backbone("default", store=Store(data_dir), image_size=84)
     rng = np.random.default_rng(0)
@@ -151,7 +151,7 @@ def render_pair():
 
 
 def child(workload: str, threads: int, seconds: float, quick: bool, data_dir: str) -> dict:
-    from savla_cli.threads import set_threads
+    from savla_cli.infra.threads import set_threads
 
     set_threads(threads)
     make = {
@@ -264,7 +264,7 @@ def main() -> None:
         print(f"warning: the load average is {load:.2f}: other work is running and skews every number", flush=True)
     if "backbone" in workloads:  # convert the weights once, here, rather than inside a timed child
         from savla_cli.backbones.dinov2 import ensure_weights
-        from savla_cli.store import Store
+        from savla_cli.infra.store import Store
 
         ensure_weights(Store(args.data_dir))
     header = f"{'workload':<11} {'unit':<8} {'threads':>7} {'alone /s':>10} {'busy /s':>10} {'busy/alone':>10}"

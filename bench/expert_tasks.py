@@ -7,7 +7,7 @@ attempt its success, steps, the stage that failed and why, and the stage trace o
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import json
@@ -17,7 +17,7 @@ import time
 def main() -> None:
     from savla_cli.sim import make_env
     from savla_cli.sim.expert import ScriptedExpert, plan
-    from savla_cli.specs import parse_indices
+    from savla_cli.infra.specs import parse_indices
     from stages.collect import demo_layout, episode_seed
 
     ap = argparse.ArgumentParser()

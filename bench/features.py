@@ -12,7 +12,7 @@ per 10,000 frames. The converted DINOv2 checkpoint is reused from --weights-stor
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import json
@@ -31,7 +31,8 @@ def stand_in_demos(store, folder: Path, frames: int, size: int = 128):
     import matplotlib.cbook as cbook
     import matplotlib.image as mimage
 
-    from savla_cli.demos import LiberoFileWriter, bottom_up
+    from savla_cli.formats.demos import LiberoFileWriter
+    from savla_cli.formats.orientation import bottom_up
     from stages import import_demos
 
     photo = mimage.imread(cbook.get_sample_data("grace_hopper.jpg", asfileobj=False))
@@ -85,7 +86,7 @@ def main() -> None:
     ap.add_argument("--weights-store", type=Path, default=None, help="store holding the converted DINOv2")
     args = ap.parse_args()
 
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import cache_features
 
     with tempfile.TemporaryDirectory() as tmp:

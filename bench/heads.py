@@ -9,7 +9,7 @@ time / FLOPs exposes waste in the equivariant operations). No optimizer step is 
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import ctypes

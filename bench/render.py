@@ -18,7 +18,7 @@ within 1.3x); rerender's pass is collect's plus a camera move (`place_camera`) p
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import argparse
 import json
@@ -44,7 +44,7 @@ def main() -> None:
     import mujoco
 
     from savla_cli.sim import make_env
-    from savla_cli.threads import set_render_threads
+    from savla_cli.infra.threads import set_render_threads
 
     set_render_threads()
     env = make_env(args.suite, args.task, render=True, image_size=args.size)

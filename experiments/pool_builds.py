@@ -5,7 +5,7 @@ another machine (a second build, whose artifacts are new draws), the rows of bot
 only as exported folders (episodes.jsonl, metrics.json). This script treats every head, of any
 build, as one replicate: it pools each method's replicates and pairs methods replicate by
 replicate over matched episodes (task, angle, episode seed, init state) with the report's own
-code (stages/report.py: `pooled`, `comparisons`; paired bootstrap by episode and by scene, exact
+code (savla_cli/report: `methods.pooled`, `comparisons.comparisons`; paired bootstrap by episode and by scene, exact
 McNemar). Means are over -30..30 (the paper's 13 angles); a row that lacks some of them says so.
 
     python experiments/pool_builds.py \\
@@ -38,11 +38,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from savla_cli import stats  # noqa: E402
-from savla_cli.errors import UserError  # noqa: E402
-from savla_cli.plots import plot_success  # noqa: E402
-from savla_cli.specs import parse_rotations  # noqa: E402
-from stages.report import METHOD_NAMES, METHOD_PARAMS, compared, comparisons, comparisons_table, pooled  # noqa: E402
+from savla_cli.report import stats  # noqa: E402
+from savla_cli.infra.errors import UserError  # noqa: E402
+from savla_cli.report.plots import plot_success  # noqa: E402
+from savla_cli.infra.specs import parse_rotations  # noqa: E402
+from stages.report import comparisons, pooled  # noqa: E402
+from savla_cli.report.methods import METHOD_NAMES, METHOD_PARAMS  # noqa: E402
+from savla_cli.report.comparisons import compared, comparisons_table  # noqa: E402
 
 SWEEP = parse_rotations("-30:30:5")  # the paper's 13 angles
 

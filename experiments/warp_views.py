@@ -2,7 +2,7 @@
 
 Columns: the rotated third-person render (what the camera sees after the virtual scene rotation,
 `savla_cli.sim.rotation.RotatedScene`), that render warped back by the TRUE angle (the canonical
-view of `--canon-mode oracle-angle`: `savla_cli.frontend.canonical_image`, a homography of the
+view of `--canon-mode oracle-angle`: `savla_cli.policy.frontend.canonical_image`, a homography of the
 table plane), and the true canonical view (`--canon-mode oracle-view`: the unrotated camera on the
 rotated scene). The learned canonicalizer's view is the middle column with theta_hat in place of
 the angle. Each scene is reset as eval resets it (`scene_seed`, LIBERO's init state, the eval's
@@ -21,10 +21,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import savla_cli  # noqa: E402,F401  first: pins numpy's BLAS kernels before numpy loads (savla_cli/blas.py)
-from savla_cli.errors import UserError  # noqa: E402
-from savla_cli.plots import plot_image_grid  # noqa: E402
-from savla_cli.specs import parse_rotations  # noqa: E402
+import savla_cli  # noqa: E402,F401  first: pins numpy's BLAS kernels before numpy loads (savla_cli/infra/blas.py)
+from savla_cli.infra.errors import UserError  # noqa: E402
+from savla_cli.report.plots import plot_image_grid  # noqa: E402
+from savla_cli.infra.specs import parse_rotations  # noqa: E402
 
 COLUMNS = ("rotated render", "warped back by the true angle", "true canonical view")
 
@@ -32,12 +32,13 @@ COLUMNS = ("rotated render", "warped back by the true angle", "true canonical vi
 def views(suite: str, task: int, init: int, angles: list[float], size: int) -> list[tuple]:
     """Per angle (deg): (rotated render, its warp back by the true angle, the true canonical view),
     uint8 (size, size, 3) each."""
-    from savla_cli import frontend
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.policy import frontend
+    from savla_cli.canon.homography import PlaneCamera
     from savla_cli.sim import make_env
     from savla_cli.sim.env import scene_seed
     from savla_cli.sim.rotation import RotatedScene
-    from stages.evaluate import NOOP, WAIT_STEPS
+    from stages.evaluate import WAIT_STEPS
+    from savla_cli.rollout.episodes import NOOP
 
     out = []
     with make_env(suite, task, image_size=size, render=True) as env:

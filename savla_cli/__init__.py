@@ -1,10 +1,11 @@
 """savla: symmetry-aware vision-language-action policies for robot manipulation (the SAVLA paper).
 
-The package is the library under the `savla` command: the artifact store, geometry, models,
-backbones, the simulator layer and the data formats. Stages live in the top-level `stages/`.
+The package is the library under the `savla` command: infra (the artifact store and run
+plumbing), formats, geometry, policy, train, rollout, report, plans, models, backbones, canon
+and sim. Stages live in the top-level `stages/`.
 """
 
-from savla_cli import blas as _blas
+from savla_cli.infra import blas as _blas
 
 _blas.pin()  # before anything imports numpy: one BLAS kernel set on every x86-64 CPU (blas.py)
 

@@ -9,4 +9,4 @@ threads, progress) left out; `run(store, <input artifacts>, options=None, *, nam
 force=False, **knobs)` takes an Options or the same knobs as keywords, never both.
 """
 
-import savla_cli  # noqa: F401  (before any stage imports numpy: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (before any stage imports numpy: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)

@@ -10,14 +10,14 @@ Rows are the recorded frames (copy 0), each optionally followed by rotated copie
   R_z(theta) (checked against rerender's `actions`) (Table 2's re-rendered baseline). The
   recording stays in as copy 0, as with warped copies: rerender's 0 degree render is that frame.
 With a canonicalizer (`canon`), every third-person image goes through eval's front end
-(`savla_cli.frontend.front_end`: theta_hat, then warp(x, H(theta_hat))) before the backbone, and
+(`savla_cli.policy.frontend.front_end`: theta_hat, then warp(x, H(theta_hat))) before the backbone, and
 theta_hat is kept. recipe="consistent" (canonicalization-consistent training, beyond the paper) is
 that front end applied to every row of the
 re-rendered set (the recording included: eval canonicalizes at 0 degrees too), so the head trains
 on the views it meets at test time; `consistent_angle="true"` warps with the true angle instead
 of theta_hat (the front end's oracle-angle mode).
 Work is written in parts of `rows_per_part` rows; an interrupted build resumes at the first
-missing part. The format is documented in `savla_cli/features.py`.
+missing part. The format is documented in `savla_cli/formats/features.py`.
 """
 
 from __future__ import annotations
@@ -32,15 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli import demos as D
-from savla_cli import features as F
-from savla_cli import frontend
-from savla_cli.errors import UserError
-from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_action, typed_state
-from savla_cli.rerendered import Rerendered
-from savla_cli.store import Artifact, BuildContext, Store
-from savla_cli.threads import default_threads
-from savla_cli.options import options_from
+from savla_cli.formats import demos as D
+from savla_cli.formats import features as F
+from savla_cli.policy import frontend
+from savla_cli.infra.errors import UserError
+from savla_cli.geometry.rotations import rz
+from savla_cli.geometry.state_action import rotate_raw_action, rotate_raw_state, typed_action, typed_state
+from savla_cli.formats.rerendered import Rerendered
+from savla_cli.infra.store import Artifact, BuildContext, Store
+from savla_cli.infra.threads import default_threads
+from savla_cli.infra.options import options_from
 
 STAGE = "cache-features"
 VERSION = 1
@@ -57,11 +58,13 @@ _ACTION_TOL = 1e-9  # rerender's actions are rotate_raw_action(actions, R_z(thet
 def sim_geometry(task: D.TaskDemos, size: int) -> dict:
     """c_ws and the canonical third-person camera of a task, from the simulator (no rendering)."""
     from savla_cli import sim
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
+    from savla_cli.sim.env import libero_task
 
-    suite, idx = task.libero_task(
+    suite, idx = libero_task(
+        task,
         hint="its camera and c_ws cannot be read from the simulator; pass --c-ws X,Y,Z "
-        "(no warped augmentation or --canon then)"
+        "(no warped augmentation or --canon then)",
     )
     env = sim.make_env(suite, idx, render=False, image_size=size)
     try:
@@ -224,7 +227,7 @@ class _Frames:
 
     def load(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(third-person (B, H, W, 3), wrist (B, H, W, 3), theta_hat (B,)) for rows of ONE task."""
-        from savla_cli.canon.geometry import PlaneCamera, warp
+        from savla_cli.canon.homography import PlaneCamera, warp
 
         tps, wrs, th = [], [], np.full(len(rows), np.nan, np.float32)
         for i, r in enumerate(rows):
@@ -306,11 +309,11 @@ class Options:
     threads: int | None = None  # torch threads; None: default_threads(cap=THREADS_CAP). Not hashed
     bench_batches: int = 3
     progress: bool = True
-    device: str = "cpu"  # where the backbone runs (`savla_cli.device.resolve_device`). Not hashed
+    device: str = "cpu"  # where the backbone runs (`savla_cli.infra.device.resolve_device`). Not hashed
     dtype: str = "float32"  # the backbone's weights: float32 or bfloat16 (hashed through its params)
 
     def __post_init__(self):
-        from savla_cli.device import resolve_device, resolve_dtype
+        from savla_cli.infra.device import resolve_device, resolve_dtype
 
         if self.token_dtype not in TOKEN_DTYPES:
             raise UserError(
@@ -421,7 +424,7 @@ def run(
 
     from savla_cli.backbones import get_backbone
     from savla_cli.canon import require_canonicalizer
-    from savla_cli.device import resolve_device, resolve_dtype
+    from savla_cli.infra.device import resolve_device, resolve_dtype
 
     opts = options_from(Options, options, knobs, "cache_features.run")
     device, dtype = resolve_device(opts.device), resolve_dtype(opts.dtype)
@@ -499,7 +502,7 @@ def _build(
     """The build itself: tables, then the backbone over every missing part, then the main file."""
     import torch
 
-    from savla_cli.device import dtype_name
+    from savla_cli.infra.device import dtype_name
 
     batch_size, rows_per_part, token_dtype = opts.batch_size, opts.rows_per_part, opts.token_dtype
     episodes, steps, rows = build_tables(
@@ -636,7 +639,7 @@ class _progress:
     def __enter__(self):
         if not self.enabled:
             return lambda n, fps: None
-        from savla_cli.ui import progress
+        from savla_cli.infra.ui import progress
 
         self.p = progress("cache-features")
         self.p.start()

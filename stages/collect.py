@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli import demos as D
-from savla_cli import ui
-from savla_cli.errors import UserError
-from savla_cli.store import Artifact, BuildContext, Store, drop_temp_files, write_json_atomic
-from savla_cli.options import options_from
+from savla_cli.formats import demos as D
+from savla_cli.formats.orientation import bottom_up
+from savla_cli.infra import ui
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import Artifact, BuildContext, Store, drop_temp_files, write_json_atomic
+from savla_cli.infra.options import options_from
 
 STAGE = "collect"
 VERSION = 2  # 2: hard resets for demo layouts, grasp retries
@@ -103,7 +104,7 @@ def render_demo(env, demo: dict) -> dict[str, np.ndarray]:
     for state in demo["states"]:
         env.set_state(state)
         for cam, key in CAMERA_KEYS.items():
-            obs[key].append(D.bottom_up(env.render(cam)))  # LIBERO stores images bottom-up
+            obs[key].append(bottom_up(env.render(cam)))  # LIBERO stores images bottom-up
         r = env.robot_arrays()
         ori = T.quat2axisangle(r["eef_quat"])
         obs["ee_pos"].append(r["eef_pos"])

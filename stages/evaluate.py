@@ -17,7 +17,7 @@ Front end. A head was trained on one front end (read from its features' provenan
 (with or without rotation-augmentation copies), canonical views through canonicalizer X
 (`cache-features --canon X`), or canonicalization-consistent views (`--recipe consistent`, through
 X or warped by the true angle). `--canon-mode`/`--canon` choose the eval's front end. The rule
-(`savla_cli.frontend.relation`):
+(`savla_cli.policy.frontend.relation`):
 
     | trained on / eval            | none                     | learned --canon C         | oracle-angle / oracle-view |
     |------------------------------|--------------------------|---------------------------|----------------------------|
@@ -54,361 +54,41 @@ the run that made them (an interrupted run's parts are folded in, deduplicated, 
 
 from __future__ import annotations
 
-import hashlib
-import itertools
 import json
-import math
-import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from savla_cli import frontend as FE
-from savla_cli import stats, ui
-from savla_cli.plots import plot_success
-from savla_cli.sim.env import scene_seed
-from savla_cli.errors import UserError
-from savla_cli.specs import check_angles
-from savla_cli.store import Artifact, BuildContext, Store
-from savla_cli.threads import default_threads
-from savla_cli.timing import PhaseTimer, breakdown
-from savla_cli.options import options_from
+from savla_cli.policy import frontend as FE
+from savla_cli.report import stats
+from savla_cli.infra import ui
+from savla_cli.report.plots import plot_success
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.specs import check_angles
+from savla_cli.infra.store import Artifact, BuildContext, Store
+from savla_cli.infra.options import options_from
+from savla_cli.rollout.episodes import (
+    Episode,
+    MAX_STEPS,
+    N_INIT_STATES,
+    WAIT_STEPS,
+    check_init_states,
+    eval_init_states,
+    parse_shard,
+    plan,
+    shard,
+)
+from savla_cli.rollout.runner import _key, _run_all, head_folder
+from savla_cli.rollout.frontends import check_frontend
+from savla_cli.rollout.records import fold_parts, profile
 
 STAGE = "eval"
 VERSION = 1
 KIND = "eval"
-MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
-WAIT_STEPS = 10
-NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
-WRIST = "robot0_eye_in_hand"
-N_INIT_STATES = 50  # LIBERO's fixed init states per task
 MAX_STEPS_LIMIT = 10_000  # --max-steps bound
 MAX_SEEDS = 100  # --seeds bound
-PHASES = ("physics", "reset", "rendering", "canonicalizer", "backbone", "head")  # + "other" (module docstring)
-
-
-@dataclass(frozen=True)
-class Episode:
-    task: int
-    angle: float
-    seed: int
-    init: int
-
-    def noise_seed(self) -> int:
-        key = f"{self.seed}|{self.task}|{self.angle:g}|{self.init}".encode()
-        return int.from_bytes(hashlib.sha256(key).digest()[:8], "little") >> 1
-
-
-def plan(tasks: list[int], angles: list[float], seeds: list[int], init_states) -> list[Episode]:
-    """All episodes, grouped by task (one env per task), then angle, seed and init state.
-    init_states: the init-state indices of each (task, angle, seed), or a count n (states 0..n-1)."""
-    inits = range(init_states) if isinstance(init_states, int) else list(init_states)
-    return [Episode(t, float(a), s, i) for t in tasks for a in angles for s in seeds for i in inits]
-
-
-def parse_shard(spec: str | None) -> tuple[int, int]:
-    if not spec:
-        return 0, 1
-    try:
-        i, n = (int(x) for x in spec.split("/"))
-    except ValueError:
-        raise UserError(f"--shard: '{spec}' must be i/n, e.g. 0/4") from None
-    if n < 1 or not 0 <= i < n:
-        raise UserError(f"--shard: '{spec}' needs 0 <= i < n")
-    return i, n
-
-
-def shard(episodes: list[Episode], i: int, n: int) -> list[Episode]:
-    """Episode k goes to shard k mod n: deterministic, balanced over tasks and angles."""
-    return episodes[i::n]
-
-
-# ---------------------------------------------------------------------------------- running
-
-
-def head_folder(head_art: Artifact, checkpoint: int | None) -> Path:
-    """The folder of the head to run: the artifact's final head, or one of its checkpoints."""
-    if checkpoint is None:
-        return head_art.path
-    folder = head_art.path / "checkpoints" / f"step_{checkpoint:07d}"
-    if not (folder / "head.json").is_file():
-        have = sorted(int(p.name[5:]) for p in (head_art.path / "checkpoints").glob("step_*"))
-        raise UserError(
-            f"--checkpoint: the head {head_art.id[:12]} has no checkpoint at step {checkpoint}; it has {have}"
-        )
-    return folder
-
-
-def build_policy(
-    store: Store,
-    head_art: Artifact,
-    canon_mode: str,
-    canon_art: Artifact | None,
-    checkpoint: int | None = None,
-    *,
-    device=None,
-    dtype=None,
-):
-    """The Policy of `savla_cli.policy` from a fit-head artifact (and a fit-canon artifact), with the
-    head, backbone and canonicalizer on `device` in `dtype` (None: cpu, float32: today's path). The
-    head's metadata does not record its features' backbone dtype: the backbone is built in `dtype`."""
-    from savla_cli.backbones import get_backbone
-    from savla_cli.heads_io import load_head
-    from savla_cli.policy import Policy
-
-    head, meta, norm = load_head(head_folder(head_art, checkpoint))
-    bb = meta["backbone"]
-    backbone = get_backbone(bb["name"], store=store, **bb.get("options", {}))  # Policy places it
-    canonicalizer = None
-    if canon_mode == "learned" and canon_art is not None:
-        from savla_cli.canon.scorer import load
-
-        canonicalizer, _ = load(canon_art.path)
-    return Policy(
-        head,
-        meta["head"],
-        backbone,
-        norm,
-        canonicalizer=canonicalizer,
-        canon_mode=canon_mode,
-        device=device,
-        dtype=dtype,
-    ), meta
-
-
-def run_episodes(
-    store: Store,
-    head_id: str,
-    canon_id: str | None,
-    params: dict,
-    episodes: list[Episode],
-    out_jsonl: Path,
-    video_dir: Path | None,
-    video_keys: set,
-    progress=None,
-) -> None:
-    """Run `episodes` in order, appending one JSON line per finished episode to out_jsonl."""
-    if not episodes:
-        return
-    import torch
-
-    from savla_cli.canon.geometry import PlaneCamera
-    from savla_cli.sim import make_env
-    from savla_cli.sim.rotation import RotatedScene
-
-    torch.set_num_threads(int(params.get("threads") or default_threads()))  # a worker's share, or the free cores
-    head_art = store.get(head_id)
-    canon_art = store.get(canon_id) if canon_id else None
-    device, dtype = params.get("device", "cpu"), params.get("dtype", "float32")
-    default = device == "cpu" and dtype == "float32"  # today's path: nothing is moved or cast
-    policy, meta = build_policy(
-        store,
-        head_art,
-        params["canon_mode"],
-        canon_art,
-        params.get("checkpoint"),
-        device=None if default else device,
-        dtype=None if default else dtype,
-    )
-    size = int(meta["image_size"])
-    for task, eps in itertools.groupby(episodes, key=lambda e: e.task):  # one env per run of one task's episodes
-        with make_env(params["suite"], task, image_size=size, render=True) as env:
-            camera = PlaneCamera.from_geometry(env.camera_geometry())  # canonical: before any orbit
-            policy.bind_task(env.instruction, camera, env.c_ws)
-            for ep in eps:
-                video = (
-                    video_dir / f"{_video_name(ep)}.mp4" if video_dir is not None and _key(ep) in video_keys else None
-                )
-                rec = run_one(env, policy, ep, params, RotatedScene, video)
-                with open(out_jsonl, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
-                if progress is not None:
-                    progress(rec)
-
-
-def _key(ep: Episode) -> str:
-    return stats.episode_key(asdict(ep))
-
-
-def _video_name(ep: Episode) -> str:
-    return f"task{ep.task}_angle{ep.angle:+g}_seed{ep.seed}_init{ep.init}"
-
-
-def run_one(env, policy, ep: Episode, params: dict, RotatedScene, video: Path | None) -> dict:
-    """One episode -> its record, with `phases_s`: its wall time split into PHASES (module docstring)."""
-    import torch
-
-    t0 = time.time()
-    timer = PhaseTimer()
-    with timer("reset"):
-        scene = RotatedScene(env, ep.angle, oracle_view=params["canon_mode"] == "oracle-view")
-        obs = scene.reset(ep.init, seed=scene_seed(params["suite"], ep.task, ep.init))
-    executed = hashlib.sha256()
-    with timer("physics"):
-        for _ in range(params["wait_steps"]):
-            obs, _, _, _ = scene.step(NOOP)
-    gen = torch.Generator().manual_seed(ep.noise_seed())
-    queue: list[np.ndarray] = []
-    thetas, frames = [], []
-    success, steps = False, 0
-    while steps < params["max_steps"]:
-        render_now = not queue or video is not None
-        if render_now:
-            with timer("rendering"):
-                tp, wr = scene.render(), env.render(WRIST)
-            if video is not None:
-                frames.append(np.concatenate([tp, wr], 1))
-        if not queue:
-            chunk, info = policy.act(tp, wr, obs.state, math.radians(ep.angle), gen, timer=timer)
-            thetas.append(info["theta_hat"])
-            queue = list(chunk[: params["n_exec"]])
-        action = np.asarray(queue.pop(0), dtype=np.float64)
-        executed.update(action.tobytes())
-        with timer("physics"):
-            obs, _, done, _ = scene.step(action)
-        steps += 1
-        if done:
-            success = True
-            break
-    if video is not None and frames:
-        from savla_cli.video import write_video as write_mp4  # H.264 yuv420p: plays everywhere
-
-        write_mp4(video, frames, fps=20)  # LIBERO's control rate
-    th = np.degrees(np.asarray(thetas)) if thetas else np.zeros(0)
-    return {
-        **asdict(ep),
-        "success": success,
-        "steps": steps,
-        "queries": len(thetas),
-        "theta_true_deg": ep.angle,
-        "theta_hat_deg_first": float(th[0]) if len(th) else None,
-        "theta_hat_deg_mean": float(th.mean()) if len(th) else None,
-        "theta_abs_err_deg_mean": float(np.abs(th - ep.angle).mean()) if len(th) else None,
-        "actions_sha256": executed.hexdigest(),
-        "wall_s": round(time.time() - t0, 3),
-        "phases_s": timer.split(PHASES),
-    }
-
-
-def _worker(args) -> None:
-    root, head_id, canon_id, params, episodes, out_jsonl, video_dir, video_keys = args
-    os.environ["LP_NUM_THREADS"] = str(params["threads"])  # llvmpipe too, before this process renders
-    run_episodes(
-        Store(root),
-        head_id,
-        canon_id,
-        params,
-        [Episode(**e) for e in episodes],
-        Path(out_jsonl),
-        Path(video_dir) if video_dir else None,
-        set(video_keys),
-    )
-
-
-# ---------------------------------------------------------------------------------- front ends
-
-
-def _canon_name(store: Store, canon_id: str) -> str:
-    names = sorted(store.names_of(canon_id))
-    return f"{names[0]} ({canon_id[:12]})" if names else canon_id[:12]
-
-
-def training_frontend(store: Store, head: Artifact, meta: dict) -> dict:
-    """The front end the head's features were made with, from their provenance (the head's
-    `features` input; head.json's `canon` when that artifact is not in the store)."""
-    feats_id = head.inputs.get("features") or meta.get("features")
-    fe = {"kind": "raw", "canon": None, "angle": None, "augmentation": None, "features": feats_id}
-    feats = None
-    if feats_id:
-        try:
-            feats = store.lookup(feats_id)  # its manifest is enough: an imported head's features
-        except UserError:
-            feats = None
-    if feats is not None:
-        fp = feats.params
-        fe["canon"] = feats.inputs.get("canon") or None
-        if fp.get("recipe", "paper") == "consistent":
-            fe["kind"] = "consistent"
-            fe["angle"] = fp.get("consistent_angle", "estimated")
-        elif fe["canon"]:
-            fe["kind"] = "canonical"
-        if fp.get("augment_warped"):
-            fe["augmentation"] = "warped"
-        elif (feats.inputs.get("rerendered") or fp.get("rerendered")) and fe["kind"] != "consistent":
-            fe["augmentation"] = "re-rendered"
-    elif meta.get("canon"):
-        fe.update(kind="canonical", canon=meta["canon"])
-    return fe
-
-
-def describe_training(store: Store, fe: dict) -> str:
-    """'canonical views through canonicalizer canon-a (features 1a2b3c4d5e6f)' and the like."""
-    if fe["kind"] == "raw":
-        text = "raw frames" + (f" with rotation augmentation ({fe['augmentation']})" if fe["augmentation"] else "")
-    elif fe["kind"] == "canonical":
-        text = f"canonical views through canonicalizer {_canon_name(store, fe['canon'])}"
-    elif fe["canon"]:
-        text = f"canonicalization-consistent views through canonicalizer {_canon_name(store, fe['canon'])}"
-    else:
-        text = "canonicalization-consistent views warped by the true angle"
-    return text + (f" (features {fe['features'][:12]})" if fe.get("features") else "")
-
-
-def describe_eval(store: Store, mode: str, canon_id: str | None) -> str:
-    if mode == "none":
-        return "--canon-mode none feeds raw views"
-    if mode == "learned":
-        return f"--canon-mode learned feeds canonical views through canonicalizer {_canon_name(store, canon_id)}"
-    if mode == "oracle-angle":
-        return "--canon-mode oracle-angle feeds views warped by the true angle"
-    return "--canon-mode oracle-view feeds the true canonical render"
-
-
-def check_frontend(
-    store: Store, head: Artifact, meta: dict, canon_mode: str, canon: Artifact | None, allow_mismatch: bool
-) -> dict:
-    """The `frontend` record of metrics.json; a UserError for a mismatch that was not asked for
-    (the table in the module docstring)."""
-    fe = training_frontend(store, head, meta)
-    canon_id = canon.id if canon is not None else None
-    rel, why = FE.relation(fe["kind"], fe["canon"], meta["head"], canon_mode, canon_id)
-    train_text, eval_text = describe_training(store, fe), describe_eval(store, canon_mode, canon_id)
-    if rel == "mismatch" and not allow_mismatch:
-        flag = "--canon-mode none" if canon_mode == "none" else "--canon"
-        raise UserError(
-            f"{flag}: the head was trained on {train_text}; {eval_text} ({why}); pass "
-            f"--allow-frontend-mismatch to run this ablation"
-        )
-    return {
-        "train": {**fe, "text": train_text},
-        "eval": {"canon_mode": canon_mode, "canon": canon_id, "text": eval_text},
-        "relation": rel,
-        "why": why,
-        "mismatch_allowed": rel == "mismatch",
-    }
-
-
-# ---------------------------------------------------------------------------------- the stage
-
-
-def check_init_states(init_states, flag: str = "--init-states") -> list[int]:
-    inits = [int(i) for i in init_states]
-    if not inits:
-        raise UserError(f"{flag}: give at least one init state (indices 0-{N_INIT_STATES - 1})")
-    if len(set(inits)) != len(inits):
-        twice = next(i for i in inits if inits.count(i) > 1)
-        raise UserError(f"{flag}: init state {twice} is given twice; give each once")
-    bad = [i for i in inits if not 0 <= i < N_INIT_STATES]
-    if bad:
-        raise UserError(f"{flag}: {bad} out of range; LIBERO has init states 0-{N_INIT_STATES - 1} per task")
-    return sorted(inits)
-
-
-def eval_init_states(params: dict) -> list[int]:
-    """The init states an eval's params run (the default: 0..episodes_per_angle-1)."""
-    return list(params.get("init_states") or range(int(params["episodes_per_angle"])))
 
 
 @dataclass(frozen=True)
@@ -420,7 +100,7 @@ class Options:
     10 when neither is given). `workers` (local processes) and `allow_frontend_mismatch` (a guard:
     the same episodes run) are not hashed; `shard_spec` (i/n) is, as the shard of episodes it runs.
     `device` (where the head, backbone and canonicalizer run; not hashed) and `dtype` (float32 or
-    bfloat16 for all three, `savla_cli.policy`; hashed only when not float32, so ids stay)."""
+    bfloat16 for all three, `savla_cli.policy.closed_loop`; hashed only when not float32, so ids stay)."""
 
     suite: str
     tasks: list[int]
@@ -441,7 +121,7 @@ class Options:
     dtype: str = "float32"  # hashed only when not float32
 
     def __post_init__(self):
-        from savla_cli.device import resolve_device, resolve_dtype
+        from savla_cli.infra.device import resolve_device, resolve_dtype
         from savla_cli.sim.env import SUITES, num_tasks
 
         resolve_device(self.device)
@@ -528,19 +208,19 @@ class Options:
             p["checkpoint"] = int(self.checkpoint)
         if inits != list(range(len(inits))):
             p["init_states"] = inits
-        from savla_cli.device import hash_dtype
+        from savla_cli.infra.device import hash_dtype
 
         return hash_dtype(p, self.dtype)
 
     def dtype_name(self) -> str:
         """The canonical --dtype name ("bf16" -> "bfloat16")."""
-        from savla_cli.device import canonical_dtype
+        from savla_cli.infra.device import canonical_dtype
 
         return canonical_dtype(self.dtype)
 
     def placement(self) -> dict:
         """{"device", "dtype"} as the episodes run them (resolved: "auto" -> cuda or cpu); not hashed."""
-        from savla_cli.device import resolve_device
+        from savla_cli.infra.device import resolve_device
 
         return {"device": str(resolve_device(self.device)), "dtype": self.dtype_name()}
 
@@ -676,115 +356,3 @@ def run(
         resumable=True,
         simulator_dependent=True,
     )  # its output depends on the simulator's version
-
-
-def profile(records: list[dict]) -> dict | None:
-    """metrics.json's `profile`: the episodes' `phases_s` summed (records from before the profile
-    existed have none and are left out), shares per phase and the share outside physics."""
-    b = breakdown([r.get("phases_s") for r in records])
-    if b is not None:
-        b["episodes"] = b.pop("runs")
-        b["non_physics_fraction"] = 1.0 - b["fraction"].get("physics", 0.0)
-    return b
-
-
-PART_GLOB = "episodes.part*.jsonl"
-
-
-def fold_parts(tmp: Path, order: dict[str, int]) -> list[dict]:
-    """Fold the worker part files of this or an interrupted run into episodes.jsonl: the records
-    of planned episodes, each episode key once (the first record kept), in plan order, written
-    under a temporary name and renamed; then the parts are deleted. Returns the records. A line
-    cut by an interruption is dropped (that episode reruns)."""
-    out = tmp / "episodes.jsonl"
-    parts = sorted(tmp.glob(PART_GLOB))
-    records = (_read_jsonl(out) if out.exists() else []) + [r for p in parts for r in _read_jsonl(p)]
-    records, _ = stats.unique_episodes(r for r in records if stats.episode_key(r) in order)
-    records.sort(key=lambda r: order[stats.episode_key(r)])
-    staged = tmp / ".episodes.jsonl.tmp"
-    staged.write_text("".join(json.dumps(r) + "\n" for r in records))
-    os.replace(staged, out)
-    for p in parts:
-        p.unlink()
-    return records
-
-
-def episode_problems(art: Artifact) -> list[str]:
-    """Problems of an eval artifact's episodes.jsonl that re-hashing cannot see: episode keys
-    recorded more than once (each would be counted twice)."""
-    path = art.path / "episodes.jsonl"
-    if not path.is_file():
-        return []
-    counts: dict[str, int] = {}
-    for r in _read_jsonl(path):
-        k = stats.episode_key(r)
-        counts[k] = counts.get(k, 0) + 1
-    dup = {k: c for k, c in counts.items() if c > 1}
-    if not dup:
-        return []
-    first = next(iter(dup))
-    return [
-        f"duplicate episodes: {sum(dup.values()) - len(dup)} record(s) of episodes.jsonl repeat an earlier "
-        f"episode key (first: task|angle|seed|init = {first})"
-    ]
-
-
-def _run_all(store, head, canon, params, todo, out, video_dir, video_keys, workers, n_done, n_total) -> None:
-    counts = {"ok": 0, "n": 0}
-    with ui.progress("eval") as bar:
-        tid = bar.add_task("episodes", total=n_total, completed=n_done, info="")
-
-        def progress(rec):
-            counts["n"] += 1
-            counts["ok"] += rec["success"]
-            bar.update(tid, advance=1, info=f"success {counts['ok']}/{counts['n']}")
-
-        if workers <= 1 or len(todo) <= 1:
-            run_episodes(
-                store, head.id, canon.id if canon else None, params, todo, out, video_dir, video_keys, progress
-            )
-            return
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        threads = max(1, default_threads() // workers)  # the free cores, shared out
-        chunks = [todo[j::workers] for j in range(workers)]
-        parts = [out.with_name(f"episodes.part{j}.jsonl") for j in range(workers)]
-        stale = [p for p in parts if p.exists()]
-        if stale:  # fold_parts ran first, so a part here is not this run's: never append to it
-            raise RuntimeError(f"eval: stale worker part files {[p.name for p in stale]}")
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [
-                ex.submit(
-                    _worker,
-                    (
-                        str(store.root),
-                        head.id,
-                        canon.id if canon else None,
-                        dict(params, threads=threads),
-                        [asdict(e) for e in c],
-                        str(p),
-                        str(video_dir) if video_dir else None,
-                        sorted(video_keys),
-                    ),
-                )
-                for c, p in zip(chunks, parts)
-                if c
-            ]
-            for f in as_completed(futs):
-                f.result()
-        for p in parts:  # the caller folds them into `out` (fold_parts)
-            if p.exists():
-                for rec in _read_jsonl(p):
-                    progress(rec)
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    out = []
-    for line in Path(path).read_text().splitlines():
-        if line.strip():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                break  # a line cut by an interruption: the episode reruns
-    return out

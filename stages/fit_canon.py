@@ -21,14 +21,14 @@ from typing import Protocol
 
 import numpy as np
 
-from savla_cli import demos as D
+from savla_cli.formats import demos as D
 from savla_cli.canon import KIND as CANON_KIND
-from savla_cli.canon.geometry import PlaneCamera
+from savla_cli.canon.homography import PlaneCamera
 from savla_cli.canon.scorer import CanonConfig, Canonicalizer, count_params, fit_gain, prepare, save, train, wrap
-from savla_cli.errors import UserError
-from savla_cli.rerendered import Rerendered
-from savla_cli.store import Artifact, BuildContext, Store
-from savla_cli.options import options_from
+from savla_cli.infra.errors import UserError
+from savla_cli.formats.rerendered import Rerendered
+from savla_cli.infra.store import Artifact, BuildContext, Store
+from savla_cli.infra.options import options_from
 
 STAGE = "fit-canon"
 KIND = CANON_KIND  # the kind `savla_cli.canon.require_canonicalizer` checks
@@ -116,9 +116,11 @@ class SimViews:
 
 
 def _with_task_index(t: D.TaskDemos) -> D.TaskDemos:
-    """The task with its LIBERO suite and task index (`TaskDemos.libero_task`): the canonical
+    """The task with its LIBERO suite and task index (`savla_cli.sim.env.libero_task`): the canonical
     camera comes from the simulator's scene of that task."""
-    suite, i = t.libero_task(hint="fit-canon needs the task's simulator scene")
+    from savla_cli.sim.env import libero_task
+
+    suite, i = libero_task(t, hint="fit-canon needs the task's simulator scene")
     return dataclasses.replace(t, suite=suite, task_index=i)
 
 
@@ -309,7 +311,7 @@ class Options:
     dtype: str = "float32"
 
     def __post_init__(self):
-        from savla_cli.device import resolve_device, resolve_dtype
+        from savla_cli.infra.device import resolve_device, resolve_dtype
 
         resolve_device(self.device)
         resolve_dtype(self.dtype)
@@ -344,7 +346,7 @@ class Options:
 
 def _dtype_name(spec: str) -> str:
     """The canonical --dtype name of spec ("bf16" -> "bfloat16")."""
-    from savla_cli.device import dtype_name, resolve_dtype
+    from savla_cli.infra.device import dtype_name, resolve_dtype
 
     return dtype_name(resolve_dtype(spec))
 
@@ -385,7 +387,7 @@ def run(
     def work(tmp: Path, ctx: BuildContext) -> dict:
         import torch
 
-        from savla_cli.device import resolve_device
+        from savla_cli.infra.device import resolve_device
 
         device = resolve_device(opts.device)
         with contextlib.ExitStack() as stack:  # the views' renderer closes on every path

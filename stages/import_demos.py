@@ -7,7 +7,7 @@ index in LIBERO's standard order is looked up from its BDDL file name (None if i
 
 A LeRobot dataset is converted into the same layout, one HDF5 file per task (instruction), so the
 stages after it read it as they read LIBERO's files: frames oriented by
-`demos.lerobot_to_bottom_up`, state split into ee_pos / ee_ori / gripper_states, actions as they
+`orientation.lerobot_to_bottom_up`, state split into ee_pos / ee_ori / gripper_states, actions as they
 are, no MuJoCo `states` (`demos.SIM_ONLY`). Each instruction is matched to its LIBERO task by
 name (`--suite` keeps one suite's episodes); the id hashes every file the conversion reads.
 """
@@ -19,13 +19,14 @@ import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from savla_cli import demos as D
-from savla_cli import lerobot as LR
-from savla_cli import ui
-from savla_cli.errors import UserError
+from savla_cli.formats import demos as D
+from savla_cli.formats.orientation import LEROBOT_ORIENTATIONS
+from savla_cli.formats import lerobot as LR
+from savla_cli.infra import ui
+from savla_cli.infra.errors import UserError
 from savla_cli.sim.env import SUITES, task_index_of, task_info, tasks_with_language
-from savla_cli.store import Artifact, BuildContext, Store, sha256_file
-from savla_cli.options import options_from
+from savla_cli.infra.store import Artifact, BuildContext, Store, sha256_file
+from savla_cli.infra.options import options_from
 
 STAGE = "import-demos"
 VERSION = 2  # 2: task_index looked up from the BDDL file name
@@ -35,17 +36,17 @@ VERSION = 2  # 2: task_index looked up from the BDDL file name
 class LeRobotOptions:
     """How a LeRobot dataset is read (its flags); None keys are found among LeRobot's usual names."""
 
-    image_key: str | None = None  # third-person camera feature (default: savla_cli/lerobot.py IMAGE_KEYS)
+    image_key: str | None = None  # third-person camera feature (default: savla_cli/formats/lerobot.py IMAGE_KEYS)
     wrist_key: str | None = None  # wrist camera feature (WRIST_KEYS)
     state_key: str | None = None  # 8-D state feature (STATE_KEYS)
     action_key: str | None = None  # 7-D action feature (ACTION_KEYS)
-    orientation: str = "rotated-180"  # how its frames are stored (demos.LEROBOT_ORIENTATIONS)
+    orientation: str = "rotated-180"  # how its frames are stored (orientation.LEROBOT_ORIENTATIONS)
     suite: str | None = None  # keep only this suite's tasks
 
     def __post_init__(self):
-        if self.orientation not in D.LEROBOT_ORIENTATIONS:
+        if self.orientation not in LEROBOT_ORIENTATIONS:
             raise UserError(
-                f"--orientation: unknown '{self.orientation}'; choose one of {', '.join(D.LEROBOT_ORIENTATIONS)}"
+                f"--orientation: unknown '{self.orientation}'; choose one of {', '.join(LEROBOT_ORIENTATIONS)}"
             )
         if self.suite is not None and self.suite not in SUITES:
             raise UserError(f"--suite: unknown suite '{self.suite}'; choose one of {', '.join(SUITES)}")

@@ -28,12 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli import demos as D
-from savla_cli import ui
-from savla_cli.errors import UserError
-from savla_cli.rerendered import KIND  # the reader of this format: savla_cli/rerendered.py
-from savla_cli.store import Artifact, BuildContext, Store, write_json_atomic
-from savla_cli.options import options_from
+from savla_cli.formats import demos as D
+from savla_cli.formats.orientation import bottom_up
+from savla_cli.infra import ui
+from savla_cli.infra.errors import UserError
+from savla_cli.formats.rerendered import KIND  # the reader of this format: savla_cli/formats/rerendered.py
+from savla_cli.infra.store import Artifact, BuildContext, Store, write_json_atomic
+from savla_cli.infra.options import options_from
 
 STAGE = "rerender"
 VERSION = 1
@@ -86,7 +87,7 @@ def rerender_task(
                         if scene is None or scene.theta_deg != angles[r, t]:
                             scene = RotatedScene(env, float(angles[r, t]))
                         env.set_state(states[t])
-                        imgs[r, t] = D.bottom_up(env.render("agentview"))
+                        imgs[r, t] = bottom_up(env.render("agentview"))
                         s8[r, t] = scene.state_to_policy(env.observe().state)
                         acts[r, t] = scene.action_to_policy(actions[t])
                     RotatedScene(env, 0.0)
@@ -151,7 +152,9 @@ def run(
     opts = options_from(Options, options, knobs, "rerender.run")
     tasks = D.load_demos(store, parent)
     D.require_sim_states(tasks, "rerender")  # it replays each frame's MuJoCo state
-    resolved = [td.libero_task() for td in tasks]
+    from savla_cli.sim.env import libero_task
+
+    resolved = [libero_task(td) for td in tasks]
     params, rotations, random_deg, seed = opts.params(), opts.angles(), opts.random_deg, opts.seed
 
     def work(tmp: Path, ctx: BuildContext) -> dict:

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli import demos as D
-from savla_cli.errors import UserError
-from savla_cli.store import Artifact, BuildContext, Store
-from savla_cli.options import options_from
+from savla_cli.formats import demos as D
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import Artifact, BuildContext, Store
+from savla_cli.infra.options import options_from
 
 STAGE = "subset"
 VERSION = 1

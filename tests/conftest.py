@@ -19,7 +19,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs two workers: each 
         os.path.join(tempfile.gettempdir(), f"savla-libero-config-{os.environ['PYTEST_XDIST_WORKER']}"),
     )
 
-import savla_cli  # noqa: E402, F401  (before numpy: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: E402, F401  (before numpy: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 from pathlib import Path  # noqa: E402
 
@@ -41,7 +41,7 @@ def make_official_file(
     suite: str = "libero_object",
 ) -> Path:
     """A LIBERO-layout task file with `demos` demos of `steps` frames each (random but seeded)."""
-    from savla_cli.demos import LiberoFileWriter
+    from savla_cli.formats.demos import LiberoFileWriter
 
     rng = np.random.default_rng(seed)
     name = language.replace(" ", "_")
@@ -85,7 +85,7 @@ def make_official_file(
 
 def plane_camera(size: int = 32, c_ws=(0.0, 0.0, 0.9)):
     """A synthetic oblique pinhole camera (fovy 45 deg) looking at c_ws on the plane z = c_ws[2]."""
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
 
     c_ws = np.asarray(c_ws, float)
     pos = c_ws + np.array([0.9, 0.0, 0.7])
@@ -108,7 +108,7 @@ def plane_camera(size: int = 32, c_ws=(0.0, 0.0, 0.9)):
 
 @pytest.fixture
 def store(tmp_path):
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     return Store(tmp_path / "data")
 

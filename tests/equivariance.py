@@ -13,7 +13,7 @@ import copy
 
 import torch
 
-from savla_cli.geometry import random_rotation
+from savla_cli.geometry.rotations import random_rotation
 
 TOL = {torch.float64: 1e-10, torch.float32: 1e-4}  # max error relative to the output scale
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 
-
 from conftest import cli_result, make_official_file, plane_camera
 
 C_WS = [0.0, 0.0, 0.9]
@@ -93,7 +92,7 @@ def fake_eval(
 ):
     """An eval artifact of `head` in eval's layout (params as `stages.evaluate.prepare` makes them,
     episodes.jsonl, metrics.json) whose episodes succeed where `successes(record)` says."""
-    from savla_cli import stats
+    from savla_cli.report import stats
     from stages.evaluate import VERSION, plan, shard as take_shard
 
     inits = list(inits)
@@ -149,7 +148,7 @@ def records_of(art) -> list[dict]:
 
 def kit_in(root):
     """(store, kit) built under `root` (a module-scoped tmp folder)."""
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     store = Store(root / "data")
     return store, build_kit(store, root / "official")

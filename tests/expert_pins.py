@@ -14,7 +14,7 @@ Record (overwrites the pins; only when the expert is meant to change):
 
 from __future__ import annotations
 
-import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/blas.py)
+import savla_cli  # noqa: F401  (first: it pins numpy's BLAS kernels, savla_cli/infra/blas.py)
 
 import sys
 from pathlib import Path

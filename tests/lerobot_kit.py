@@ -1,6 +1,6 @@
 """A small writer of LeRobot datasets (formats v2.1 and v3.0), with pyarrow and PyAV, for tests:
 the stand-in of a LeRobot LIBERO dataset that `import-demos` reads. Written from the layout as
-LeRobot documents it (docs/facts.md, "LeRobot datasets"), independently of savla_cli/lerobot.py.
+LeRobot documents it (docs/facts.md, "LeRobot datasets"), independently of savla_cli/formats/lerobot.py.
 
 Videos are H.264 in RGB at qp 0 (libx264rgb: lossless), so decoded frames equal the written ones
 bit for bit and a test can compare them exactly.

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from savla_cli.backbones import LANGUAGE, THIRD_PERSON, WRIST, get_backbone
-from savla_cli.store import Store
+from savla_cli.infra.store import Store
 
 INSTR = "pick up the ketchup and place it in the basket"
 
@@ -361,7 +361,7 @@ def test_eagle_groot_layout_errors_are_one_line(groot_ckpt, tmp_path):
     import json
 
     from savla_cli.backbones.eagle import INDEX, native_image_size
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     path, eagle, model = groot_ckpt
     assert native_image_size(path, eagle) == 56 and native_image_size(tmp_path / "absent") is None

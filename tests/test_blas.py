@@ -1,4 +1,4 @@
-"""numpy's BLAS kernels are pinned (savla_cli/blas.py): in the tests, in the CLI, and a user's choice wins."""
+"""numpy's BLAS kernels are pinned (savla_cli/infra/blas.py): in the tests, in the CLI, and a user's choice wins."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from savla_cli import blas, provenance
+from savla_cli.infra import blas, provenance
 
-_PROBE = "import os, {first}; from savla_cli import blas; print(os.environ.get('OPENBLAS_CORETYPE'), blas.core())"
+_PROBE = "import os, {first}; from savla_cli.infra import blas; print(os.environ.get('OPENBLAS_CORETYPE'), blas.core())"
 
 
 def _probe(first: str, **env: str) -> tuple[list[str], str]:

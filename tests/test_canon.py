@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from savla_cli.canon import geometry as G
-from savla_cli import trainstate
+from savla_cli.canon import homography as G
+from savla_cli.infra import trainstate
 from savla_cli.canon import scorer as S
-from savla_cli.geometry import rz
+from savla_cli.geometry.rotations import rz
 
 
 def look_at_camera(position=(0.9, 0.0, 0.65), target=(0.0, 0.0, 0.0), size=128, fovy_deg=45.0, plane_z=0.0):
@@ -369,7 +369,7 @@ class SyntheticViews:
 
 def _tiny_demos(store, tmp_path, cam):
     """A demos artifact whose third-person frames are synthetic canonical renders (bottom-up)."""
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
 
     def work(tmp, ctx):
         path = tmp / "task_demo.hdf5"
@@ -441,7 +441,7 @@ def test_fit_canon_stage_writes_weights_report_and_plot(store, tmp_path, cam):
 def test_fit_canon_killed_mid_training_resumes_to_the_uninterrupted_weights(store, tmp_path, cam, monkeypatch):
     """The stage saves its training state every SAVE_EVERY steps (here 5): a build stopped at
     step 7 resumes at 5 and lands the uninterrupted build's id and weights, without the state file."""
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import fit_canon
 
     monkeypatch.setattr(fit_canon, "SAVE_EVERY", 5)
@@ -473,7 +473,7 @@ def _tiny_rerender(store, demos, cam, max_deg=40.0):
 
     import h5py
 
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
     from stages.rerender import frame_angle
 
     def work(tmp, ctx):
@@ -509,8 +509,8 @@ def _tiny_rerender(store, demos, cam, max_deg=40.0):
 
 
 def test_fit_canon_trains_on_rendered_pairs_when_given(store, tmp_path, cam):
-    from savla_cli import demos as D
-    from savla_cli.errors import UserError
+    from savla_cli.formats import demos as D
+    from savla_cli.infra.errors import UserError
     from stages import fit_canon
     from stages.rerender import frame_angle
 
@@ -552,7 +552,7 @@ def test_fit_canon_cli_rejects_a_bad_reference(tmp_path, capsys):
 
 
 def test_fit_canon_rejects_out_of_range_eval_task(store, tmp_path, cam):
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
     from stages import fit_canon
 
     demos = _tiny_demos(store, tmp_path, cam)

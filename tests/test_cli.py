@@ -11,8 +11,8 @@ import pytest
 
 from conftest import ok_cli
 from savla_cli.cli import main
-from savla_cli.errors import UserError
-from savla_cli.specs import parse_indices, parse_rotations
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.specs import parse_indices, parse_rotations
 
 
 def run_cli(args, capsys):
@@ -151,7 +151,7 @@ def test_rotation_specs_reject_repeats_range_and_size():
             parse_rotations(bad)
     with pytest.raises(UserError, match="^--angles: "):  # the flag of the caller (rerender shares the parser)
         parse_rotations("1,1", "--angles")
-    from savla_cli.specs import angle_key
+    from savla_cli.infra.specs import angle_key
 
     assert [angle_key(a) for a in (30.0, -2.5, -0.0, 12.3456789, 30.0000001)] == ["30", "-2.5", "0", "12.345679", "30"]
 
@@ -208,7 +208,7 @@ def test_report_table5_keeps_recipes_apart_and_columns_fractions():
 
 
 def test_report_label_names_a_different_canonicalizer_and_checkpoint():
-    from stages.report import label
+    from savla_cli.report.methods import label
 
     info = {"head": "savla", "canon_mode": "learned", "fraction": 1.0, "canon": "canon-b", "checkpoint": 1500}
     assert label(info) == "SAVLA (step 1500) (canonicalizer canon-b)"

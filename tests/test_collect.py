@@ -7,9 +7,9 @@ import pytest
 
 import libero.libero  # noqa: E402,F401  (a declared dependency: a missing install fails, never skips)
 
-from savla_cli import demos as D  # noqa: E402
-from savla_cli.errors import UserError  # noqa: E402
-from savla_cli.store import Store  # noqa: E402
+from savla_cli.formats import demos as D  # noqa: E402
+from savla_cli.infra.errors import UserError  # noqa: E402
+from savla_cli.infra.store import Store  # noqa: E402
 
 
 def test_collect_rejects_tasks_the_expert_does_not_cover(tmp_path, monkeypatch):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from conftest import make_official_file
-from savla_cli import demos as D
-from savla_cli.errors import UserError
+from savla_cli.formats import demos as D
+from savla_cli.infra.errors import UserError
 from stages import import_demos, subset
 
 
@@ -25,7 +25,7 @@ def test_import_accepts_official_layout_and_is_content_addressed(store, official
     assert tasks[1].demos == [f"demo_{i}" for i in range(10)]  # numeric, not lexicographic, order
     assert tasks[0].suite == "libero_object" and tasks[0].lengths["demo_2"] == 7
     # LIBERO's task index, looked up from the BDDL file name (alphabet soup is Object task 0)
-    from savla_cli.sim.env import task_index_of, task_info
+    from savla_cli.sim.env import task_index_of, task_info, libero_task
 
     assert tasks[0].task_index == 0 and isinstance(tasks[1].task_index, int)
     assert task_info("libero_object", tasks[1].task_index).bddl_file.endswith(
@@ -35,8 +35,8 @@ def test_import_accepts_official_layout_and_is_content_addressed(store, official
     from stages.fit_canon import _with_task_index
 
     tasks[1].task_index = None  # an artifact from before the lookup: the stages look it up themselves
-    assert tasks[1].libero_task() == ("libero_object", task_index_of("libero_object", tasks[1].bddl_file_name))
-    assert _with_task_index(tasks[1]).task_index == tasks[1].libero_task()[1]
+    assert libero_task(tasks[1]) == ("libero_object", task_index_of("libero_object", tasks[1].bddl_file_name))
+    assert _with_task_index(tasks[1]).task_index == libero_task(tasks[1])[1]
     with tasks[0].open() as f:
         assert f["data/demo_0/obs/agentview_rgb"].dtype == np.uint8
     # the same contents under another path is the same artifact

@@ -15,7 +15,7 @@ import torch
 
 from conftest import make_official_file, plane_camera
 from savla_cli.cli import main
-from savla_cli.store import Store, artifact_id
+from savla_cli.infra.store import Store, artifact_id
 
 from evalkit import (
     C_WS,
@@ -208,7 +208,7 @@ def _eval_id(args, capsys, root, monkeypatch) -> Captured:
     """The id and params eval hands to the store (nothing runs: no simulator)."""
 
     def build(self, stage, *, version, kind, params, inputs, work, simulator_dependent=False, **_):
-        from savla_cli.provenance import simulator_versions
+        from savla_cli.infra.provenance import simulator_versions
 
         sim = simulator_versions() if simulator_dependent else None  # as Store.build hashes it
         raise Captured(
@@ -238,7 +238,7 @@ def test_eval_policy_runs_in_bfloat16_on_cpu(kit):
     float32, and float32 with device cpu is today's policy bit for bit."""
     import numpy as np
 
-    from stages import evaluate
+    from savla_cli.rollout.runner import build_policy
 
     store, head = kit["store"], kit["head"]
     cam = plane_camera(32, C_WS)
@@ -247,7 +247,7 @@ def test_eval_policy_runs_in_bfloat16_on_cpu(kit):
     state = rng.normal(size=8)
     chunks = {}
     for key, kw in (("today", {}), ("cpu", dict(device="cpu", dtype="float32")), ("bf16", dict(dtype="bfloat16"))):
-        policy, _ = evaluate.build_policy(store, head, "none", None, **kw)
+        policy, _ = build_policy(store, head, "none", None, **kw)
         policy.bind_task("pick up the alphabet soup and place it in the basket", cam, np.array(C_WS))
         chunk, _ = policy.act(tp, wr, state, 0.0, torch.Generator().manual_seed(0))
         chunks[key] = np.asarray(chunk)
@@ -301,7 +301,7 @@ def test_cache_features_dtype_float16_points_to_token_dtype(tmp_path, capsys):
 
 
 def test_options_check_device_and_dtype_and_hash_dtype_only_when_not_float32(kit):
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
     from stages import cache_features, evaluate, fit_canon, fit_head
 
     for opts in (cache_features.Options, fit_canon.Options, fit_head.Options):
@@ -321,8 +321,8 @@ def test_options_check_device_and_dtype_and_hash_dtype_only_when_not_float32(kit
 
 
 def test_cli_help_texts_are_the_model_layers():
-    """The CLI copies savla_cli.device's help strings (importing it would import torch for --help)."""
-    from savla_cli import device
+    """The CLI copies savla_cli.infra.device's help strings (importing it would import torch for --help)."""
+    from savla_cli.infra import device
     from savla_cli.cli import features
 
     assert features.DEVICE_HELP == device.DEVICE_HELP and features.DTYPE_HELP == device.DTYPE_HELP

@@ -11,11 +11,15 @@ import numpy as np
 import pytest
 
 from evalkit import TINY_EVAL_FLAGS, fake_eval, kit_in, records_of, run_cli
-from savla_cli.errors import UserError
-from savla_cli.frontend import relation
-from savla_cli import provenance
-from savla_cli.store import artifact_id
+from savla_cli.infra.errors import UserError
+from savla_cli.policy.frontend import relation
+from savla_cli.infra import provenance
+from savla_cli.infra.store import artifact_id
 from stages import evaluate
+from savla_cli.rollout.runner import PHASES, build_policy, run_one
+from savla_cli.rollout.records import episode_problems
+from savla_cli.sim.env import scene_seed
+from savla_cli.rollout.frontends import training_frontend
 
 
 @pytest.fixture(scope="module")
@@ -63,9 +67,9 @@ def test_frontend_relation_table():
 def test_training_frontend_is_read_from_the_features_provenance(kit):
     store, k = kit
     meta = lambda h: json.loads((h.path / "head.json").read_text())  # noqa: E731
-    fe = evaluate.training_frontend(store, k["groot-a"], meta(k["groot-a"]))
+    fe = training_frontend(store, k["groot-a"], meta(k["groot-a"]))
     assert fe["kind"] == "canonical" and fe["canon"] == k["canon-a"].id and fe["features"] == k["feats-a"].id
-    fe = evaluate.training_frontend(store, k["groot-raw"], meta(k["groot-raw"]))
+    fe = training_frontend(store, k["groot-raw"], meta(k["groot-raw"]))
     assert fe["kind"] == "raw" and fe["canon"] is None
 
 
@@ -211,7 +215,7 @@ def _record(ep, success, tag=""):
 def check_profile(p: dict, episodes: int) -> None:
     """metrics.json's profile: every phase, none negative, shares summing to 1."""
     assert p["episodes"] == episodes
-    assert set(p["seconds"]) == set(p["fraction"]) == {*evaluate.PHASES, "other"}
+    assert set(p["seconds"]) == set(p["fraction"]) == {*PHASES, "other"}
     assert all(v >= 0 for v in p["seconds"].values()) and all(f >= 0 for f in p["fraction"].values())
     assert abs(sum(p["fraction"].values()) - 1) < 1e-9
     assert abs(p["total_s"] - sum(p["seconds"].values())) < 1e-2
@@ -260,7 +264,7 @@ def test_rerun_after_a_killed_workers_run_counts_each_episode_once(kit, capsys):
     assert [r["actions_sha256"] for r in recs] == ["main", "part1", "part0", "part1"]  # the first record wins
     assert art.metrics["success"]["successes"] == 1 and "duplicate_records_dropped" not in art.metrics
     assert not list(art.path.glob("episodes.part*")) and not (art.path / ".episodes.jsonl.tmp").exists()
-    assert store.verify(art) == [] and evaluate.episode_problems(art) == []
+    assert store.verify(art) == [] and episode_problems(art) == []
     assert art.metrics["init_states"] == [0, 1] and art.metrics["frontend"]["relation"] == "matched"
     p = art.metrics["profile"]  # summed over the four folded records' phases_s
     check_profile(p, 4)
@@ -275,7 +279,7 @@ def test_eval_profile_prints_the_breakdown(capsys):
     print_profile({"profile": evaluate.profile([_record(e, True) for e in eps])})
     out = capsys.readouterr().out
     assert "wall time of 2 episode(s), 0.2 s" in out and "outside physics: 50.0 %" in out
-    assert all(p in out for p in (*evaluate.PHASES, "other"))
+    assert all(p in out for p in (*PHASES, "other"))
     print_profile({})  # an eval made before the profile existed
     assert "profile: none recorded" in capsys.readouterr().out
 
@@ -283,7 +287,7 @@ def test_eval_profile_prints_the_breakdown(capsys):
 def test_the_phase_timer_splits_wall_time_without_double_counting(monkeypatch):
     import time
 
-    from savla_cli.timing import PhaseTimer
+    from savla_cli.infra.timing import PhaseTimer
 
     clock = iter([0.0, 1.0, 1.5, 2.0, 2.25, 3.0])  # made; physics 1.0-1.5; rendering 2.0-2.25; split at 3.0
     monkeypatch.setattr(time, "perf_counter", lambda: next(clock))
@@ -292,8 +296,8 @@ def test_the_phase_timer_splits_wall_time_without_double_counting(monkeypatch):
         pass
     with t("rendering"):
         pass
-    split = t.split(evaluate.PHASES)
-    assert list(split) == [*evaluate.PHASES, "other"]  # every phase, in order, 0 when never entered
+    split = t.split(PHASES)
+    assert list(split) == [*PHASES, "other"]  # every phase, in order, 0 when never entered
     assert split["physics"] == 0.5 and split["rendering"] == 0.25 and split["head"] == 0.0
     assert split["other"] == 2.25  # the rest of the 3 s
 
@@ -303,14 +307,14 @@ def test_verify_reports_duplicate_episode_keys(kit, capsys):
 
     store, k = kit
     art = fake_eval(store, k["groot-raw"], tag="dup")
-    assert evaluate.episode_problems(art) == []
+    assert episode_problems(art) == []
     lines = (art.path / "episodes.jsonl").read_text().splitlines()
     (art.path / "episodes.jsonl").write_text("\n".join([*lines, lines[0]]) + "\n")  # an old run's double count
-    (problem,) = evaluate.episode_problems(art)
+    (problem,) = episode_problems(art)
     assert problem.startswith("duplicate episodes: 1 record(s)") and "0|0|0|0" in problem
     code, out, _ = run_cli(["verify", art.id[:8], "--data-dir", str(store.root)], capsys)
     assert code == 1 and "duplicate episodes" in out and "changed: episodes.jsonl" in out
-    from savla_cli import stats
+    from savla_cli.report import stats
 
     m = stats.summarize([json.loads(x) for x in (art.path / "episodes.jsonl").read_text().splitlines()])
     assert m["episodes"] == len(lines) and m["duplicate_records_dropped"] == 1  # counted once
@@ -326,14 +330,14 @@ def test_an_episode_is_the_same_alone_and_after_another(kit):
     executed actions and result; and the fixtures (cabinet, stove) stand where they stood."""
     import random
 
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
 
     store, k = kit
     head = k["groot-raw"]
     params = {"suite": "libero_spatial", "canon_mode": "none", "n_exec": 4, "max_steps": 15, "wait_steps": 10}
-    policy, meta = evaluate.build_policy(store, head, "none", None)
+    policy, meta = build_policy(store, head, "none", None)
     target = evaluate.Episode(task=0, angle=30.0, seed=0, init=3)
     other = evaluate.Episode(task=0, angle=-15.0, seed=1, init=7)
     with make_env("libero_spatial", 0, image_size=int(meta["image_size"]), render=True) as env:
@@ -341,14 +345,14 @@ def test_an_episode_is_the_same_alone_and_after_another(kit):
         names = [env.sim.model.body_id2name(i) for i in range(env.sim.model.nbody)]
         fixtures = [i for i, n in enumerate(names) if n and ("cabinet" in n or "stove" in n)]
         assert fixtures
-        alone = evaluate.run_one(env, policy, target, params, RotatedScene, None)
-        RotatedScene(env, target.angle).reset(target.init, seed=evaluate.scene_seed("libero_spatial", 0, 3))
+        alone = run_one(env, policy, target, params, RotatedScene, None)
+        RotatedScene(env, target.angle).reset(target.init, seed=scene_seed("libero_spatial", 0, 3))
         pos_alone = np.array(env.sim.data.xpos[fixtures])
-        evaluate.run_one(env, policy, other, params, RotatedScene, None)
+        run_one(env, policy, other, params, RotatedScene, None)
         np.random.rand(17)
         random.random()
-        after = evaluate.run_one(env, policy, target, params, RotatedScene, None)
-        RotatedScene(env, 0.0).reset(target.init, seed=evaluate.scene_seed("libero_spatial", 0, 3))
+        after = run_one(env, policy, target, params, RotatedScene, None)
+        RotatedScene(env, 0.0).reset(target.init, seed=scene_seed("libero_spatial", 0, 3))
         pos_after = np.array(env.sim.data.xpos[fixtures])  # another angle: the same scene
         np.random.seed(12345)  # unseeded, the reset would place the fixtures elsewhere
         env.reset(target.init)
@@ -358,7 +362,7 @@ def test_an_episode_is_the_same_alone_and_after_another(kit):
         assert alone[key] == after[key], key
     for rec in (alone, after):  # timed phases: none negative, together the episode's wall time
         ph = rec["phases_s"]
-        assert set(ph) == {*evaluate.PHASES, "other"} and all(v >= 0 for v in ph.values())
+        assert set(ph) == {*PHASES, "other"} and all(v >= 0 for v in ph.values())
         assert ph["physics"] > 0 and ph["rendering"] > 0 and ph["head"] > 0
         assert abs(sum(ph.values()) - rec["wall_s"]) < 0.05
     check_profile(evaluate.profile([alone, after]), 2)
@@ -374,10 +378,10 @@ def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsy
     """`savla export --whole` of a head and its canonicalizer, `savla import` into an empty store:
     the same ids, intact files, no features there, and one real episode acts the same in both
     stores. A data artifact is refused, a damaged export is refused before anything is written."""
-    from savla_cli.canon.geometry import PlaneCamera
+    from savla_cli.canon.homography import PlaneCamera
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     store, k = kit
     out = tmp_path / "exports"
@@ -412,7 +416,7 @@ def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsy
     assert other.lookup(feats.id).params == feats.params and other.lookup(demos.id).stage == demos.stage
     assert not other.artifacts("cache-features") and not list(other.artifacts("import-demos"))
     meta = json.loads((head.path / "head.json").read_text())
-    assert evaluate.training_frontend(other, head, meta) == evaluate.training_frontend(store, k["savla-a"], meta)
+    assert training_frontend(other, head, meta) == training_frontend(store, k["savla-a"], meta)
     for s in (store, other):
         fake_eval(s, s.resolve("savla-a"), canon_mode="learned", canon=s.resolve("canon-a"), name="ev-whole")
         code, text, err = run_cli(["report", "ev-whole", "--name", "rep-whole", "--data-dir", str(s.root)], capsys)
@@ -438,8 +442,8 @@ def test_a_whole_export_runs_the_same_head_in_another_store(kit, tmp_path, capsy
     ep = evaluate.Episode(task=0, angle=15.0, seed=0, init=2)
     records = []
     for s, h, c in ((store, k["savla-a"], k["canon-a"]), (other, head, canon)):
-        policy, meta = evaluate.build_policy(s, h, "learned", c)
+        policy, meta = build_policy(s, h, "learned", c)
         with make_env("libero_spatial", 0, image_size=int(meta["image_size"]), render=True) as env:
             policy.bind_task(env.instruction, PlaneCamera.from_geometry(env.camera_geometry()), env.c_ws)
-            records.append(evaluate.run_one(env, policy, ep, params, RotatedScene, None))
+            records.append(run_one(env, policy, ep, params, RotatedScene, None))
     assert records[0]["actions_sha256"] == records[1]["actions_sha256"]

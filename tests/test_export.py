@@ -12,8 +12,8 @@ import pytest
 
 from conftest import cli_result as run_cli
 from conftest import ok_cli
-from savla_cli.export import diff_json, in_flight_snapshots, is_execution_key
-from savla_cli.store import Store
+from savla_cli.formats.export import diff_json, in_flight_snapshots, is_execution_key
+from savla_cli.infra.store import Store
 
 
 def test_execution_keys_are_timings_rates_and_counts_of_the_run_not_results():
@@ -130,7 +130,7 @@ def test_a_whole_export_done_again_keeps_the_input_records_it_was_made_from(tmp_
     """`inputs/` holds the manifests of what an artifact was made from. Exported again after its
     inputs were rebuilt under the same ids (a lost store: other wall times, another host), it keeps
     the first records; a record that is not its file's manifest is made again from the store."""
-    from savla_cli.export import export
+    from savla_cli.formats.export import export
 
     store = Store(tmp_path / "store")
     walls = iter([1.0, 2.0])
@@ -248,7 +248,7 @@ def test_an_interrupted_training_resumes_in_another_store_from_its_in_flight_sna
 
     from conftest import make_official_file
     from evalkit import TINY
-    from savla_cli.heads_io import load_head
+    from savla_cli.policy.heads_io import load_head
     from stages import fit_head
 
     (tmp_path / "off").mkdir()
@@ -334,7 +334,7 @@ def test_a_snapshot_never_holds_a_resume_state_without_the_checkpoints_before_it
     """A training saves checkpoint N, then its resume state at N. Should both land after the
     snapshot listed the folder and before it copied the resume state, the copy still holds the
     checkpoint: the other files are listed again once the resume states are copied."""
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     store = Store(tmp_path / "s")
     tmp, aid = _interrupted(store, "fit-head", {"resume.pt": "step 4", "checkpoints/step_4/w": "4"})
@@ -380,7 +380,7 @@ def test_a_snapshot_never_holds_a_resume_state_without_the_checkpoints_before_it
     ],
 )
 def test_a_snapshot_that_could_write_outside_its_build_is_refused(tmp_path, capsys, change, message):
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     store = Store(tmp_path / "s")
     _interrupted(store, "eval", {"episodes.jsonl": "{}\n"})
@@ -448,7 +448,7 @@ def test_a_relabelled_or_edited_export_is_refused_and_a_forged_store_entry_is_no
 def test_a_relabelled_in_flight_snapshot_is_not_restored(tmp_path, capsys):
     """An in-flight snapshot carries its build's recipe (recipe.json): one moved under another
     recipe's id would resume that recipe from foreign weights, so restoring recomputes the id."""
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     store = Store(tmp_path / "a")
     tmp, aid = _interrupted(store, "fit-head", {"resume.safetensors": "s4"})

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from conftest import make_official_file, plane_camera
-from savla_cli import features as F
+from savla_cli.formats import features as F
 from savla_cli.backbones import LANGUAGE, THIRD_PERSON, WRIST, get_backbone
-from savla_cli.features import FeatureReader
-from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state
+from savla_cli.formats.features import FeatureReader
+from savla_cli.geometry.rotations import rz
+from savla_cli.geometry.state_action import rotate_raw_action, rotate_raw_state, typed_state
 from stages import cache_features, import_demos
 
 C_WS = [0.0, 0.0, 0.9]
@@ -101,7 +102,7 @@ def test_writes_documented_layout_and_reader_matches_backbone(store, demos):
         assert f["rows/step"][14] == 14 and f["steps/t"][14] == 1
     b = r.batch([14, 0], horizon=8)
     assert b["C0"].shape == (2, 40, 16) and b["action_raw"].shape == (2, 8, 7)
-    tasks = __import__("savla_cli.demos", fromlist=["load_demos"]).load_demos(store, demos)
+    tasks = __import__("savla_cli.formats.demos", fromlist=["load_demos"]).load_demos(store, demos)
     with tasks[1].open() as f:
         o = f["data/demo_0/obs"]
         tp, wr = o["agentview_rgb"][1][::-1], o["eye_in_hand_rgb"][1][::-1]
@@ -132,7 +133,7 @@ def test_second_run_is_a_cache_hit(store, demos):
 
 
 def test_interrupted_run_resumes_at_the_first_missing_part(store, demos, tmp_path, monkeypatch):
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     whole = cache_features.run(Store(tmp_path / "other"), demos_copy(store, demos, tmp_path), **KW)
     real = F.write_part
@@ -158,8 +159,8 @@ def test_interrupted_run_resumes_at_the_first_missing_part(store, demos, tmp_pat
 
 def demos_copy(store, demos, tmp_path):
     """The same demos imported into a second store (same content, same id)."""
-    from savla_cli.store import Store
-    from savla_cli import demos as D
+    from savla_cli.infra.store import Store
+    from savla_cli.formats import demos as D
 
     files = [t.file for t in D.load_demos(store, demos)]
     return import_demos.run(Store(tmp_path / "other"), files)
@@ -218,8 +219,8 @@ def hand_rerender(store, demos, rotations, *, sign=1.0, random_deg=None):
     from stages.rerender import frame_angle
     import json
 
-    from savla_cli import demos as D
-    from savla_cli.canon.geometry import warp
+    from savla_cli.formats import demos as D
+    from savla_cli.canon.homography import warp
     from savla_cli.sim.rotation import RotatedScene
 
     cam = plane_camera()
@@ -344,14 +345,15 @@ def check_rows_match_rerender(r, rr, tasks, horizon=4):
 def _rotated_chunk(acts, angles, t, idx):
     """A random-angle rerender's chunk: every action of it in frame t's rotated frame (the
     reader rotates the whole chunk by the row's theta; rerender stored each frame at its own)."""
-    from savla_cli.geometry import rotate_raw_action, rz
+    from savla_cli.geometry.rotations import rz
+    from savla_cli.geometry.state_action import rotate_raw_action
 
     raw = rotate_raw_action(acts[idx], rz(-np.radians(angles[idx])))  # back to the recording's frame
     return rotate_raw_action(raw, rz(np.radians(angles[t])))
 
 
 def test_rerendered_rows_carry_rerenders_image_state_and_actions(store, demos):
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
 
     rr = hand_rerender(store, demos, [0.0, 20.0, -30.0])
     art = cache_features.run(store, demos, **KW, rerendered=rr)
@@ -379,7 +381,7 @@ def test_rerendered_rows_carry_rerenders_image_state_and_actions(store, demos):
 
 
 def test_random_angle_rerender_gives_one_copy_per_step_at_its_frames_angle(store, demos):
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
 
     rr = hand_rerender(store, demos, [], random_deg=30.0)
     art = cache_features.run(store, demos, **KW, rerendered=rr)
@@ -400,7 +402,7 @@ def test_random_angle_rerender_gives_one_copy_per_step_at_its_frames_angle(store
 
 
 def test_rerendered_with_the_opposite_rotation_sign_is_rejected(store, demos):
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     rr = hand_rerender(store, demos, [0.0, 20.0], sign=-1.0)
     with pytest.raises(UserError, match="rotation convention"):
@@ -432,7 +434,7 @@ def eval_policy(store, canon, cam, mode, language):
     import torch
 
     from savla_cli.canon import load
-    from savla_cli.policy import Policy
+    from savla_cli.policy.closed_loop import Policy
 
     canonicalizer = load(canon.path)[0] if canon is not None else None
     p = Policy(torch.nn.Identity(), "savla", get_backbone("tiny"), None, canonicalizer=canonicalizer, canon_mode=mode)
@@ -455,7 +457,7 @@ def check_consistent_rows_are_evals_front_end(r, policy, rows, image_of):
 
 @pytest.mark.parametrize("angle", ["estimated", "true"])
 def test_consistent_recipe_features_are_evals_front_end_on_the_rerendered_view(store, demos, angle):
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
 
     cam = plane_camera()
     rr = hand_rerender(store, demos, [0.0, 20.0, -30.0])
@@ -494,7 +496,7 @@ def test_consistent_recipe_features_are_evals_front_end_on_the_rerendered_view(s
 
 
 def test_recipe_flags_are_checked(store, demos):
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     rr = hand_rerender(store, demos, [0.0, 20.0])
     canon = random_canon(store, plane_camera())
@@ -567,7 +569,7 @@ def test_cli_rerendered_takes_its_demos_and_the_consistent_recipe(store, demos, 
 
 def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
     from savla_cli.canon import Canonicalizer
-    from savla_cli.canon.geometry import warp
+    from savla_cli.canon.homography import warp
     from savla_cli.canon.scorer import save
 
     cam = plane_camera()
@@ -589,7 +591,7 @@ def test_canon_feeds_the_canonical_view_and_stores_theta_hat(store, demos):
     r = FeatureReader(art.path)
     th = r.rows["theta_hat"]
     assert np.isfinite(th).all() and (r.rows["theta"] == 0).all()
-    tasks = __import__("savla_cli.demos", fromlist=["load_demos"]).load_demos(store, demos)
+    tasks = __import__("savla_cli.formats.demos", fromlist=["load_demos"]).load_demos(store, demos)
     with tasks[0].open() as f:
         o = f["data/demo_0/obs"]
         tp, wr = np.ascontiguousarray(o["agentview_rgb"][0][::-1]), o["eye_in_hand_rgb"][0][::-1]
@@ -605,9 +607,9 @@ def test_consistent_recipe_on_a_real_rerender_is_evals_front_end(tmp_path):
     """Collect 1 demo in LIBERO, rerender it at 0 and 20 deg, cache consistent features: rows
     carry rerender's states/actions and the tokens eval's Policy computes from the same views."""
     import libero.libero  # noqa: F401  (a declared dependency: a missing install fails, never skips)
-    from savla_cli import demos as D
-    from savla_cli.canon.geometry import PlaneCamera
-    from savla_cli.store import Store
+    from savla_cli.formats import demos as D
+    from savla_cli.canon.homography import PlaneCamera
+    from savla_cli.infra.store import Store
     from stages import collect, rerender
 
     store = Store(tmp_path / "data")

@@ -11,10 +11,12 @@ import pytest
 import torch
 
 from conftest import make_official_file, plane_camera
-from savla_cli.errors import UserError
-from savla_cli.features import FeatureReader
-from savla_cli.heads_io import load_head
+from savla_cli.infra.errors import UserError
+from savla_cli.formats.features import FeatureReader
+from savla_cli.policy.heads_io import load_head
 from stages import cache_features, fit_head, import_demos
+from savla_cli.train.data import TrainingData, fit_normalizer, holdout
+from savla_cli.train.validation import Validator
 
 from evalkit import C_WS, TINY  # the tiny head config and scene origin the test stages share
 
@@ -56,7 +58,7 @@ def test_fit_head_trains_writes_checkpoints_and_is_cached(store, features, kind)
 
 def test_savla_training_batches_carry_reference_points(features):
     r = FeatureReader(features.path)
-    data = fit_head.TrainingData(r, "savla", fit_head.fit_normalizer(r, "savla"))
+    data = TrainingData(r, "savla", fit_normalizer(r, "savla"))
     b = data.batch(np.arange(4), horizon=4)
     tp = data.tp_index
     assert b["c_vec"].shape == (4, r.layout.n_tokens, 3)
@@ -178,9 +180,9 @@ def test_canonical_state_frame_undoes_the_row_rotation(store, tmp_path):
     )
     r = FeatureReader(feats.path)
     r.rows["theta_hat"] = r.rows["theta"].astype(np.float32)  # a perfect canonicalizer
-    norm = fit_head.fit_normalizer(r, "groot")
-    canon = fit_head.TrainingData(r, "groot", norm, canonical_frame=True)
-    plain = fit_head.TrainingData(r, "groot", norm, canonical_frame=False)
+    norm = fit_normalizer(r, "groot")
+    canon = TrainingData(r, "groot", norm, canonical_frame=True)
+    plain = TrainingData(r, "groot", norm, canonical_frame=False)
     copies = np.flatnonzero(r.rows["copy"] == 1)
     originals = np.array(
         [np.flatnonzero((r.rows["copy"] == 0) & (r.rows["step"] == r.rows["step"][i]))[0] for i in copies]
@@ -222,11 +224,11 @@ def two_task_features(store, tmp_path):
 
 def test_holdout_is_seeded_per_task_and_separates_rows(two_task_features):
     r = FeatureReader(two_task_features.path)
-    split = fit_head.holdout(r, 0.3, seed=0)  # round(1.2) = 1 of task 0's 4 demos; task 1 keeps its only one
+    split = holdout(r, 0.3, seed=0)  # round(1.2) = 1 of task 0's 4 demos; task 1 keeps its only one
     assert [(x["task"], len(x["demos"])) for x in split["demos"]] == [(0, 1)]
-    assert split["demos"] == fit_head.holdout(r, 0.3, seed=0)["demos"]
-    assert len({tuple(fit_head.holdout(r, 0.3, seed=s)["demos"][0]["demos"]) for s in range(8)}) > 1
-    assert fit_head.holdout(r, 0.9, seed=0)["demos"][0]["demos"].__len__() == 3  # never all of a task's demos
+    assert split["demos"] == holdout(r, 0.3, seed=0)["demos"]
+    assert len({tuple(holdout(r, 0.3, seed=s)["demos"][0]["demos"]) for s in range(8)}) > 1
+    assert holdout(r, 0.9, seed=0)["demos"][0]["demos"].__len__() == 3  # never all of a task's demos
     rows_ep = r.steps["episode"][r.rows["step"]]
     val, train = split["val_rows"], split["train_rows"]
     assert len(val) and len(train) and np.intersect1d(val, train).size == 0 and len(val) + len(train) == len(r)
@@ -246,7 +248,7 @@ def test_validation_curve_is_logged_plotted_and_changes_the_id(store, two_task_f
     assert len({p["val_err"] for p in m["val_curve"]}) > 1  # the head moved
     assert m["val"]["frames"] == 5 and m["val"]["val_demos"] == 1 and m["val"]["train_demos"] == 4
     held = m["val"]["demos"]
-    assert held == fit_head.holdout(FeatureReader(two_task_features.path), 0.3, 0)["demos"]
+    assert held == holdout(FeatureReader(two_task_features.path), 0.3, 0)["demos"]
     _, meta, _ = load_head(art.path)
     assert meta["val_demos"] == held
     assert (art.path / "curves.png").stat().st_size > 0
@@ -269,14 +271,14 @@ def test_validation_error_matches_a_direct_computation(two_task_features):
     cfg = fit_head.head_config(r, TINY)
     tc = fit_head.TrainConfig(steps=3, batch=4, val_frac=0.3, val_every=3, val_frames=4)
     res = fit_head.train(r, "savla", cfg, tc, None, progress=False)
-    split = fit_head.holdout(r, 0.3, 0)
-    data = fit_head.TrainingData(r, "savla", fit_head.fit_normalizer(r, "savla", split["train_episodes"]))
-    v = fit_head.Validator(data, split, tc, cfg, "cpu")
+    split = holdout(r, 0.3, 0)
+    data = TrainingData(r, "savla", fit_normalizer(r, "savla", split["train_episodes"]))
+    v = Validator(data, split, tc, cfg, "cpu")
     assert np.isin(v.rows, split["val_rows"]).all() and len(v.rows) == 4
     head = res["head"].eval()
     b = data.batch(v.rows, cfg.horizon, targets=True)
     a_vec, a_sca = head.sample(b["s_vec"], b["s_sca"], b["c_sca"], b["c_vec"], b["c_mask"], noise=v.noise)
-    from savla_cli.geometry import untyped_action
+    from savla_cli.geometry.state_action import untyped_action
 
     pred = untyped_action(
         data.norm.invert("a_vec", a_vec.double()).numpy(), data.norm.invert("a_sca", a_sca.double()).numpy()
@@ -336,7 +338,7 @@ def test_nan_loss_fails_in_one_line_and_stores_nothing(store, features):
 
     with h5py.File(features.path / "features.h5", "r+") as f:  # a corrupted features file
         f["rows/state_sca"][1, 0] = np.nan
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     with pytest.raises(UserError, match=r"the training loss became nan at step \d+ of 5") as e:
         fit_head.run(
@@ -394,7 +396,7 @@ def test_bad_flags_fail_in_one_line_before_any_work(case, tmp_path, capsys):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_device_cuda_without_cuda_is_refused(store, features):
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     with pytest.raises(UserError, match="--device cuda: this machine has no CUDA device"):
         fit_head.run(
@@ -417,7 +419,7 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     and mask identical bit for bit; the tokens equal to float32 round-off."""
     from savla_cli.backbones import get_backbone
     from savla_cli.models import SavlaHead
-    from savla_cli.policy import Policy
+    from savla_cli.policy.closed_loop import Policy
 
     d = tmp_path / "one"
     d.mkdir()
@@ -439,8 +441,8 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     row, theta = 5, 0.375  # exact in float32, as rows/theta_hat is stored
     r.rows["theta_hat"] = np.zeros(len(r), np.float32)
     r.rows["theta_hat"][row] = theta
-    norm = fit_head.fit_normalizer(r, "savla")
-    b = fit_head.TrainingData(r, "savla", norm).batch(np.array([row]), horizon=4)
+    norm = fit_normalizer(r, "savla")
+    b = TrainingData(r, "savla", norm).batch(np.array([row]), horizon=4)
 
     torch.manual_seed(0)
     head = SavlaHead(fit_head.head_config(r, TINY))
@@ -461,7 +463,7 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
     policy.act(np.ascontiguousarray(tp), np.ascontiguousarray(wr), r.rows["state_raw"][row], theta_true=theta)
     assert torch.equal(seen["c_vec"][..., 0], b["c_vec"])  # cond_V sees c_vec (B, N, 3, 1)
     assert b["c_vec"].abs().sum() > 0 and not torch.equal(
-        b["c_vec"], fit_head.TrainingData(r, "savla", norm).batch(np.array([row - 1]), horizon=4)["c_vec"]
+        b["c_vec"], TrainingData(r, "savla", norm).batch(np.array([row - 1]), horizon=4)["c_vec"]
     )  # theta moved these points
     assert torch.equal(seen["s_vec"].transpose(-1, -2), b["s_vec"]) and torch.equal(seen["s_sca"], b["s_sca"])
     assert seen["c_sca"].shape == b["c_sca"].shape and torch.allclose(seen["c_sca"], b["c_sca"], atol=1e-5)
@@ -469,17 +471,17 @@ def test_training_batch_and_policy_build_the_same_condition(store, tmp_path):
 
 def test_action_norm_rms_for_the_baseline(features):
     """--action-norm rms gives the baseline SAVLA's action-vector targets; the default stays min-max."""
-    from savla_cli.normalize import Normalizer
+    from savla_cli.policy.normalize import Normalizer
 
     r = FeatureReader(features.path)
     groot, rms, savla = (
-        fit_head.fit_normalizer(r, k, action_norm=a) for k, a in (("groot", None), ("groot", "rms"), ("savla", None))
+        fit_normalizer(r, k, action_norm=a) for k, a in (("groot", None), ("groot", "rms"), ("savla", None))
     )
     np.testing.assert_array_equal(rms.scale["a_vec"], savla.scale["a_vec"])
     assert not rms.shift["a_vec"].any() and groot.shift["a_vec"].any()
     np.testing.assert_array_equal(rms.scale["s_vec"], groot.scale["s_vec"])  # states keep the baseline's rule
     np.testing.assert_array_equal(rms.scale["a_sca"], groot.scale["a_sca"])
-    assert fit_head.fit_normalizer(r, "groot", action_norm="minmax").to_dict() == groot.to_dict()
+    assert fit_normalizer(r, "groot", action_norm="minmax").to_dict() == groot.to_dict()
     with pytest.raises(ValueError, match="equivariance|rotations"):
         Normalizer.fit("savla", *(np.ones((2,) + s) for s in ((4, 3), (2,), (2, 3), (1,))), action_norm="minmax")
 

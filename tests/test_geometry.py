@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from savla_cli import geometry as G
+from savla_cli.geometry import rotations as G, state_action as SA
 
 TOL = 1e-12
 
@@ -33,7 +33,7 @@ def test_rz_direction_and_convention():
     assert np.allclose(np.array([1.0, 0, 0]) @ R.T, [0, 1, 0], atol=TOL)
     assert np.allclose(G.rz([0.1, 0.2]) @ G.rz([0.3, -0.2]), G.rz([0.4, 0.0]), atol=TOL)
     assert G.rz(np.zeros((2, 5))).shape == (2, 5, 3, 3)
-    assert np.allclose(G.rz(0.7) @ G.GRAVITY_DIR, G.GRAVITY_DIR, atol=TOL)
+    assert np.allclose(G.rz(0.7) @ SA.GRAVITY_DIR, SA.GRAVITY_DIR, atol=TOL)
 
 
 def test_random_rotation_numpy_and_torch_generators():
@@ -94,16 +94,16 @@ def test_typed_state_and_action_round_trip():
     rng = _rng(6)
     c = np.array([0.1, -0.2, 0.9])
     s = _random_states(rng, 200)
-    s_vec, s_sca = G.typed_state(s, c)
+    s_vec, s_sca = SA.typed_state(s, c)
     assert s_vec.shape == (200, 4, 3) and s_sca.shape == (200, 2)
     assert np.allclose(s_vec[:, 3], [0, 0, 1])
-    back = G.untyped_state(s_vec, s_sca, c)
+    back = SA.untyped_state(s_vec, s_sca, c)
     assert np.abs(G.axis_angle_to_matrix(back[:, 3:6]) - G.axis_angle_to_matrix(s[:, 3:6])).max() < TOL
     assert np.abs(back[:, [0, 1, 2, 6, 7]] - s[:, [0, 1, 2, 6, 7]]).max() < TOL
     a = rng.uniform(-1, 1, (3, 16, 7))
-    a_vec, a_sca = G.typed_action(a)
+    a_vec, a_sca = SA.typed_action(a)
     assert a_vec.shape == (3, 16, 2, 3) and a_sca.shape == (3, 16, 1)
-    assert np.array_equal(G.untyped_action(a_vec, a_sca), a)
+    assert np.array_equal(SA.untyped_action(a_vec, a_sca), a)
 
 
 def test_rotation_about_centre_on_raw_state_and_action():
@@ -112,20 +112,20 @@ def test_rotation_about_centre_on_raw_state_and_action():
     s = _random_states(rng, 50)
     a = rng.uniform(-1, 1, (50, 7))
     R = G.random_rotation(rng, 50)
-    s2 = G.rotate_raw_state(s, R, c)
+    s2 = SA.rotate_raw_state(s, R, c)
     # centre is fixed, distances to it preserved, and the inverse rotation restores the state
-    assert np.allclose(G.rotate_raw_state(np.r_[c, 0.3, 0, 0, 0.01, 0.02], R[0], c)[:3], c, atol=TOL)
-    back = G.rotate_raw_state(s2, np.swapaxes(R, -1, -2), c)
+    assert np.allclose(SA.rotate_raw_state(np.r_[c, 0.3, 0, 0, 0.01, 0.02], R[0], c)[:3], c, atol=TOL)
+    back = SA.rotate_raw_state(s2, np.swapaxes(R, -1, -2), c)
     assert np.abs(back[:, :3] - s[:, :3]).max() < TOL
     assert np.abs(G.axis_angle_to_matrix(back[:, 3:6]) - G.axis_angle_to_matrix(s[:, 3:6])).max() < TOL
     assert np.array_equal(s2[:, 6:], s[:, 6:])
-    a2 = G.rotate_raw_action(a, R)
-    assert np.abs(G.rotate_raw_action(a2, np.swapaxes(R, -1, -2)) - a).max() < TOL
+    a2 = SA.rotate_raw_action(a, R)
+    assert np.abs(SA.rotate_raw_action(a2, np.swapaxes(R, -1, -2)) - a).max() < TOL
     # the rotation of an incremental axis-angle: R exp(w) R^T = exp(R w)
     Rw = G.axis_angle_to_matrix(a[:, 3:6])
     assert np.abs(R @ Rw @ np.swapaxes(R, -1, -2) - G.axis_angle_to_matrix(a2[:, 3:6])).max() < TOL
     # one R broadcasts over a batch
-    assert G.rotate_raw_action(a, R[0]).shape == (50, 7)
+    assert SA.rotate_raw_action(a, R[0]).shape == (50, 7)
 
 
 def test_typed_features_co_rotate():
@@ -135,15 +135,15 @@ def test_typed_features_co_rotate():
     s = _random_states(rng, 20)
     a = rng.uniform(-1, 1, (20, 7))
     R = G.random_rotation(rng, 20)
-    v1, s1 = G.typed_state(G.rotate_raw_state(s, R, c), c)
-    v0, s0 = G.typed_state(s, c)
+    v1, s1 = SA.typed_state(SA.rotate_raw_state(s, R, c), c)
+    v0, s0 = SA.typed_state(s, c)
     rot = np.einsum("bij,bkj->bki", R, v0)
     assert np.abs(v1[:, :3] - rot[:, :3]).max() < TOL and np.array_equal(s1, s0)
     Rz = G.rz(rng.uniform(-np.pi, np.pi, 20))
-    vz, _ = G.typed_state(G.rotate_raw_state(s, Rz, c), c)
+    vz, _ = SA.typed_state(SA.rotate_raw_state(s, Rz, c), c)
     assert np.abs(vz - np.einsum("bij,bkj->bki", Rz, v0)).max() < TOL
-    av1, as1 = G.typed_action(G.rotate_raw_action(a, R))
-    av0, as0 = G.typed_action(a)
+    av1, as1 = SA.typed_action(SA.rotate_raw_action(a, R))
+    av0, as0 = SA.typed_action(a)
     assert np.abs(av1 - np.einsum("bij,bkj->bki", R, av0)).max() < TOL and np.array_equal(as1, as0)
 
 

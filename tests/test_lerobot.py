@@ -13,8 +13,9 @@ import pytest
 
 import lerobot_kit as K
 from conftest import make_official_file, ok_cli
-from savla_cli import demos as D
-from savla_cli.errors import UserError
+from savla_cli.formats import demos as D
+from savla_cli.formats.orientation import lerobot_to_bottom_up, upright
+from savla_cli.infra.errors import UserError
 from stages import import_demos
 
 SOUP = "pick up the alphabet soup and place it in the basket"
@@ -24,13 +25,13 @@ KETCHUP = "pick up the ketchup and place it in the basket"
 def test_lerobot_frames_are_rotated_180_degrees_and_turned_back_in_one_place():
     x = np.arange(2 * 3 * 4 * 3, dtype=np.uint8).reshape(2, 3, 4, 3)  # bottom-up rows, as LIBERO stores them
     lerobot = x[:, ::-1, ::-1]  # the public LeRobot LIBERO datasets: the raw render turned by 180 degrees
-    assert np.array_equal(D.lerobot_to_bottom_up(lerobot), x)
+    assert np.array_equal(lerobot_to_bottom_up(lerobot), x)
     # so a LeRobot frame is the upright image mirrored left-right, not the upright image itself
-    assert np.array_equal(D.upright(D.lerobot_to_bottom_up(lerobot)), lerobot[:, :, ::-1])
-    assert np.array_equal(D.lerobot_to_bottom_up(x, "bottom-up"), x)
-    assert np.array_equal(D.lerobot_to_bottom_up(D.upright(x), "upright"), x)
+    assert np.array_equal(upright(lerobot_to_bottom_up(lerobot)), lerobot[:, :, ::-1])
+    assert np.array_equal(lerobot_to_bottom_up(x, "bottom-up"), x)
+    assert np.array_equal(lerobot_to_bottom_up(upright(x), "upright"), x)
     with pytest.raises(UserError, match="--orientation: unknown 'flipped'"):
-        D.lerobot_to_bottom_up(x, "flipped")
+        lerobot_to_bottom_up(x, "flipped")
 
 
 def _episodes(files, interleave=False):

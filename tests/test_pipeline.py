@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ok_cli as cli
 from evalkit import TINY_HEAD_FLAGS
-from savla_cli.store import Store
+from savla_cli.infra.store import Store
 
 TINY_HEAD = [*TINY_HEAD_FLAGS, "--steps", "6", "--batch", "4"]
 

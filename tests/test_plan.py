@@ -33,7 +33,7 @@ def _cli_error(args, capsys, *, logged: bool = False) -> str:
 
 @pytest.mark.parametrize("scale", ["full", "small", "smoke"])
 def test_spatial_plan_expands_every_step(scale, capsys):
-    from savla_cli.plan import load
+    from savla_cli.plans.runner import load
 
     plan = load(SPATIAL, scale)
     text = ok_cli(["plan", str(SPATIAL), "--scale", scale, "--dry-run"], capsys)
@@ -47,7 +47,7 @@ def test_spatial_plan_expands_every_step(scale, capsys):
     assert f"--init-states {plan.knobs['screen_inits']}" in plan.step("scr-savla-s0-end").text
     order = [s.id for s in plan.steps]  # a free core takes the first step that can start: the gate's first
     assert order.index("gate-groot-s0") < order.index("groot-canon-s0") < order.index("groot-s1")
-    from savla_cli.specs import parse_indices
+    from savla_cli.infra.specs import parse_indices
 
     screen = set(parse_indices(str(plan.knobs["screen_inits"]), "x"))
     for key in ("gate_inits", "sweep_inits"):
@@ -100,7 +100,7 @@ run = "subset --demos @demos --fraction {{frac_b}}"
 
 
 def test_plan_runs_resumes_and_stops_on_a_failing_step(tmp_path, official_files, capsys):
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     data, exported = tmp_path / "data", tmp_path / "results"
     plan = _tiny_plan(tmp_path, official_files)
@@ -147,7 +147,7 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
     that has to run again brings back what it needs, and a rebuilt input reruns its consumers."""
     import shutil
 
-    from savla_cli.store import REFS, Store, recipe_id
+    from savla_cli.infra.store import REFS, Store, recipe_id
 
     data = tmp_path / "data"
     plan = _tiny_plan(tmp_path, official_files)
@@ -192,10 +192,10 @@ def test_finished_steps_need_nothing_upstream_until_they_must_run_again(tmp_path
 def test_whole_exports_finish_a_plan_in_another_store(tmp_path, official_files, capsys):
     """--export --export-whole carries a plan's evals (weights, had they been heads) with their records;
     --import-from puts them into an empty store, where the plan is complete without its demos."""
-    from savla_cli import stats
-    from savla_cli.export import is_whole
-    from savla_cli.plan import expand, load
-    from savla_cli.store import Store
+    from savla_cli.report import stats
+    from savla_cli.formats.export import is_whole
+    from savla_cli.plans.runner import expand, load
+    from savla_cli.infra.store import Store
 
     plan_file = tmp_path / "w.toml"
     files = " ".join(str(f) for f in official_files)
@@ -257,7 +257,7 @@ run = "eval --head @demos --tasks 1"
 
 def _fake_eval(store, name: str, successes: int, n: int, checkpoint=None):
     """An eval-kind artifact with given success counts (what the gate and screening read)."""
-    from savla_cli import stats
+    from savla_cli.report import stats
 
     params = {"head": name, **({"checkpoint": checkpoint} if checkpoint is not None else {})}
     records = [{"task": 0, "angle": 0.0, "seed": 0, "init": i, "success": i < successes} for i in range(n)]
@@ -269,7 +269,7 @@ def _fake_eval(store, name: str, successes: int, n: int, checkpoint=None):
 
 
 def test_checkpoint_choice_and_gate(tmp_path, store):
-    from savla_cli.plan import Runner, load
+    from savla_cli.plans.runner import Runner, load
 
     plan_file = tmp_path / "g.toml"
     plan_file.write_text("""
@@ -313,7 +313,7 @@ run = "eval --head h @ck"
 def test_plans_use_only_real_flags(path, scale):
     """Every flag of every expanded command is an option of that savla command."""
     from savla_cli.cli import typer_command
-    from savla_cli.plan import expand, load, placeholder_values
+    from savla_cli.plans.runner import expand, load, placeholder_values
 
     group = typer_command()
     plan = load(path, scale, {"eval_flags": "--max-steps 9"} if path == QUICKSTART else None)
@@ -356,7 +356,7 @@ def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
         "time.sleep(120)\n"
     )
     driver = (
-        f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
+        f"import sys; from savla_cli.plans.runner import Runner, load; from savla_cli.infra.store import Store; "
         f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), "
         f"program=[sys.executable, {str(step)!r}, {marker!r}]).run()"
     )
@@ -381,7 +381,7 @@ def test_quickstart_plan_runs_both_lanes_side_by_side():
     """The quickstart's plan: its knobs are the quickstart's flags, each head trains on the front end
     it is evaluated with, and after the demos the SAVLA lane (rr -> canon -> feats -> savla) and the
     baseline's lane (feats-raw -> groot) share no step, so two jobs run them at once."""
-    from savla_cli.plan import load
+    from savla_cli.plans.runner import load
 
     plan = load(QUICKSTART)
     assert plan.prefix == "quickstart-default"
@@ -403,7 +403,7 @@ def test_quickstart_plan_runs_both_lanes_side_by_side():
 
 
 def _eval_metrics(per_angle: dict[str, tuple[int, int]]) -> dict:
-    from savla_cli.stats import cell
+    from savla_cli.report.stats import cell
 
     k, n = sum(v[0] for v in per_angle.values()), sum(v[1] for v in per_angle.values())
     return {"success": cell(k, n), "per_angle": {a: cell(*v) for a, v in per_angle.items()}}
@@ -447,9 +447,9 @@ def test_quickstart_bad_flags_give_one_line(args, flag, tmp_path, capsys):
 def test_quickstart_summary_reads_its_plans_artifacts(tmp_path, store, capsys):
     """The quickstart's ending finds each artifact of its plan by name and kind (eval, report,
     canon) and prints the tables, the plot path, the canonicalizer's error and the verdict."""
-    from savla_cli import stats
+    from savla_cli.report import stats
     from savla_cli.cli.quickstart import print_summary
-    from savla_cli.plan import load
+    from savla_cli.plans.runner import load
 
     plan = load(QUICKSTART)
     for sid, rate in (("eval-savla", (3, 4)), ("eval-groot", (1, 4))):
@@ -500,7 +500,7 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
     import signal
     import time
 
-    from savla_cli.store import artifact_id
+    from savla_cli.infra.store import artifact_id
 
     recipe = {"stage": "eval", "format_version": 1, "params": {"x": 1}, "inputs": {}}
     aid = artifact_id("eval", 1, {"x": 1}, {})
@@ -519,7 +519,7 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
     )
     exports = tmp_path / "exports"
     driver = (
-        f"import sys; from savla_cli.plan import Runner, load; from savla_cli.store import Store; "
+        f"import sys; from savla_cli.plans.runner import Runner, load; from savla_cli.infra.store import Store; "
         f"Runner(load({str(plan)!r}), Store({str(tmp_path / 'd')!r}), export_dir=__import__('pathlib').Path("
         f"{str(exports)!r}), snapshot_every=0.005, program=[sys.executable, {str(step)!r}]).run()"
     )

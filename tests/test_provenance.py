@@ -7,8 +7,9 @@ from __future__ import annotations
 import json
 import platform
 
-from savla_cli import __version__, provenance
-from savla_cli.store import Store, artifact_id
+from savla_cli import __version__
+from savla_cli.infra import provenance
+from savla_cli.infra.store import Store, artifact_id
 
 
 def _build(store: Store, *, simulator_dependent: bool, value: int = 1):

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import ok_cli
 from evalkit import kit_in, run_cli, fake_eval
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 from stages import report
 
 
@@ -125,7 +125,7 @@ def test_screening_picks_the_best_checkpoint_later_on_ties_and_checks_the_report
 
 
 def test_mcnemar_and_the_paired_bootstrap():
-    from savla_cli import stats
+    from savla_cli.report import stats
 
     for n in (1, 3, 7, 20, 50, 260):  # the interval holds the rate, at 0 and n successes too
         for k in (0, 1, n - 1, n):

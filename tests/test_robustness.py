@@ -125,7 +125,7 @@ def test_malformed_demo_file_is_refused_in_one_line(tmp_path, capsys, malformed_
 def demo_store(tmp_path_factory):
     d = tmp_path_factory.mktemp("store")
     f = make_official_file(d / "a_demo.hdf5", demos=2, steps=4, size=16)
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import import_demos
 
     data = d / "data"
@@ -210,7 +210,7 @@ _CHILD = r"""
 import sys
 sys.path[:0] = [{root!r}, {tests!r}]
 from pathlib import Path
-from savla_cli.store import Store
+from savla_cli.infra.store import Store
 store = Store({data!r})
 kind = {kind!r}
 if kind == "import":
@@ -220,7 +220,7 @@ if kind == "import":
 else:
     import torch
     torch.set_num_threads(1)
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import fit_head
     from test_fit_head import TINY
     feats = store.get({feats!r})
@@ -261,7 +261,7 @@ def _store_is_sound(data: Path, capsys) -> None:
 
 @pytest.mark.parametrize("seed", range(3))
 def test_import_demos_killed_at_random_points_leaves_a_sound_store(tmp_path, capsys, seed):
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import import_demos
 
     src = make_official_file(tmp_path / "big_demo.hdf5", demos=4, steps=60, size=64, seed=seed)
@@ -288,7 +288,7 @@ def test_import_demos_killed_at_random_points_leaves_a_sound_store(tmp_path, cap
 
 @pytest.mark.parametrize("seed", range(2))
 def test_fit_head_killed_at_random_points_resumes_to_a_sound_artifact(tmp_path, capsys, seed):
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
     from stages import cache_features, fit_head, import_demos
     from test_fit_head import C_WS, TINY
 

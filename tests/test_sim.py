@@ -10,8 +10,8 @@ import pytest
 
 import libero.libero  # noqa: E402,F401  (a declared dependency: a missing install fails, never skips)
 
-from savla_cli.errors import UserError  # noqa: E402
-from savla_cli.geometry import rz  # noqa: E402
+from savla_cli.infra.errors import UserError  # noqa: E402
+from savla_cli.geometry.rotations import rz  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

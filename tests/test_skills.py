@@ -62,10 +62,10 @@ def test_pick_place_demos_are_unchanged(suite, task):
 
     The states and actions were recorded on an AVX2 machine (AMD EPYC); an AVX-512 machine gives
     the same actions only with numpy's BLAS kernels pinned to Haswell's, which that machine ran
-    (savla_cli/blas.py, test_blas.py; elsewhere the test skips, saying which kernels run):
+    (savla_cli/infra/blas.py, test_blas.py; elsewhere the test skips, saying which kernels run):
     unpinned, Object 0 differs at step 38 by 6e-6 and Spatial 4 from step 145 by up to 5e-3
     (docs/facts.md, "Reproduction across machines")."""
-    from savla_cli import blas
+    from savla_cli.infra import blas
 
     if blas.core() != blas.PINNED:
         pytest.skip(f"the pins hold for numpy's {blas.PINNED} BLAS kernels; this process runs {blas.core()}")

@@ -14,8 +14,8 @@ import json
 import pytest
 
 from conftest import make_official_file, plane_camera
-from savla_cli.errors import UserError
-from savla_cli.store import sha256_file
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import sha256_file
 from stages import cache_features, collect, evaluate, fit_canon, fit_head, import_demos, report, rerender, subset
 
 from evalkit import C_WS, TINY  # the tiny head config and scene origin the test stages share
@@ -58,7 +58,7 @@ def fake_head(store, kind: str = "savla", horizon: int = 4):
 @pytest.fixture(scope="module")
 def kit(tmp_path_factory):
     from evalkit import random_canon
-    from savla_cli.store import Store
+    from savla_cli.infra.store import Store
 
     root = tmp_path_factory.mktemp("stage-params")
     store = Store(root / "data")

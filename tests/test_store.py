@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from conftest import cli_result, ok_cli
-from savla_cli.errors import UserError
-from savla_cli.store import MANIFEST, Store, artifact_id
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import MANIFEST, Store, artifact_id
 
 
 def _writer(text: str, calls: list | None = None):
@@ -134,7 +134,7 @@ def test_refs_full_ids_and_prefixes_resolve_and_ambiguity_is_reported(store):
     assert store.resolve(a.id[:1]).id == arts[7].id
     # a 6-character prefix two ids share is ambiguous: two real recipes whose ids share one (a
     # birthday search over the ids' 24-bit prefixes; a copy under a crafted id is broken instead)
-    from savla_cli.store import artifact_id
+    from savla_cli.infra.store import artifact_id
 
     seen: dict[str, int] = {}
     for i in range(100, 1_000_000):
@@ -198,7 +198,7 @@ def test_resumed_build_drops_the_interrupted_attempts_temp_files(store):
 def test_a_build_resumed_on_other_kernels_lists_where_it_began(tmp_path, monkeypatch):
     """A resumable build begun under one BLAS kernel set and finished under another (a machine
     lost mid-build, or OPENBLAS_CORETYPE changed) says so: a warning, and `hosts_before`."""
-    from savla_cli import provenance
+    from savla_cli.infra import provenance
 
     said: list[str] = []
     store = Store(tmp_path, warn=said.append)
@@ -273,7 +273,7 @@ def test_a_first_form_inputs_record_is_compared_in_its_form_and_then_upgraded(tm
     """A build begun by an older savla kept one hash of each input's manifest file list; resumed,
     it is compared in that form (it cannot tell timings from results) and rewritten in the new
     form when it matches, so a later resume elsewhere compares results only."""
-    from savla_cli.store import INPUTS_SEEN, INPUTS_SEEN_VERSION, _file_list_digest, input_digest
+    from savla_cli.infra.store import INPUTS_SEEN, INPUTS_SEEN_VERSION, _file_list_digest, input_digest
 
     said: list[str] = []
     store = Store(tmp_path, warn=said.append)
@@ -303,7 +303,7 @@ def test_a_first_form_inputs_record_is_compared_in_its_form_and_then_upgraded(tm
 
 
 def test_gc_leaves_an_in_flight_restore_alone_while_it_holds_its_lock(store):
-    from savla_cli.store import RESTORING
+    from savla_cli.infra.store import RESTORING
 
     aid = "cd" * 10
     (store.root / "eval").mkdir(parents=True)
@@ -315,7 +315,7 @@ def test_gc_leaves_an_in_flight_restore_alone_while_it_holds_its_lock(store):
 
 
 def test_verify_flags_temporary_files_listed_or_not(store):
-    from savla_cli.store import is_temp_name
+    from savla_cli.infra.store import is_temp_name
 
     assert all(map(is_temp_name, [".a_demo.hdf5.tmp-12", ".resume.pt.tmp", ".loss.tmp.png", ".episodes.jsonl.tmp"]))
     assert not any(map(is_temp_name, ["a.tmp", "tmp", ".hidden", "metrics.json", ".a.tmpfile"]))

@@ -11,7 +11,7 @@ import h5py
 import pytest
 
 from conftest import make_official_file, plane_camera
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 from stages import cache_features, import_demos
 from test_features import C_WS, KW, hand_rerender
 
@@ -50,7 +50,7 @@ def test_the_import_check_sees_every_form(tmp_path):
     p = tmp_path / "m.py"
     p.write_text(
         "import os\nimport stages.rerender\nfrom stages import collect\nfrom stages.fit_canon import x\n"
-        "from . import subset\nfrom .rerender import Rerendered\nfrom savla_cli import demos\n"
+        "from . import subset\nfrom .rerender import Rerendered\nfrom savla_cli.formats import demos\n"
         "def f():\n    import stages\n"
     )
     assert [b.split(":")[0] for b in stage_imports(p)] == ["2", "3", "4", "5", "6", "9"]
@@ -162,7 +162,8 @@ def test_one_canonicalizer_check(store, demos):
 def test_frames_are_read_upright_and_written_bottom_up(store, demos):
     import numpy as np
 
-    from savla_cli import demos as D
+    from savla_cli.formats import demos as D
+    from savla_cli.formats.orientation import bottom_up, upright
 
     td = D.load_demos(store, demos)[0]
     with td.open() as f:
@@ -172,4 +173,61 @@ def test_frames_are_read_upright_and_written_bottom_up(store, demos):
             D.frames_upright(f, "demo_0", [0, 3], camera="eye_in_hand_rgb"),
             f["data/demo_0/obs/eye_in_hand_rgb"][[0, 3]][:, ::-1],
         )
-    assert np.array_equal(D.bottom_up(D.upright(stored)), stored)
+    assert np.array_equal(bottom_up(upright(stored)), stored)
+
+
+# ------------------------------------------------------------------ the layout
+
+
+ROOT = STAGES.parent
+
+
+def imports_of(path: Path, package: str) -> set[str]:
+    """The savla_cli modules `path` imports (lazy imports too), with the packages each runs first."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = package.split(".")[: len(package.split(".")) - node.level + 1]
+            names = [".".join(base + [node.module] if node.module else base)]
+        elif isinstance(node, ast.ImportFrom):
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        for n in names:
+            parts = n.split(".")
+            out |= {".".join(parts[:i]) for i in range(1, len(parts) + 1) if parts[0] == "savla_cli"}
+    return out
+
+
+def test_savla_cli_has_no_import_cycle():
+    mods = {}
+    for p in (ROOT / "savla_cli").rglob("*.py"):
+        parts = p.relative_to(ROOT).with_suffix("").parts
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    graph = {}
+    for m, p in mods.items():
+        package = m if p.name == "__init__.py" else m.rpartition(".")[0]
+        graph[m] = {t for t in imports_of(p, package) if t in mods and t != m and not m.startswith(t + ".")}
+    done, path = set(), []
+
+    def visit(m):
+        if m in path:
+            raise AssertionError(f"import cycle: {' -> '.join(path[path.index(m) :] + [m])}")
+        if m not in done:
+            path.append(m)
+            for t in sorted(graph[m]):
+                visit(t)
+            path.pop()
+            done.add(m)
+
+    for m in sorted(graph):
+        visit(m)
+
+
+def test_the_layout_is_packages_and_flat_stages():
+    loose = sorted(p.name for p in (ROOT / "savla_cli").glob("*.py") if p.name not in ("__init__.py", "__main__.py"))
+    assert not loose, f"savla_cli/ holds packages only; move {loose} into one"
+    nested = sorted(str(p.relative_to(ROOT)) for p in STAGES.rglob("*.py") if p.parent != STAGES)
+    assert not nested, f"stages/ is one module per stage (the import check sees only stages/*.py): {nested}"

@@ -1,4 +1,4 @@
-"""Thread defaults (savla_cli/threads.py): an explicit count wins, then $OMP_NUM_THREADS, then the
+"""Thread defaults (savla_cli/infra/threads.py): an explicit count wins, then $OMP_NUM_THREADS, then the
 cores the load average leaves free; llvmpipe's count follows the same rule."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from savla_cli import threads as T
+from savla_cli.infra import threads as T
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Training states without pickle (`savla_cli.trainstate`): what fit-head and fit-canon save comes
+"""Training states without pickle (`savla_cli.infra.trainstate`): what fit-head and fit-canon save comes
 back equal, and no file can make a loader run code. Security class 1 of the trust model
 (docs/trust.md): savla before trainstate resumed with `torch.load(weights_only=False)`."""
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from savla_cli import trainstate
-from savla_cli.errors import UserError
+from savla_cli.infra import trainstate
+from savla_cli.infra.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""The warp's wedge and its treatments (`savla_cli.treatments`), on a synthetic oblique camera: the
+"""The warp's wedge and its treatments (`savla_cli.policy.treatments`), on a synthetic oblique camera: the
 coverage is the warp's own, tokens are masked by it, and every fill leaves the covered pixels
 as the warp made them and fills the wedge."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import plane_camera
-from savla_cli import treatments as T
-from savla_cli.canon.geometry import warp
+from savla_cli.policy import treatments as T
+from savla_cli.canon.homography import warp
 
 SIZE = 64
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from savla_cli import ui
+from savla_cli.infra import ui
 
 
 def test_progress_logs_every_tenth_when_not_a_terminal(capsys):

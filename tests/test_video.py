@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from savla_cli.video import read_video, write_video
+from savla_cli.formats.video import read_video, write_video
 
 
 def _frames(T=7, H=15, W=21):

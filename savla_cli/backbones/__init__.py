@@ -15,7 +15,7 @@ of stages or the CLI; the store is used only to cache converted weights.
 from __future__ import annotations
 
 from savla_cli.backbones.base import KIND_NAMES, LANGUAGE, THIRD_PERSON, WRIST, Backbone, Condition, TokenLayout
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 NAMES = ("default", "eagle", "tiny")
 
@@ -25,7 +25,7 @@ def get_backbone(name: str, store=None, *, device=None, dtype=None, **kw) -> Bac
     `device` ("cpu", "cuda", "cuda:N", "auto", a torch.device; None: cpu) with weights in `dtype`
     ("float32", "bfloat16", a torch dtype; None: float32). `encode` returns CPU float32 tensors
     on any device; `kw` (what artifacts record as backbone options) never holds device or dtype."""
-    from savla_cli.device import as_device, resolve_dtype
+    from savla_cli.infra.device import as_device, resolve_dtype
 
     device = None if device is None else as_device(device)  # bad flags fail before any model is built
     dtype = None if dtype is None else resolve_dtype(dtype)

@@ -132,7 +132,7 @@ class Backbone(ABC):
         `dtype` ("float32", "bfloat16" or a torch dtype); None keeps the current one. Returns self.
         Outputs stay CPU float32. Subclasses move their networks in `_move`. Casting to bfloat16
         rounds the weights: for float32 again, build a fresh backbone."""
-        from savla_cli.device import as_device, dtype_name, resolve_dtype
+        from savla_cli.infra.device import as_device, dtype_name, resolve_dtype
 
         dev = self.device if device is None else as_device(device)
         dt = self.dtype if dtype is None else resolve_dtype(dtype)

@@ -32,7 +32,7 @@ from savla_cli.backbones.base import (
     quiet_transformers,
     to_model_input,
 )
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 WEIGHTS_STAGE = "weights"
 WEIGHTS_VERSION = 1

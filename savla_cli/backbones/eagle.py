@@ -50,7 +50,7 @@ from savla_cli.backbones.base import (
     quiet_transformers,
     to_model_input,
 )
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 CONFIG = "config.json"
 WEIGHTS = "model.safetensors"
@@ -285,7 +285,7 @@ def load_checkpoint(path, eagle_config=None) -> tuple[EagleModel, object]:
     docstring); one-line UserErrors on missing files or weights."""
     from transformers import AutoTokenizer
 
-    from savla_cli import ui
+    from savla_cli.infra import ui
 
     cfg, tok_dir, layout = resolve_config(path, eagle_config)
     files = weight_files(path)
@@ -321,7 +321,7 @@ def checkpoint_sha256(path) -> str:
     """sha256 of a checkpoint's weights: of model.safetensors, or of its shards' names and hashes."""
     import hashlib
 
-    from savla_cli.store import sha256_file
+    from savla_cli.infra.store import sha256_file
 
     files = weight_files(path)
     if len(files) == 1 and files[0].name == WEIGHTS:

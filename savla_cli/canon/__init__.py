@@ -1,11 +1,11 @@
 """The canonicalizer (Sec. IV-B/C): plane homographies, reference points, the 0.09 M scorer.
 
-Geometry and its conventions live in `geometry`; the scorer, training and inference in `scorer`.
+Geometry and its conventions live in `homography`; the scorer, training and inference in `scorer`.
 Knows nothing of the simulator, the store or the CLI (`require_canonicalizer` only reads an
 artifact's kind and folder).
 """
 
-from savla_cli.canon.geometry import (
+from savla_cli.canon.homography import (
     PlaneCamera,
     patch_centres,
     reference_points,
@@ -27,7 +27,7 @@ def is_canonicalizer(art) -> bool:
 def require_canonicalizer(art, flag: str = "--canon"):
     """`art` if it is a canonicalizer, else the one-line UserError naming `flag`: the one check of
     "is this a canonicalizer" for every command and stage that takes one."""
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     if not is_canonicalizer(art):
         why = f"a {art.kind} artifact" if art.kind != KIND else f"no {META}"

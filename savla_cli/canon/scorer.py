@@ -15,7 +15,7 @@ follows theta continuously. A too-peaked g (large harmonics) snaps theta_hat tow
 candidate; the calibrated gain undoes the remaining shrinkage of its magnitude.
 Two documented refinements, off by default (the paper's recipe): `passes` > 1 re-centres the M
 candidates on the previous estimate, and `disk` scores only the rotation-invariant plane disk.
-Geometry conventions: `savla_cli.canon.geometry`. This module knows nothing of the simulator.
+Geometry conventions: `savla_cli.canon.homography`. This module knows nothing of the simulator.
 
 Device and precision: `Canonicalizer.set_device(device, dtype)` (or `load(..., device=, dtype=)`,
 `train(..., device=, dtype=)`) puts the scorer on `device`; its weights stay float32 and a
@@ -35,9 +35,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from savla_cli import trainstate
-from savla_cli.canon.geometry import PlaneCamera, max_disk_radius, plane_disk_mask, warp, warp_torch
-from savla_cli.threads import one_thread
+from savla_cli.infra import trainstate
+from savla_cli.canon.homography import PlaneCamera, max_disk_radius, plane_disk_mask, warp, warp_torch
+from savla_cli.infra.threads import one_thread
 
 
 @dataclass
@@ -151,7 +151,7 @@ class Canonicalizer(nn.Module):
         """Move the scorer to `device` ("cpu", "cuda", "cuda:N", "auto", a torch.device) and score
         in `dtype` ("float32", "bfloat16": autocast, weights stay float32); None keeps the current
         one. Returns self."""
-        from savla_cli.device import as_device, resolve_dtype
+        from savla_cli.infra.device import as_device, resolve_dtype
 
         if device is not None:
             self.to(as_device(device))
@@ -195,7 +195,7 @@ class Canonicalizer(nn.Module):
     def scores(self, x: torch.Tensor, H: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Scores (B, K) of the candidate views warp(x, H[:, k]) on the s x s grid; x (B, 3, H, W) at
         source resolution, H (B, K, 3, 3) grid -> source pixels, mask (B, 1, s, s) or None."""
-        from savla_cli.device import autocast
+        from savla_cli.infra.device import autocast
 
         B, K = H.shape[:2]
         s = self.config.image_size
@@ -356,7 +356,7 @@ def train(
     there (a temporary name, then a rename); when the file exists, training continues from it, and
     the resumed run's weights and losses are the uninterrupted run's. Returns the loss per step."""
     cfg = model.config
-    from savla_cli.device import as_device
+    from savla_cli.infra.device import as_device
 
     dev = model.device if device is None else as_device(device)
     if reinit:

@@ -15,8 +15,8 @@ try:  # typer >= 0.20 vendors its own click; its exceptions are not click's
 except ImportError:  # pragma: no cover - older typer
     from click import exceptions as click_exc
 from savla_cli.cli.app import app, err
-from savla_cli.errors import UserError
-from savla_cli.threads import start_load
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.threads import start_load
 
 # Command modules in the order `savla --help` lists them: the pipeline, then the store.
 COMMAND_MODULES = (
@@ -36,7 +36,7 @@ for _m in COMMAND_MODULES:
 
 
 def main(argv: list[str] | None = None) -> None:
-    start_load()  # before any work of ours enters the load average (savla_cli.threads)
+    start_load()  # before any work of ours enters the load average (savla_cli.infra.threads)
     command = typer_command()
     try:
         rc = command.main(args=argv, prog_name="savla", standalone_mode=False)

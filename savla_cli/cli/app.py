@@ -13,9 +13,9 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 
-from savla_cli import ui
-from savla_cli.errors import UserError
-from savla_cli.store import Artifact, Store
+from savla_cli.infra import ui
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import Artifact, Store
 
 app = typer.Typer(
     name="savla",

@@ -145,10 +145,10 @@ def fit_canon(
     check_float(rendered_frac, "--rendered-frac", 0, 1, lo_open=True, hint="a fraction of every batch")
     check_threads(threads)
     check_device_dtype(device, dtype)
-    from savla_cli.threads import set_threads
+    from savla_cli.infra.threads import set_threads
 
     set_threads(threads)
-    from savla_cli import ui
+    from savla_cli.infra import ui
     from savla_cli.canon.scorer import CanonConfig
     from stages import fit_canon as stage
 

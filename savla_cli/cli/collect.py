@@ -19,7 +19,7 @@ from savla_cli.cli.app import (
     out,
     report,
 )
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 MAX_IMAGE_SIZE = 1024  # renders are stored uncompressed: 1024 px is ~3 MB per camera and frame
 MAX_DEMOS_PER_TASK = 10_000
@@ -28,7 +28,7 @@ MAX_DEMOS_PER_TASK = 10_000
 def suite_tasks(spec: str, suite: str) -> list[int]:
     """Task indices of `spec` checked against the suite's size (which also checks the suite)."""
     from savla_cli.sim.env import num_tasks
-    from savla_cli.specs import parse_indices
+    from savla_cli.infra.specs import parse_indices
 
     n = num_tasks(suite)
     try:
@@ -43,7 +43,7 @@ def suite_list(spec: str) -> list[str]:
     """Suites of `--suite`: names, indices into SUITES or ranges of them, comma separated
     (`libero_goal,libero_10`, `2-3`), or `all`; in SUITES order, each once."""
     from savla_cli.sim.env import SUITES
-    from savla_cli.specs import parse_indices
+    from savla_cli.infra.specs import parse_indices
 
     out: set[str] = set()
     for part in (p.strip() for p in spec.split(",")):
@@ -154,7 +154,7 @@ def rerender(
     force: Force = False,
 ) -> None:
     """Re-render every frame's third-person image from orbited cameras, state and actions rotated to match."""
-    from savla_cli.specs import parse_rotations
+    from savla_cli.infra.specs import parse_rotations
     from stages import rerender as stage
 
     check_float(random_deg, "--random-deg", 0, 180, lo_open=True, hint="degrees")

@@ -12,7 +12,7 @@ from savla_cli.cli.features import DEVICE_HELP, DTYPE_HELP, check_device_dtype
 
 
 def print_eval_table(metrics: dict, title: str) -> None:
-    from savla_cli.stats import pct
+    from savla_cli.report.stats import pct
 
     t = Table(title=title, title_justify="left")
     for c in ("angle (deg)", "success % [Wilson 95 %] (n)"):
@@ -204,7 +204,7 @@ def evaluate(
     """Run closed-loop LIBERO episodes of a trained head under virtual scene rotations."""
     from savla_cli.canon import require_canonicalizer
     from savla_cli.sim.env import num_tasks
-    from savla_cli.specs import parse_indices, parse_rotations
+    from savla_cli.infra.specs import parse_indices, parse_rotations
     from stages import evaluate as stage
 
     check_device_dtype(device, dtype)  # before any artifact is read

@@ -21,9 +21,9 @@ from savla_cli.cli.app import (
     out,
     report,
 )
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
-# savla_cli.device's DEVICE_HELP and DTYPE_HELP, copied (a test checks): importing it here would
+# savla_cli.infra.device's DEVICE_HELP and DTYPE_HELP, copied (a test checks): importing it here would
 # import torch for every `savla --help`. Shared by the CLI of every stage that runs a network.
 DEVICE_HELP = "cpu, cuda or cuda:<index>"
 DTYPE_HELP = "float32 (default) or bfloat16 (GPUs; breaks the SAVLA head's 1e-4 float32 equivariance bound)"
@@ -31,8 +31,8 @@ DTYPE_HELP = "float32 (default) or bfloat16 (GPUs; breaks the SAVLA head's 1e-4 
 
 def check_device_dtype(device: str | None, dtype: str | None, *, default_device: str = "cpu") -> None:
     """--device and --dtype, checked before any artifact is read: an unknown name, or a CUDA device
-    this machine lacks, is the one-line error naming the flag (`savla_cli.device`)."""
-    from savla_cli.device import resolve_device, resolve_dtype
+    this machine lacks, is the one-line error naming the flag (`savla_cli.infra.device`)."""
+    from savla_cli.infra.device import resolve_device, resolve_dtype
 
     resolve_device(device, default=default_device)
     resolve_dtype(dtype)

@@ -31,7 +31,7 @@ PRESETS["cpu-fair"] = {**PRESETS["cpu"], "match_scope": "trunk"}
 
 
 def _int_list(spec: str | None, flag: str) -> list[int]:
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
 
     if not spec:
         return []
@@ -249,7 +249,7 @@ def fit_head(
     force: Force = False,
 ) -> None:
     """Train an action head by flow matching on cached features (resumable, seeded)."""
-    from savla_cli.errors import UserError
+    from savla_cli.infra.errors import UserError
     from stages import fit_head as stage
 
     if preset not in PRESETS:
@@ -341,12 +341,12 @@ def print_param_counts(overrides: dict, feats, store, match_budget) -> None:
     paper's config and at this run's (match_budget: False, True / "total" or "trunk")."""
     from dataclasses import asdict
 
-    from savla_cli.heads_io import config_from_dict
+    from savla_cli.policy.heads_io import config_from_dict
     from savla_cli.models import HEADS, HeadConfig, budget_matched, param_split
 
     cond_dim = 384  # the default backbone's D0 (DINOv2 ViT-S / MiniLM)
     if feats is not None:
-        from savla_cli.features import FeatureReader
+        from savla_cli.formats.features import FeatureReader
 
         cond_dim = FeatureReader(feats.path).dim
     this = config_from_dict({**asdict(HeadConfig()), **overrides, "cond_dim": cond_dim})

@@ -109,9 +109,9 @@ def plan_cmd(
     """Run a whole experiment from a plan file: every stage command, only what is missing, then the report."""
     import shlex
 
-    from savla_cli import ui
-    from savla_cli.errors import UserError
-    from savla_cli.plan import Runner, load, placeholder_values
+    from savla_cli.infra import ui
+    from savla_cli.infra.errors import UserError
+    from savla_cli.plans.runner import Runner, load, placeholder_values
 
     overrides = {}
     for item in set_ or []:
@@ -121,7 +121,7 @@ def plan_cmd(
         overrides[key.strip()] = value.strip()
     plan = load(plan_file, scale, overrides)
     if dry_run:
-        from savla_cli.plan import expand
+        from savla_cli.plans.runner import expand
 
         values = placeholder_values(plan)
         out.print(

@@ -81,11 +81,11 @@ def quickstart(
     data_dir: DataDir = None,
 ) -> None:
     """Run the whole pipeline end to end on one LIBERO task and print the SAVLA vs. baseline table."""
-    from savla_cli import ui
+    from savla_cli.infra import ui
     from savla_cli.cli.head import PRESETS
-    from savla_cli.errors import UserError
-    from savla_cli.plan import Runner, load
-    from savla_cli.specs import parse_indices, parse_rotations
+    from savla_cli.infra.errors import UserError
+    from savla_cli.plans.runner import Runner, load
+    from savla_cli.infra.specs import parse_indices, parse_rotations
 
     if preset not in PRESETS:
         raise UserError(f"--preset: '{preset}' must be one of {', '.join(PRESETS)}")
@@ -173,7 +173,7 @@ def canon_summary(m: dict) -> str:
 def verdict(metrics: dict[str, dict], rotations: str) -> str:
     """One line for a newcomer: each method's success over all angles with its Wilson interval and
     sample size, and whether the intervals separate SAVLA from the baseline on raw views."""
-    from savla_cli.stats import pct
+    from savla_cli.report.stats import pct
 
     parts = []
     for sid, _, name in EVALS:

@@ -10,12 +10,12 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from savla_cli import provenance
+from savla_cli.infra import provenance
 from savla_cli.cli.app import STORE, DataDir, app, get_store, out, warn
 from savla_cli.cli.store_view import describe
-from savla_cli.errors import UserError
-from savla_cli.export import WHOLE_MAX_BYTES
-from savla_cli.store import MIN_PREFIX
+from savla_cli.infra.errors import UserError
+from savla_cli.formats.export import WHOLE_MAX_BYTES
+from savla_cli.infra.store import MIN_PREFIX
 
 Ref = Annotated[
     str, typer.Argument(help="Artifact: a name, a full id or an unambiguous id prefix.", show_default=False)
@@ -122,7 +122,7 @@ def verify(
 def _problems(store, art) -> list[str]:
     problems = store.verify(art)
     if art.kind == "eval":  # a stage's own consistency check, cheap: one pass over its episodes
-        from stages.evaluate import episode_problems
+        from savla_cli.rollout.records import episode_problems
 
         problems += episode_problems(art)
     return problems
@@ -242,7 +242,7 @@ def export_cmd(
     markdown, CSV and PNG files of at most 4 MiB (episodes, curves, reports). Weights and HDF5 stay
     in the store unless --whole is given. 'savla compare' checks a rebuilt store against such a
     folder."""
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     if not refs and not in_flight:
         raise UserError("REF: name at least one artifact to export, or give --in-flight")
@@ -297,7 +297,7 @@ def import_cmd(
     a head was trained on) need not be in the store: eval runs a head without them. A folder's
     in-flight snapshots ('savla export --in-flight') are put back as unfinished builds, checked the
     same way, where the store has neither the artifact nor a build of its own."""
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     store = get_store(data_dir)
     whole, skipped, snaps = [], [], []
@@ -354,7 +354,7 @@ def compare_cmd(
     where the export holds a manifest, every file's sha256. Exit 1 if any differs; an id the store
     does not hold is listed as missing. Where the two manifests name another CPU, SIMD target or
     BLAS kernel set, a line says so (not itself a difference)."""
-    from savla_cli import export as ex
+    from savla_cli.formats import export as ex
 
     store = get_store(data_dir)
     results = [ex.compare(store, f, rtol=rtol) for f in ex.export_folders(exports)]

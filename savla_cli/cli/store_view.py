@@ -1,13 +1,13 @@
 """How the CLI shows store artifacts: the rows of `savla ls`, human-readable sizes and ages.
 
-Presentation only; the store itself (`savla_cli.store`) knows nothing of it.
+Presentation only; the store itself (`savla_cli.infra.store`) knows nothing of it.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 
-from savla_cli.store import Artifact, Store
+from savla_cli.infra.store import Artifact, Store
 
 
 def human_size(n: float) -> str:

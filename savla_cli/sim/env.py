@@ -10,7 +10,7 @@ Conventions, stated once for the whole simulator layer:
   the orientation being that of `robot0_eef_quat` (as in LIBERO's `ee_ori` and the usual eval).
 Images are rendered only when asked for, through the env's own renderer (never a second GL
 context), with multisampling and planar reflections off, on as many llvmpipe threads as the
-load leaves cores free (`savla_cli.threads.set_render_threads`; LP_NUM_THREADS when set).
+load leaves cores free (`savla_cli.infra.threads.set_render_threads`; LP_NUM_THREADS when set).
 """
 
 from __future__ import annotations
@@ -27,10 +27,11 @@ from functools import cache
 
 import numpy as np
 
-from savla_cli.demos import upright
-from savla_cli.errors import UserError
-from savla_cli.geometry import quat_xyzw_to_axis_angle
-from savla_cli.threads import set_render_threads
+from savla_cli.formats.demos import suite_from_bddl
+from savla_cli.formats.orientation import upright
+from savla_cli.infra.errors import UserError
+from savla_cli.geometry.rotations import quat_xyzw_to_axis_angle
+from savla_cli.infra.threads import set_render_threads
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 CAMERAS = ("agentview", "robot0_eye_in_hand")  # third-person, wrist
@@ -92,6 +93,29 @@ def task_index_of(suite: str | None, bddl_file_name: str) -> int | None:
     except ImportError:
         return None
     return None
+
+
+def libero_task(task, hint: str = "") -> tuple[str, int]:
+    """(suite, task index in LIBERO's standard order) of the simulator scene of a task of a
+    demos artifact (`savla_cli.formats.demos.TaskDemos`): its index entry's, or looked up by BDDL file
+    name (`task_index_of`) where the entry lacks it (imported files may only name their BDDL file).
+    A one-line UserError (with `hint` appended) when the suite is not one savla simulates or the
+    file is no task of it."""
+    more = f"; {hint}" if hint else ""
+    suite = task.suite or suite_from_bddl(task.bddl_file_name)
+    if suite not in SUITES:
+        raise UserError(
+            f"{task.file.name}: cannot tell its LIBERO suite from '{task.bddl_file_name}' "
+            f"(savla simulates {', '.join(SUITES)}){more}"
+        )
+    if task.task_index is not None:
+        return suite, int(task.task_index)
+    i = task_index_of(suite, task.bddl_file_name)
+    if i is None:
+        raise UserError(
+            f"{task.file.name}: BDDL file '{os.path.basename(task.bddl_file_name)}' is not a task of {suite}{more}"
+        )
+    return suite, i
 
 
 def tasks_with_language(language: str, suites=SUITES) -> list[tuple[str, int]]:

@@ -15,7 +15,8 @@ import math
 
 import numpy as np
 
-from savla_cli.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rotate_raw_action, rotate_raw_state, rz
+from savla_cli.geometry.rotations import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rz
+from savla_cli.geometry.state_action import rotate_raw_action, rotate_raw_state
 from savla_cli.sim.env import AGENTVIEW, CameraGeometry, LiberoEnv, Observation
 
 

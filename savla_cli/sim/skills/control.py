@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from savla_cli.geometry import matrix_to_axis_angle, quat_xyzw_to_matrix
+from savla_cli.geometry.rotations import matrix_to_axis_angle, quat_xyzw_to_matrix
 from savla_cli.sim.env import LiberoEnv
 
 POS_GAIN = 25.0  # action units per metre of error (1.0 = the controller's 5 cm per-step scale)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.geometry import axis_angle_to_matrix
+from savla_cli.geometry.rotations import axis_angle_to_matrix
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
 from savla_cli.sim.skills.scene import Body

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from savla_cli.geometry import rz
+from savla_cli.geometry.rotations import rz
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
 from savla_cli.sim.skills.pick_place import grasp

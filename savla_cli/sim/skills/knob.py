@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from savla_cli.geometry import axis_angle_to_matrix, rz
+from savla_cli.geometry.rotations import axis_angle_to_matrix, rz
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
 from savla_cli.sim.skills.scene import finger_geoms, subtree_geoms, touching

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.geometry import rz
+from savla_cli.geometry.rotations import rz
 from savla_cli.sim.env import LiberoEnv
 from savla_cli.sim.skills.control import GRIP_CLOSE, GRIP_OPEN, Controller, Outcome
 from savla_cli.sim.skills.scene import Body, finger_geoms, scene_bodies, touching

@@ -15,7 +15,7 @@ action chunk in that same rotated frame:
 canon_mode: learned (the fitted canonicalizer), none (theta_hat = 0, no warp: "w/o
 canonicalization"), oracle-angle (the true angle, image still warped), oracle-view (the true
 angle and the true canonical render; the simulator must render the unrotated camera).
-The theta_hat + warp step is `savla_cli.frontend`, shared with cache-features' consistent recipe.
+The theta_hat + warp step is `savla_cli.policy.frontend`, shared with cache-features' consistent recipe.
 This module assembles parts; it knows nothing of the store layout or of the simulator.
 
 Device and precision (`Policy(..., device=, dtype=)`): the head, the backbone and the
@@ -36,14 +36,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from savla_cli import frontend
+from savla_cli.policy import frontend
 from savla_cli.backbones.base import THIRD_PERSON, Backbone
-from savla_cli.canon.geometry import PlaneCamera, reference_points, rotate_reference_points
-from savla_cli.device import autocast
-from savla_cli.frontend import CANON_MODES
-from savla_cli.geometry import rotate_raw_action, rotate_raw_state, rz, typed_state, untyped_action
-from savla_cli.normalize import Normalizer
-from savla_cli.timing import untimed
+from savla_cli.canon.homography import PlaneCamera, reference_points, rotate_reference_points
+from savla_cli.infra.device import autocast
+from savla_cli.policy.frontend import CANON_MODES
+from savla_cli.geometry.rotations import rz
+from savla_cli.geometry.state_action import rotate_raw_action, rotate_raw_state, typed_state, untyped_action
+from savla_cli.policy.normalize import Normalizer
+from savla_cli.infra.timing import untimed
 
 
 def condition_vectors(n_tokens: int, tp_index: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -90,7 +91,7 @@ class Policy:
         parts already are: nothing is moved); dtype: "float32" (None: the default) or "bfloat16"
         (module docstring: it breaks the float32 equivariance bound). The head, backbone and
         canonicalizer are moved in place."""
-        from savla_cli.device import as_device, resolve_dtype
+        from savla_cli.infra.device import as_device, resolve_dtype
 
         if canon_mode not in CANON_MODES:
             raise ValueError(f"canon_mode must be one of {CANON_MODES}")
@@ -136,7 +137,7 @@ class Policy:
         timer=None,
     ) -> tuple[np.ndarray, dict]:
         """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
-        chunk (T_p, 7) in the rotated frame and {theta_hat}. timer: a `savla_cli.timing.PhaseTimer`
+        chunk (T_p, 7) in the rotated frame and {theta_hat}. timer: a `savla_cli.infra.timing.PhaseTimer`
         to be told the phases "canonicalizer" (theta_hat and the warp), "backbone" and "head"
         (frames, normalization and the head's sampling)."""
         phase = timer or untimed

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from savla_cli.geometry import rz
+from savla_cli.geometry.rotations import rz
 
 _EPS_W = 1e-9  # homogeneous w below this: the sampled point is behind the camera (masked out)
 

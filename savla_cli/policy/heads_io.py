@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from savla_cli.models import HEADS, HeadConfig
-from savla_cli.normalize import Normalizer
+from savla_cli.policy.normalize import Normalizer
 
 META = "head.json"
 WEIGHTS = "head.safetensors"

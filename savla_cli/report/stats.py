@@ -10,7 +10,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable
 
-from savla_cli.specs import angle_key
+from savla_cli.infra.specs import angle_key
 
 EPISODE_FIELDS = ("task", "angle", "seed", "init")  # what identifies an episode within one method
 

@@ -1,5 +1,5 @@
 """Reader of LeRobot datasets of LIBERO demonstrations (formats v2.0, v2.1 and v3.0), for
-`import-demos`, which converts them into LIBERO's HDF5 layout (savla_cli/demos.py).
+`import-demos`, which converts them into LIBERO's HDF5 layout (savla_cli/formats/demos.py).
 
     v2.x  meta/info.json, meta/episodes.jsonl, meta/tasks.jsonl,
           data/chunk-000/episode_000000.parquet (one episode a file),
@@ -12,7 +12,7 @@
 The paths come from info.json's `data_path` / `video_path` templates. Cameras are `video` features
 (or `image` features, PNG bytes in the parquet); the 8-D state is [eef pos, eef axis-angle,
 2 gripper joints] and the 7-D action LIBERO's own command (docs/facts.md, "LeRobot LIBERO
-datasets"). Frames come out as stored; `demos.lerobot_to_bottom_up` orients them. Every problem
+datasets"). Frames come out as stored; `orientation.lerobot_to_bottom_up` orients them. Every problem
 with the folder is a one-line UserError naming the file. This module writes nothing.
 """
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 INFO = "meta/info.json"
 VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -354,7 +354,7 @@ class EpisodeReader:
     def _camera(self, e: Episode, key: str, rows) -> np.ndarray:
         if self.ds.features[key]["dtype"] == "image":
             return _images(rows, key, e.data_file)
-        from savla_cli.video import read_video
+        from savla_cli.formats.video import read_video
 
         path, t0, t1 = e.videos[key]
         half = 0.5 / self.ds.fps  # a frame belongs to the span its timestamp falls in, to half a frame
@@ -381,7 +381,7 @@ class EpisodeReader:
 
 def libero_obs(arrays: dict[str, np.ndarray], orientation: str) -> dict[str, np.ndarray]:
     """An episode's `read` arrays as LIBERO's obs datasets (images bottom-up, as its files store them)."""
-    from savla_cli.demos import lerobot_to_bottom_up
+    from savla_cli.formats.orientation import lerobot_to_bottom_up
 
     s = arrays["state"]
     obs = {

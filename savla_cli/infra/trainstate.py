@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 FORMAT = "savla-trainstate-1"
 _TENSOR, _TUPLE, _ITEMS = "$tensor", "$tuple", "$items"  # tags of the JSON tree

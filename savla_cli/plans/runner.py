@@ -22,7 +22,7 @@ the runner records each finished step (its expanded command and the artifact id 
 in `<store>/plans/<plan>-<scale>/state.json`, so a rerun skips those steps without starting a
 process. Each step's output goes to `<store>/plans/<plan>-<scale>/logs/<id>.log`; with
 `--export DIR` each finished step's small results are also copied to `DIR/<artifact name>`
-(`savla_cli.export`), to commit; `--export-whole` exports heads, canonicalizers, evals and
+(`savla_cli.formats.export`), to commit; `--export-whole` exports heads, canonicalizers, evals and
 reports whole (weights included), and `--import-from DIR` puts such exports and their records back
 into a store on another machine. A step that finished before (its record matches and its artifact is
 there) needs nothing upstream: its dependencies are not run unless it has to run again, so a plan
@@ -30,7 +30,7 @@ whose heads were imported finishes its evals without rebuilding the demos and fe
 from. A record only counts while the artifacts of the run steps it names that did run are the very
 inputs its artifact was made from (a head rebuilt under the same name reruns its evals). With `--jobs N`
 up to N independent steps run at once, each with `OMP_NUM_THREADS = max(1, free // N)`, free being
-the cores the load average leaves free, less one, when the plan starts (`savla_cli.threads.default_threads`,
+the cores the load average leaves free, less one, when the plan starts (`savla_cli.infra.threads.default_threads`,
 or $OMP_NUM_THREADS): two one-thread processes share two cores, and a two-thread torch process
 beside another busy one runs many times slower. Read once at the start, as the plan's own steps
 would count in the load average later.
@@ -51,9 +51,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from savla_cli.errors import UserError
-from savla_cli.store import PLANS, Artifact, Store, write_json_atomic
-from savla_cli.threads import default_threads
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import PLANS, Artifact, Store, write_json_atomic
+from savla_cli.infra.threads import default_threads
 
 STEP_ID = re.compile(r"^[a-z0-9][a-z0-9-]*$")
 REF = re.compile(r"@([a-z0-9][a-z0-9-]*)")
@@ -236,7 +236,7 @@ class Runner:
         """Put the whole exports in `folder` (a plan's --export --export-whole folder) of this plan's
         run steps into the store, and their records from its plan_state.json into the plan's
         state; returns the step ids imported. A name the store gives another artifact is kept."""
-        from savla_cli import export as ex
+        from savla_cli.formats import export as ex
 
         if not folder.is_dir():
             raise UserError(f"--import-from: {folder} is not a folder; give a plan's --export folder")
@@ -286,7 +286,7 @@ class Runner:
     def snapshot(self, why: str) -> None:
         """Snapshot the store's unfinished trainings and evals into the export folder's in-flight/
         (`savla export --in-flight`); a failure is logged, never raised."""
-        from savla_cli.export import snapshot_in_flight
+        from savla_cli.formats.export import snapshot_in_flight
 
         self._snapped = time.time()
         try:
@@ -353,7 +353,7 @@ class Runner:
     def _export(self, art, name: str) -> None:
         """Copy a finished step's small results and the plan's state out of the store; a failure is
         logged, not raised: hours of computing must not stop over a copy that the next run redoes."""
-        from savla_cli.export import export, whole_refusal
+        from savla_cli.formats.export import export, whole_refusal
 
         whole = self.export_whole and not whole_refusal(art)
         try:

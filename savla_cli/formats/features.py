@@ -229,7 +229,7 @@ class FeatureReader:
         s = self.tasks["camera"][task]
         if not s:
             return None
-        from savla_cli.canon.geometry import PlaneCamera
+        from savla_cli.canon.homography import PlaneCamera
 
         return PlaneCamera.from_dict(json.loads(s))
 
@@ -280,7 +280,8 @@ class FeatureReader:
         of the episode from this step, rotated by R_z(theta) like the row; past the episode end
         the last action is repeated and action_mask (B, H) is False.
         """
-        from savla_cli.geometry import rotate_raw_action, rz, typed_action
+        from savla_cli.geometry.rotations import rz
+        from savla_cli.geometry.state_action import rotate_raw_action, typed_action
 
         rows = np.asarray(rows, np.int64)
         tok, fmask = self.frame_tokens(rows)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.canon.geometry import PlaneCamera, warp
+from savla_cli.canon.homography import PlaneCamera, warp
 
 # learned: the fitted canonicalizer; none: theta_hat = 0, no warp; oracle-angle: the true angle,
 # image warped; oracle-view: the true angle, image NOT warped (it already is the canonical render)

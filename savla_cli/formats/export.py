@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from savla_cli import provenance
-from savla_cli.errors import UserError
-from savla_cli.store import (
+from savla_cli.infra import provenance
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import (
     ID_LEN,
     MANIFEST,
     METRICS,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 MAX_ANGLES = 361  # one per degree over [-180, 180]
 MAX_RANGE = 10_000  # indices one range of an index spec may span

@@ -15,7 +15,7 @@ An id is a hash of the stage name, its format version, the canonical JSON of its
 and the ids of its input artifacts, so equal work gets an equal id and a rerun is a cache hit;
 for the stages whose output depends on the simulator also of the simulator's package versions
 (`simulator_dependent`). Every manifest records the software it was made with
-(`savla_cli.provenance`).
+(`savla_cli.infra.provenance`).
 A build writes into `.tmp-<id>` and is renamed into place only when complete: nothing that
 has a manifest in `<stage>/<id>/` is ever half-written; temporary files a stage leaves in its
 folder (`.<name>.tmp-<pid>` and the like, `is_temp_name`) are dropped before the manifest is made.
@@ -41,8 +41,9 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Callable, Iterator
 
-from savla_cli import __version__, provenance
-from savla_cli.errors import UserError
+from savla_cli import __version__
+from savla_cli.infra import provenance
+from savla_cli.infra.errors import UserError
 
 ID_LEN = 20  # hex characters of sha256 kept in an id (80 bits)
 MIN_PREFIX = 6  # hex characters an id prefix needs (a name always resolves first)
@@ -50,7 +51,7 @@ MANIFEST = "manifest.json"
 METRICS = "metrics.json"
 REFS = "refs"
 PROVENANCE = "provenance"
-PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plan`)
+PLANS = "plans"  # the plan runner's state and logs (`savla_cli.plans.runner`)
 HOSTS = ".hosts.jsonl"  # in a resumable build's temporary folder: the host of each attempt
 INPUTS_SEEN = ".inputs.json"  # ... and the digests of its inputs when it began (`input_digest`)
 RECIPE = "recipe.json"  # ... and what its id hashes (`recipe_id`): an in-flight snapshot carries it
@@ -215,7 +216,7 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 def artifact_id(stage: str, version: int, params: dict, inputs: dict[str, str], simulator: dict | None = None) -> str:
     """The id of the artifact that `stage` at format `version` makes from these params and inputs,
     and, for a stage whose output depends on the simulator, from the simulator's versions
-    (`savla_cli.provenance.simulator_versions`; left out of the payload when None, so the ids of
+    (`savla_cli.infra.provenance.simulator_versions`; left out of the payload when None, so the ids of
     other stages are what they always were)."""
     body = {"stage": stage, "version": version, "params": params, "inputs": inputs}
     if simulator is not None:

@@ -18,10 +18,10 @@ import re
 
 import torch
 
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
 
 DEVICES = ("cpu", "cuda", "cuda:<index>", "auto")
-DEVICE_HELP = "cpu, cuda or cuda:<index>"  # stages/fit_head.py's wording; "auto" is accepted too
+DEVICE_HELP = "cpu, cuda or cuda:<index>"  # savla_cli/train/config.py's wording; "auto" is accepted too
 DTYPES = ("float32", "bfloat16")
 DTYPE_HELP = "float32 (default) or bfloat16 (GPUs; breaks the SAVLA head's 1e-4 float32 equivariance bound)"
 _TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -29,7 +29,7 @@ _TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 def resolve_device(spec: str | torch.device | None, flag: str = "--device", *, default: str = "cpu") -> torch.device:
     """The torch device named by `spec`: "cpu", "cuda", "cuda:N", "auto" (cuda if torch can use
-    one, else cpu); None means `default` ("cpu"; stages/fit_head.py's own resolver treated None as
+    one, else cpu); None means `default` ("cpu"; savla_cli/train/config.py's resolver treated None as
     "auto": pass default="auto" for that). An unknown name or a CUDA device this machine lacks
     raises a one-line UserError naming `flag`."""
     if isinstance(spec, torch.device):

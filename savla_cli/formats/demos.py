@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from savla_cli.errors import UserError
+from savla_cli.infra.errors import UserError
+from savla_cli.formats.orientation import upright
 
 INDEX = "index.json"
 KIND = "demos"
@@ -58,9 +59,6 @@ OPTIONAL_DEMO_KEYS: dict[str, tuple[tuple | None, str]] = {
 DATA_ATTRS = ("problem_info", "bddl_file_name")
 # What a file converted from a LeRobot dataset may lack (module docstring): keys under data/demo_<i>/.
 SIM_ONLY = ("states", "obs/joint_states")
-# How a LeRobot dataset's frames are oriented (docs/facts.md, "LeRobot LIBERO datasets"); the first is
-# the convention of the public LIBERO datasets, the others are for datasets converted otherwise.
-LEROBOT_ORIENTATIONS = ("rotated-180", "bottom-up", "upright")
 
 
 def _h5py():
@@ -72,32 +70,6 @@ def _h5py():
 def open_h5(path: Path | str, mode: str = "r"):
     """An `h5py.File` (h5py imported lazily); use as a context manager."""
     return _h5py().File(path, mode)
-
-
-def upright(frames: np.ndarray) -> np.ndarray:
-    """Upright image(s) (row 0 = top) from bottom-up rows, the order of LIBERO's HDF5 files and of
-    raw MuJoCo renders: (..., H, W, 3) with the rows flipped (a view). The one reader-side flip."""
-    return frames[..., ::-1, :, :]
-
-
-def bottom_up(frames: np.ndarray) -> np.ndarray:
-    """Upright image(s) (..., H, W, 3) in the bottom-up row order LIBERO stores (a view): the one
-    writer-side flip, for files in the LIBERO layout (`collect`, `rerender`)."""
-    return frames[..., ::-1, :, :]
-
-
-def lerobot_to_bottom_up(frames: np.ndarray, orientation: str = "rotated-180") -> np.ndarray:
-    """LeRobot dataset frames (..., H, W, 3) in the bottom-up row order LIBERO's files store (a
-    view): the one place a LeRobot frame's orientation is handled. The public LeRobot LIBERO
-    datasets store each frame rotated 180 degrees from the raw render (rows and columns reversed),
-    so their frames are upright but mirrored left-right (docs/facts.md, "LeRobot LIBERO datasets")."""
-    if orientation == "rotated-180":
-        return frames[..., ::-1, ::-1, :]
-    if orientation == "bottom-up":
-        return frames
-    if orientation == "upright":
-        return bottom_up(frames)
-    raise UserError(f"--orientation: unknown '{orientation}'; choose one of {', '.join(LEROBOT_ORIENTATIONS)}")
 
 
 def frames_upright(f, demo: str, index, camera: str = "agentview_rgb") -> np.ndarray:
@@ -399,7 +371,7 @@ def task_entry(
 
 def write_demos_index(folder: Path, tasks: list[dict], parent: str | None = None) -> None:
     """Write the index.json that makes `folder` a demos artifact."""
-    from savla_cli.store import write_json_atomic
+    from savla_cli.infra.store import write_json_atomic
 
     write_json_atomic(Path(folder) / INDEX, {"kind": KIND, "parent": parent, "tasks": tasks})
 
@@ -429,29 +401,6 @@ class TaskDemos:
     def open(self):
         """The task file, opened read-only with h5py (a context manager)."""
         return _h5py().File(self.file, "r")
-
-    def libero_task(self, hint: str = "") -> tuple[str, int]:
-        """(suite, task index in LIBERO's standard order) of this task's simulator scene: the index
-        entry's, or looked up by BDDL file name (`savla_cli.sim.env.task_index_of`) where the entry
-        lacks it (imported files may only name their BDDL file). A one-line UserError (with `hint`
-        appended) when the suite is not one savla simulates or the file is no task of it."""
-        from savla_cli.sim.env import SUITES, task_index_of
-
-        more = f"; {hint}" if hint else ""
-        suite = self.suite or suite_from_bddl(self.bddl_file_name)
-        if suite not in SUITES:
-            raise UserError(
-                f"{self.file.name}: cannot tell its LIBERO suite from '{self.bddl_file_name}' "
-                f"(savla simulates {', '.join(SUITES)}){more}"
-            )
-        if self.task_index is not None:
-            return suite, int(self.task_index)
-        i = task_index_of(suite, self.bddl_file_name)
-        if i is None:
-            raise UserError(
-                f"{self.file.name}: BDDL file '{os.path.basename(self.bddl_file_name)}' is not a task of {suite}{more}"
-            )
-        return suite, i
 
 
 def require_sim_states(tasks: list[TaskDemos], stage: str) -> None:

@@ -67,7 +67,7 @@ _SIMD = ("AVX512_SPR", "AVX512_ICL", "AVX512_SKX", "AVX512F", "AVX2", "FMA3", "A
 
 
 def _cpu_model() -> str | None:
-    from savla_cli.blas import cpuinfo
+    from savla_cli.infra.blas import cpuinfo
 
     return cpuinfo("model name") or platform.processor() or None
 
@@ -75,8 +75,8 @@ def _cpu_model() -> str | None:
 @functools.lru_cache(maxsize=1)
 def host() -> dict:
     """{platform, cpus, cpu (model name), simd (numpy's widest run-time dispatch target), blas (the
-    kernel set numpy's OpenBLAS runs, pinned by `savla_cli.blas`)}."""
-    from savla_cli import blas
+    kernel set numpy's OpenBLAS runs, pinned by `savla_cli.infra.blas`)}."""
+    from savla_cli.infra import blas
 
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as features

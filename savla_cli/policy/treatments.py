@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from savla_cli.canon.geometry import PlaneCamera, warp
+from savla_cli.canon.homography import PlaneCamera, warp
 
 TREATMENTS = ("none", "mask-wedge", "fill-replicate", "fill-telea", "fill-true", "wedge-only")
 ORACLE_TREATMENTS = ("fill-true", "wedge-only")  # need the true canonical render

@@ -12,9 +12,10 @@ import json
 
 import numpy as np
 
-from savla_cli import demos as D
-from savla_cli.errors import UserError
-from savla_cli.store import Artifact
+from savla_cli.formats import demos as D
+from savla_cli.formats.orientation import upright
+from savla_cli.infra.errors import UserError
+from savla_cli.infra.store import Artifact
 
 KIND = "rerender"
 
@@ -68,7 +69,7 @@ class Rerendered:
 
     def frames_upright(self, ti: int, demo: str, copy: int, index) -> np.ndarray:
         """Upright render(s) of copy `copy` (>= 1) of frame(s) `index` of `demo` of task `ti`."""
-        return D.upright(self.file(ti)[f"data/{demo}/agentview_rgb"][self.rot_index[copy], index])
+        return upright(self.file(ti)[f"data/{demo}/agentview_rgb"][self.rot_index[copy], index])
 
     def c_ws(self, ti: int) -> np.ndarray:
         return np.asarray(self.file(ti).attrs["c_ws"], np.float64)
