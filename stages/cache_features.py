@@ -52,28 +52,6 @@ THREADS_CAP = 2  # default torch threads: at most this many (`default_threads`),
 _ACTION_TOL = 1e-9  # rerender's actions are rotate_raw_action(actions, R_z(theta)), the reader's function
 
 
-# ------------------------------------------------------------------ per-task geometry
-
-
-def sim_geometry(task: D.TaskDemos, size: int) -> dict:
-    """c_ws and the canonical third-person camera of a task, from the simulator (no rendering)."""
-    from savla_cli import sim
-    from savla_cli.canon.homography import PlaneCamera
-    from savla_cli.sim.env import libero_task
-
-    suite, idx = libero_task(
-        task,
-        hint="its camera and c_ws cannot be read from the simulator; pass --c-ws X,Y,Z "
-        "(no warped augmentation or --canon then)",
-    )
-    env = sim.make_env(suite, idx, render=False, image_size=size)
-    try:
-        cam = PlaneCamera.from_geometry(env.camera_geometry(size=size))
-        return {"c_ws": [float(x) for x in env.c_ws], "camera": cam.to_dict()}
-    finally:
-        env.close()
-
-
 # ------------------------------------------------------------------ rows
 
 
@@ -386,7 +364,10 @@ def _geometry(
         elif c_ws is not None and not need_camera:
             geometry = [{"c_ws": [float(x) for x in c_ws], "camera": None} for _ in tasks]
         else:
-            geometry = [sim_geometry(t, size) for t in tasks]
+            from savla_cli.sim.env import task_geometry
+
+            hint = "pass --c-ws X,Y,Z (no warped augmentation or --canon then)"
+            geometry = [task_geometry(t, size, hint=hint) for t in tasks]
             if c_ws is not None:
                 geometry = [dict(g, c_ws=[float(x) for x in c_ws]) for g in geometry]
     if len(geometry) != len(tasks):

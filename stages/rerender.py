@@ -10,6 +10,9 @@ Output: a "rerender" artifact (its `parent` is the demos artifact) holding
       data/<demo>/states8       (R, T, 8) raw state [eef pos, eef axis-angle, gripper] in each rotated frame
       data/<demo>/actions       (R, T, 7) [R dp, R omega, gripper] in each rotated frame
 Index r of the leading axis is rotations_deg[r]; theta = 0 reproduces the original render.
+With `frame_stride` N > 1 (for `savla probe`), only frames t = 0, N, 2N, ... are rendered (the
+others are zero images; states8 and actions hold every frame) and index.json has frame_stride N;
+training readers refuse such a rerender.
 
 With `random_deg` (random angles, beyond the paper's fixed ones), every frame is rendered once at its own angle
 theta ~ U(-random_deg, random_deg), a pure function of (seed, source file, demo, frame):
@@ -55,6 +58,7 @@ def rerender_task(
     progress=None,
     random_deg: float | None = None,
     seed: int = 0,
+    frame_stride: int = 1,
 ) -> int:
     from savla_cli.sim import make_env
     from savla_cli.sim.rotation import RotatedScene
@@ -87,7 +91,8 @@ def rerender_task(
                         if scene is None or scene.theta_deg != angles[r, t]:
                             scene = RotatedScene(env, float(angles[r, t]))
                         env.set_state(states[t])
-                        imgs[r, t] = bottom_up(env.render("agentview"))
+                        if t % frame_stride == 0:  # the others stay zero (states and actions are every frame's)
+                            imgs[r, t] = bottom_up(env.render("agentview"))
                         s8[r, t] = scene.state_to_policy(env.observe().state)
                         acts[r, t] = scene.action_to_policy(actions[t])
                     RotatedScene(env, 0.0)
@@ -117,10 +122,15 @@ class Options:
     rotations: list[float]
     random_deg: float | None = None
     seed: int = 0
+    frame_stride: int = 1  # render every Nth frame only (a probe's rerender; training needs every frame)
 
     def __post_init__(self):
         if self.random_deg is not None and not 0 < self.random_deg <= 180:
             raise UserError(f"--random-deg: {self.random_deg:g} must be in (0, 180] degrees")
+        if not 1 <= self.frame_stride <= 1000:
+            raise UserError(f"--frame-stride: {self.frame_stride} must be in 1-1000 (frames)")
+        if self.frame_stride > 1 and self.random_deg is not None:
+            raise UserError("--frame-stride: only with swept angles (--rotations), not with --random-deg")
 
     def angles(self) -> list[float]:
         """The swept angles every frame is rendered at ([] with random_deg)."""
@@ -135,7 +145,8 @@ class Options:
                 "seed": int(self.seed),
                 "camera": "agentview",
             }
-        return {"rotations_deg": self.angles(), "camera": "agentview"}
+        stride = {"frame_stride": int(self.frame_stride)} if self.frame_stride > 1 else {}  # 1: ids as before
+        return {"rotations_deg": self.angles(), "camera": "agentview", **stride}
 
 
 def run(
@@ -177,6 +188,7 @@ def run(
                         progress=lambda k: bar.update(b, completed=k),
                         random_deg=random_deg,
                         seed=seed,
+                        frame_stride=opts.frame_stride,
                     )
                     frames_now += n
                 frames += n
@@ -193,9 +205,11 @@ def run(
         index = {"kind": KIND, "parent": parent.id, "rotations_deg": params["rotations_deg"], "tasks": entries}
         if random_deg is not None:
             index.update(mode="random", random_deg=params["random_deg"], seed=params["seed"])
+        if opts.frame_stride > 1:
+            index["frame_stride"] = opts.frame_stride
         write_json_atomic(tmp / "index.json", index)
-        per_frame = 1 if random_deg is not None else len(rotations)
-        renders, renders_now = frames * per_frame, frames_now * per_frame
+        per_frame = (1 if random_deg is not None else len(rotations)) / opts.frame_stride  # about
+        renders, renders_now = round(frames * per_frame), round(frames_now * per_frame)
         secs = time.time() - t0
         return {
             "tasks": len(entries),

@@ -610,13 +610,14 @@ def test_consistent_recipe_on_a_real_rerender_is_evals_front_end(tmp_path):
     from savla_cli.formats import demos as D
     from savla_cli.canon.homography import PlaneCamera
     from savla_cli.infra.store import Store
+    from savla_cli.sim.env import task_geometry
     from stages import collect, rerender
 
     store = Store(tmp_path / "data")
     demos = collect.run(store, suite="libero_object", tasks=[3], demos_per_task=1, seed=0, image_size=32)
     rr = rerender.run(store, demos, rotations=[0.0, 20.0])
     (td,) = D.load_demos(store, demos)
-    cam = PlaneCamera.from_dict(cache_features.sim_geometry(td, 32)["camera"])
+    cam = PlaneCamera.from_dict(task_geometry(td, 32)["camera"])
     canon = random_canon(store, cam)
     art = cache_features.run(
         store,

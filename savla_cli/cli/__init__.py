@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "canon",
     "head",
     "evaluate",
+    "probe",
     "report",
     "store_cmds",
 )

@@ -149,6 +149,15 @@ def rerender(
         int,
         typer.Option("--seed", help="Seed of the --random-deg angles (a pure function of seed, file, demo and frame)."),
     ] = 0,
+    frame_stride: Annotated[
+        int,
+        typer.Option(
+            "--frame-stride",
+            help="Render only every Nth frame (frames 0, N, 2N, ...; states and actions of every frame are "
+            "kept): the held-out renders of 'savla probe', N times cheaper. Training stages refuse such a "
+            "rerender. 1: every frame.",
+        ),
+    ] = 1,
     data_dir: DataDir = None,
     name: Name = None,
     force: Force = False,
@@ -162,7 +171,7 @@ def rerender(
     angles = parse_rotations(rotations)
     store = get_store(data_dir)
     parent = store.resolve(demos, kind="demos", flag="--demos")
-    opts = stage.Options(rotations=angles, random_deg=random_deg, seed=seed)
+    opts = stage.Options(rotations=angles, random_deg=random_deg, seed=seed, frame_stride=frame_stride)
     art = stage.run(store, parent, opts, name=name, force=force)
     m = art.metrics
     what = (

@@ -40,7 +40,9 @@ from savla_cli.policy import frontend
 from savla_cli.backbones.base import THIRD_PERSON, Backbone
 from savla_cli.canon.homography import PlaneCamera, reference_points, rotate_reference_points
 from savla_cli.infra.device import autocast
-from savla_cli.policy.frontend import CANON_MODES
+from savla_cli.policy import treatments as TR
+from savla_cli.policy.frontend import CANON_MODES, WARPING_MODES
+from savla_cli.policy.treatments import TREATMENTS
 from savla_cli.geometry.rotations import rz
 from savla_cli.geometry.state_action import rotate_raw_action, rotate_raw_state, typed_state, untyped_action
 from savla_cli.policy.normalize import Normalizer
@@ -69,6 +71,8 @@ class TaskBinding:
     c_ws: np.ndarray
     xi0: np.ndarray  # (N_3p, 3) reference points relative to c_ws
     tp_index: np.ndarray  # positions of the third-person tokens in C0
+    patch_centers: np.ndarray  # (N_3p, 2) the tokens' patch centres in pixels of the input image
+    patch_size: np.ndarray  # (2,) their patch extent (width, height), pixels
 
 
 class Policy:
@@ -86,6 +90,7 @@ class Policy:
         steps: int | None = None,
         device=None,
         dtype=None,
+        treatment: str = "none",
     ):
         """device: "cpu", "cuda", "cuda:N", "auto" or a torch.device (None: cpu, or where the
         parts already are: nothing is moved); dtype: "float32" (None: the default) or "bfloat16"
@@ -97,6 +102,10 @@ class Policy:
             raise ValueError(f"canon_mode must be one of {CANON_MODES}")
         if canon_mode == "learned" and canonicalizer is None:
             raise ValueError("canon_mode 'learned' needs a canonicalizer")
+        if treatment not in TREATMENTS:
+            raise ValueError(f"treatment must be one of {TREATMENTS}")
+        if treatment != "none" and canon_mode not in WARPING_MODES:
+            raise ValueError(f"treatment {treatment} treats the warp's wedge: it needs a canon_mode in {WARPING_MODES}")
         self.device = as_device(device) if device is not None else _module_device(head)
         self.dtype = resolve_dtype(dtype)
         if device is not None or dtype is not None:
@@ -111,13 +120,17 @@ class Policy:
         self.canon = canonicalizer
         self.canon_mode = canon_mode
         self.steps = steps
+        self.treatment = treatment
         self.task: TaskBinding | None = None
 
     def bind_task(self, instruction: str, camera: PlaneCamera, c_ws: np.ndarray) -> TaskBinding:
         """Precompute per-task constants; `camera` is the canonical (unrotated) third-person camera."""
         layout = self.backbone.layout((camera.height, camera.width))
         xi0 = reference_points(camera, layout.patch_centers)
-        self.task = TaskBinding(instruction, camera, np.asarray(c_ws, float), xi0, layout.indices(THIRD_PERSON))
+        self.task = TaskBinding(
+            instruction, camera, np.asarray(c_ws, float), xi0, layout.indices(THIRD_PERSON),
+            layout.patch_centers, layout.patch_size,
+        )  # fmt: skip
         return self.task
 
     def estimate_theta(self, image: np.ndarray, theta_true: float) -> float:
@@ -135,21 +148,34 @@ class Policy:
         theta_true: float = 0.0,
         generator: torch.Generator | None = None,
         timer=None,
+        true_view: np.ndarray | None = None,
     ) -> tuple[np.ndarray, dict]:
         """One query: upright uint8 images, the raw 8-D state in the rotated frame -> an action
         chunk (T_p, 7) in the rotated frame and {theta_hat}. timer: a `savla_cli.infra.timing.PhaseTimer`
         to be told the phases "canonicalizer" (theta_hat and the warp), "backbone" and "head"
-        (frames, normalization and the head's sampling)."""
+        (frames, normalization and the head's sampling). true_view: the true canonical render of
+        the same scene, for the oracle treatments (`savla_cli.policy.treatments`)."""
         phase = timer or untimed
         t = self.task
+        keep = None
         with phase("canonicalizer"):
             view, theta_hat = frontend.front_end(
                 third_person, t.camera, mode=self.canon_mode, canonicalizer=self.canon, theta_true=theta_true
             )
+            if self.treatment != "none":
+                valid = TR.coverage(t.camera, theta_hat)
+                view = TR.treat_view(
+                    self.treatment, view, valid, image=third_person, camera=t.camera, theta_hat=theta_hat,
+                    true_view=true_view,
+                )  # fmt: skip
+                keep = TR.token_keep(self.treatment, TR.token_coverage(valid, t.patch_centers, t.patch_size))
         with phase("backbone"):
             cond = self.backbone.encode(view, wrist, t.instruction)
             c_sca = cond.tokens().float()  # (1, N_c, D0)
             c_mask = cond.mask()
+            if keep is not None:  # mask-wedge: the head does not attend to tokens mostly in the wedge
+                c_mask = c_mask.clone()
+                c_mask[0, torch.from_numpy(t.tp_index)] &= torch.from_numpy(keep)
         with phase("head"):
             dev = self.device
             if self.kind == "savla":

@@ -17,6 +17,7 @@ from savla_cli.canon.homography import PlaneCamera, warp
 # learned: the fitted canonicalizer; none: theta_hat = 0, no warp; oracle-angle: the true angle,
 # image warped; oracle-view: the true angle, image NOT warped (it already is the canonical render)
 CANON_MODES = ("learned", "none", "oracle-angle", "oracle-view")
+WARPING_MODES = ("learned", "oracle-angle")  # the modes whose view is a warp (with its wedge)
 
 
 def estimate_theta(mode: str, canonicalizer, image: np.ndarray, camera: PlaneCamera, theta_true: float) -> float:

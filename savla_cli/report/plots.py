@@ -50,6 +50,26 @@ def plot_success(path: Path, curves: dict[str, dict]) -> None:
     _save(fig, path)
 
 
+def plot_probe(path: Path, by_angle: dict[str, dict], label: str) -> None:
+    """`savla probe`'s figure: the chunks' translation error (and the zero predictor's) and the
+    motion-direction error against the scene rotation, one probe."""
+    plt = _pyplot()
+    angles = sorted(by_angle, key=float)
+    x = [float(a) for a in angles]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.0, 3.4), dpi=120)
+    ax.plot(x, [by_angle[a]["err_xyz"] for a in angles], marker="o", label=label)
+    ax.plot(x, [by_angle[a]["zero_xyz"] for a in angles], ls="--", color="gray", label="zero predictor")
+    ax.set_ylabel("translation |error| (LIBERO action units)")
+    bx.plot(x, [by_angle[a]["dir_err_deg"] for a in angles], marker="o")
+    bx.set_ylabel("motion direction error (deg)")
+    for a in (ax, bx):
+        a.set_xlabel("scene rotation θ (deg)")
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
 def plot_losses(path: Path, curves: dict[str, tuple[list[int], list[float]]], ylabel: str = "loss") -> None:
     """Training curves: {label: (steps, values)}, log-scale y."""
     plt = _pyplot()

@@ -54,10 +54,12 @@ def build_policy(
     *,
     device=None,
     dtype=None,
+    treatment: str = "none",
 ):
     """The Policy of `savla_cli.policy.closed_loop` from a fit-head artifact (and a fit-canon artifact), with the
-    head, backbone and canonicalizer on `device` in `dtype` (None: cpu, float32: today's path). The
-    head's metadata does not record its features' backbone dtype: the backbone is built in `dtype`."""
+    head, backbone and canonicalizer on `device` in `dtype` (None: cpu, float32: today's path), and
+    the wedge `treatment` (`savla_cli.policy.treatments`). The head's metadata does not record its
+    features' backbone dtype: the backbone is built in `dtype`."""
     from savla_cli.backbones import get_backbone
     from savla_cli.policy.heads_io import load_head
     from savla_cli.policy.closed_loop import Policy
@@ -79,6 +81,7 @@ def build_policy(
         canon_mode=canon_mode,
         device=device,
         dtype=dtype,
+        treatment=treatment,
     ), meta
 
 

@@ -118,6 +118,22 @@ def libero_task(task, hint: str = "") -> tuple[str, int]:
     return suite, i
 
 
+def task_geometry(task, size: int, hint: str = "") -> dict:
+    """{"c_ws", "camera"} of a task of a demos artifact: its workspace centre and its canonical
+    third-person camera (a `PlaneCamera` dict at `size` pixels), from the simulator (no
+    rendering). `hint` is appended to the UserError of a task savla does not simulate."""
+    from savla_cli.canon.homography import PlaneCamera
+
+    more = f"; {hint}" if hint else ""
+    suite, idx = libero_task(task, hint=f"its camera and c_ws cannot be read from the simulator{more}")
+    env = make_env(suite, idx, render=False, image_size=size)
+    try:
+        cam = PlaneCamera.from_geometry(env.camera_geometry(size=size))
+        return {"c_ws": [float(x) for x in env.c_ws], "camera": cam.to_dict()}
+    finally:
+        env.close()
+
+
 def tasks_with_language(language: str, suites=SUITES) -> list[tuple[str, int]]:
     """(suite, task index) of every task of `suites` whose instruction is `language`, compared
     without case, surrounding spaces or a final full stop; [] when LIBERO's task list is unavailable."""
