@@ -224,3 +224,22 @@ def test_report_label_names_a_different_canonicalizer_and_checkpoint():
         "canon-a; --canon-mode learned feeds canonical views through canonicalizer canon-b]"
     )
     assert label(dict(info, checkpoint=None, canon=None, frontend=dict(fe, mismatch_allowed=False))) == "SAVLA"
+
+
+@pytest.mark.parametrize("name", ["x[/bold]", "x[red]", "a[/x]b"])
+def test_user_text_is_printed_as_typed_never_parsed_as_markup(tmp_path, capsys, name):
+    """Security class 6: names, paths and flags are interpolated into messages; rich parsed them as
+    markup (a traceback for 'x[/bold]', 'x' for 'x[red]'), and the project's own messages lost
+    their bracketed words ("needs  name = ..."). Both consoles print text as it is."""
+    from conftest import cli_result
+
+    code, _, err = cli_result(["show", name, "--data-dir", str(tmp_path / "s")], capsys)
+    assert code == 2 and f"'{name}'" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    plan = tmp_path / "p.toml"
+    plan.write_text("[plan]\n[[steps]]\nid = 'a'\nrun = 'ls'\n")
+    code, _, err = cli_result(["plan", str(plan), "--data-dir", str(tmp_path / "s")], capsys)
+    assert code == 2 and "needs [plan] name = " in err, err
+    from savla_cli.infra import ui
+
+    ui.log(f"a log line with {name}")  # raised MarkupError for '[/...]' before
+    assert name in capsys.readouterr().err

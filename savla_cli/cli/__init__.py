@@ -9,6 +9,7 @@ import importlib
 import sys
 
 import typer
+from rich.text import Text
 
 try:  # typer >= 0.20 vendors its own click; its exceptions are not click's
     from typer._click import exceptions as click_exc
@@ -36,6 +37,11 @@ for _m in COMMAND_MODULES:
     importlib.import_module(f"savla_cli.cli.{_m}")
 
 
+def _error(message: str) -> Text:
+    """'error: MESSAGE', the word in red and the message as it is (no markup parsed)."""
+    return Text.assemble(("error:", "red"), f" {message}")
+
+
 def main(argv: list[str] | None = None) -> None:
     start_load()  # before any work of ours enters the load average (savla_cli.infra.threads)
     command = typer_command()
@@ -44,14 +50,14 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(rc, int) and rc != 0:  # click returns typer.Exit's code in this mode
             sys.exit(rc)
     except UserError as e:
-        err.print(f"[red]error:[/red] {e.message}", highlight=False, soft_wrap=True)
+        err.print(_error(e.message), highlight=False, soft_wrap=True)
         sys.exit(2)
     except click_exc.NoArgsIsHelpError as e:
         typer.echo(e.ctx.get_help())
         sys.exit(0)
     except click_exc.UsageError as e:
         hint = f" (see 'savla {e.ctx.info_name} --help')" if e.ctx and e.ctx.parent else " (see 'savla --help')"
-        err.print(f"[red]error:[/red] {e.format_message()}{hint}", highlight=False, soft_wrap=True)
+        err.print(_error(f"{e.format_message()}{hint}"), highlight=False, soft_wrap=True)
         sys.exit(2)
     except typer.Abort:
         err.print("aborted")
@@ -59,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except click_exc.ClickException as e:
-        err.print(f"[red]error:[/red] {e.format_message()}", highlight=False, soft_wrap=True)
+        err.print(_error(e.format_message()), highlight=False, soft_wrap=True)
         sys.exit(2)
 
 

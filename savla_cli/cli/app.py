@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.text import Text
 
 from savla_cli.infra import ui
 from savla_cli.infra.errors import UserError
@@ -29,7 +30,7 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
-out = Console()  # results
+out = Console(markup=False)  # results; no markup parsed (savla_cli/infra/ui.py)
 err = ui.console  # logs and progress
 
 PIPELINE = "Pipeline stages (in order)"
@@ -59,7 +60,7 @@ Force = Annotated[
 
 def warn(msg: str) -> None:
     """One warning line on stderr (never wrapped: a log reader sees one line per warning)."""
-    err.print(f"[yellow]warning:[/yellow] {msg}", highlight=False, soft_wrap=True)
+    err.print(Text.assemble(("warning:", "yellow"), f" {msg}"), highlight=False, soft_wrap=True)
 
 
 def get_store(data_dir: Path | None) -> Store:
@@ -70,9 +71,9 @@ def get_store(data_dir: Path | None) -> Store:
 def report(art: Artifact, store: Store) -> None:
     """The line a stage prints when it is done: what it made, where, and whether it was cached."""
     names = store.names_of(art.id)
-    tag = "[yellow]cache hit[/yellow]" if art.cached else "[green]built[/green]"
+    tag = ("cache hit", "yellow") if art.cached else ("built", "green")
     named = f"  name: {', '.join(names)}" if names else ""
-    out.print(f"{art.stage} {art.id}  {tag}{named}\n  {art.path}", highlight=False)
+    out.print(Text.assemble(f"{art.stage} {art.id}  ", tag, f"{named}\n  {art.path}"), highlight=False)
 
 
 # ---------------------------------------------------------------- flag checks (before any work)

@@ -85,7 +85,7 @@ def verify(
     if ref is None:
         broken = store.broken()
         for b in broken:
-            out.print(f"[red]{b.line()}[/red]", highlight=False)
+            out.print(b.line(), style="red", highlight=False)
         arts = store.artifacts()
     else:
         broken = [
@@ -99,7 +99,7 @@ def verify(
             )
         ]
         for b in broken:  # the ref itself cannot be read: that is what verify reports
-            out.print(f"[red]{b.line()}[/red]", highlight=False)
+            out.print(b.line(), style="red", highlight=False)
         if broken:
             raise typer.Exit(1)
         arts = [store.resolve(ref, flag="REF")]
@@ -109,7 +109,7 @@ def verify(
         if problems:
             bad += 1
             for p in problems:
-                out.print(f"[red]{p}[/red]", highlight=False)
+                out.print(p, style="red", highlight=False)
             out.print(f"{art.stage} {art.id}: {len(problems)} problem(s)", highlight=False)
         elif ref is not None:
             out.print(f"{art.stage} {art.id}: {len(art.manifest.get('files', []))} files intact", highlight=False)

@@ -1,7 +1,9 @@
 """Terminal output shared by stages and the CLI: one stderr console and a standard progress bar.
 
 Results go to stdout (the CLI prints them); logs and progress bars go to stderr, so piping a
-command's output never captures a bar.
+command's output never captures a bar. Neither console parses rich markup: messages interpolate
+names, paths and flags a user typed, and text like `x[/bold]` must print as it is (colour comes
+from `style=`, never from brackets in the text).
 """
 
 from __future__ import annotations
@@ -11,11 +13,11 @@ import time
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-console = Console(stderr=True)
+console = Console(stderr=True, markup=False)
 
 
 def log(msg: str) -> None:
-    console.print(f"[dim]{msg}[/dim]", highlight=False)
+    console.print(msg, style="dim", highlight=False)
 
 
 class _Progress(Progress):
@@ -59,10 +61,10 @@ def progress(label: str = "") -> Progress:
     """A bar with count, elapsed and remaining time and a free `info` field (loss, rate, ...);
     in a log file, a plain line every tenth of the way and every minute."""
     return _Progress(
-        TextColumn(label or "{task.description}"),
+        TextColumn(label or "{task.description}", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("{task.fields[info]}"),
+        TextColumn("{task.fields[info]}", markup=False),
         TimeElapsedColumn(),
         TextColumn("eta"),
         TimeRemainingColumn(),
