@@ -120,10 +120,38 @@ def test_export_replaces_an_older_export_whole(tmp_path, capsys):
     _eval_like(tmp_path / "one", rec, seconds=1.0)
     old = tmp_path / "exp" / "ev"
     old.mkdir(parents=True)
+    (old / "ARTIFACT").write_text("eval/" + "0" * 20 + "\n")  # an older export, of another build
     (old / "stale.png").write_bytes(b"x")
     ok_cli(["export", "ev", "--to", str(tmp_path / "exp"), "--data-dir", str(tmp_path / "one")], capsys)
     assert not (old / "stale.png").exists() and (old / "ARTIFACT").is_file()
     assert [p.name for p in (tmp_path / "exp").iterdir()] == ["ev"]  # no temporary folder left
+
+
+def test_export_never_replaces_what_export_did_not_write(tmp_path, capsys):
+    """Security class 7: `export NAME --to DIR` replaced DIR/NAME whole whatever it held, and
+    `export --in-flight` deleted DIR/in-flight/; a folder export did not write (or a file added to
+    one) is refused in one line and left as it was."""
+    rec = [{"task": 0, "angle": 0.0, "seed": 0, "init": 0, "success": True}]
+    _eval_like(tmp_path / "one", rec, seconds=1.0)
+    data = ["--data-dir", str(tmp_path / "one")]
+    mine = tmp_path / "exp" / "ev"
+    mine.mkdir(parents=True)
+    (mine / "thesis.tex").write_text("three years")
+    code, _, err = run_cli(["export", "ev", "--to", str(tmp_path / "exp"), *data], capsys)
+    assert code == 2 and "is not an export folder (no ARTIFACT line): thesis.tex" in err
+    assert len(err.strip().splitlines()) == 1 and (mine / "thesis.tex").read_text() == "three years"
+    (mine / "thesis.tex").unlink()
+    ok_cli(["export", "ev", "--to", str(tmp_path / "exp"), *data], capsys)
+    (mine / "checkpoints").mkdir()
+    (mine / "checkpoints" / "mine.bin").write_bytes(b"1")  # added to an export by hand
+    code, _, err = run_cli(["export", "ev", "--to", str(tmp_path / "exp"), *data], capsys)
+    assert code == 2 and "holds files: checkpoints/mine.bin would be deleted" in err
+    assert (mine / "checkpoints" / "mine.bin").is_file()
+    flight = tmp_path / "exp2" / "in-flight"
+    flight.mkdir(parents=True)
+    (flight / "notes.txt").write_text("keep")
+    code, _, err = run_cli(["export", "--in-flight", "--to", str(tmp_path / "exp2"), *data], capsys)
+    assert code == 2 and "holds what no snapshot wrote (notes.txt)" in err and (flight / "notes.txt").is_file()
 
 
 def test_a_whole_export_done_again_keeps_the_input_records_it_was_made_from(tmp_path):

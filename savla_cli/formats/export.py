@@ -85,6 +85,41 @@ def _atomic_folder(dest: Path, fill) -> None:
         raise
 
 
+def foreign_files(dest: Path) -> list[str]:
+    """The files under an existing `dest` that no export writes: all of them where it has no
+    ARTIFACT line (a folder export never made), else those outside the export's shape (its
+    ARTIFACT, manifest, top-level result files, inputs/ records and, for a whole export, the files
+    its manifest lists). Empty: `dest` may be replaced."""
+    if not dest.exists():
+        return []
+    if not dest.is_dir() or not (dest / ID_FILE).is_file():
+        return [dest.name] if not dest.is_dir() else sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*"))
+    listed: set[str] = set()
+    with contextlib.suppress(OSError, ValueError, UserError, TypeError, AttributeError):
+        listed = {f["path"] for f in check_manifest(_load_json(dest / MANIFEST), str(dest))["files"]}
+    out = []
+    for p in sorted(dest.rglob("*")):
+        rel = p.relative_to(dest).as_posix()
+        if p.is_dir() or rel in listed or rel in (ID_FILE, MANIFEST):
+            continue
+        top = "/" not in rel and p.suffix in SUFFIXES
+        record = rel.startswith(f"{INPUTS_DIR}/") and rel.count("/") == 1 and rel.endswith(".json")
+        if not (top or record):
+            out.append(rel)
+    return out
+
+
+def _refuse_foreign(dest: Path, flag: str = "--to") -> None:
+    """A one-line UserError where replacing `dest` would delete what export did not write."""
+    found = foreign_files(dest)
+    if found:
+        what = "is not an export folder (no ARTIFACT line)" if not (dest / ID_FILE).is_file() else "holds files"
+        raise UserError(
+            f"{flag}: {dest} {what}: {', '.join(found[:3])}{', ...' if len(found) > 3 else ''} would be "
+            "deleted; move them or choose another folder"
+        )
+
+
 def exported_files(art: Artifact) -> list[Path]:
     """The artifact's top-level files an export keeps: results a reader opens, each under MAX_BYTES."""
     return [
@@ -152,6 +187,7 @@ def export(
                     f"damaged (savla verify {art.id[:12]}); rebuild it with --force"
                 )
 
+    _refuse_foreign(dest)  # a user's folder of that name is never replaced
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
         _atomic_folder(dest, fill)
@@ -561,6 +597,21 @@ def _snapshot_one(src: Path, sub: Path, snap: dict, max_bytes: int) -> dict:
     return {"files": len(entries), "bytes": sum(e["size"] for e in entries), "status": "copied"}
 
 
+def _foreign_in_flight(root: Path) -> list[str]:
+    """Entries of an in-flight/ folder that no snapshot writer made: anything but snapshot
+    folders (with SNAPSHOT.json) and the writer's own lock and temporary names."""
+    if not root.exists():
+        return []
+    if not root.is_dir():
+        return [root.name]
+    out = []
+    for p in sorted(root.iterdir()):
+        ours = p.name == ".lock" or p.name.startswith((".tmp-", ".old-")) or (p.is_dir() and (p / SNAPSHOT).is_file())
+        if not ours:
+            out.append(p.name)
+    return out
+
+
 @contextlib.contextmanager
 def _export_lock(folder: Path):
     """One snapshot writer at a time in an export folder's in-flight/."""
@@ -584,6 +635,12 @@ def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_B
     id, live (a process was building it), files, bytes, status ("copied", or why not)."""
     root = dest / IN_FLIGHT
     records = []
+    foreign = _foreign_in_flight(root)
+    if foreign:
+        raise UserError(
+            f"--to: {root} holds what no snapshot wrote ({', '.join(foreign[:3])}); it would be deleted: "
+            "move it or choose another folder"
+        )
     try:
         root.mkdir(parents=True, exist_ok=True)
         with _export_lock(root):
@@ -605,8 +662,10 @@ def snapshot_in_flight(store: Store, dest: Path, *, max_bytes: int = WHOLE_MAX_B
                     shutil.rmtree(old)
                     records.append({"stage": stage, "id": aid, "live": False, "files": 0, "bytes": 0,
                                     "status": "finished in this store; its snapshot removed"})  # fmt: skip
-        if not in_flight_snapshots(dest):
-            shutil.rmtree(root, ignore_errors=True)
+        if not in_flight_snapshots(dest):  # only the lock is left: the folder goes, nothing else
+            (root / ".lock").unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                root.rmdir()
     except OSError as e:
         raise UserError(f"--to: cannot write {root} ({e.strerror or e}); choose a writable folder") from None
     return records
