@@ -340,12 +340,16 @@ def _pids_with(marker: str) -> list[int]:
     return out
 
 
-def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files, signame):
     """A killed runner takes its running steps with it, and the worker processes a step started
-    (collect --workers): an orphan would keep computing beside the next run."""
+    (collect --workers): an orphan would keep computing beside the next run. SIGHUP (a closed
+    terminal) too: it killed the runner and left its step computing (security and faults, class 11)."""
     import os
     import signal
     import time
+
+    sig = getattr(signal, signame)
 
     marker = f"savla-plan-test-{os.getpid()}"
     plan = _tiny_plan(tmp_path, official_files)
@@ -367,8 +371,8 @@ def test_sigterm_to_the_runner_stops_its_steps(tmp_path, official_files):
             time.sleep(0.2)
         assert _pids_with(f"{marker}\0import-demos"), "the step never started"
         assert _pids_with(f"{marker}-worker"), "the step's worker never started"
-        runner.send_signal(signal.SIGTERM)
-        assert runner.wait(timeout=60) == 128 + signal.SIGTERM
+        runner.send_signal(sig)
+        assert runner.wait(timeout=60) == 128 + sig
         deadline = time.time() + 10
         while [p for p in _pids_with(marker) if p != runner.pid] and time.time() < deadline:
             time.sleep(0.2)

@@ -416,9 +416,10 @@ class Runner:
         self.folder.mkdir(parents=True, exist_ok=True)
         (self.folder / "logs").mkdir(exist_ok=True)
         threads = max(1, default_threads() // self.jobs)
-        # SIGTERM (kill, a session's end) must not orphan the steps: they would keep computing
-        # beside a rerun (which then waits on their locks); exit through `finally` instead.
-        previous = signal.signal(signal.SIGTERM, _exit_on_signal) if _main_thread() else None
+        # SIGTERM (kill, a session's end) and SIGHUP (a closed terminal) must not orphan the steps:
+        # they would keep computing beside a rerun (which then waits on their locks); exit through
+        # `finally` instead. (SIGINT already does, as KeyboardInterrupt.)
+        previous = {s: signal.signal(s, _exit_on_signal) for s in STOP_SIGNALS} if _main_thread() else None
         try:
             while pending or running:
                 progressed = False
@@ -502,11 +503,13 @@ class Runner:
                     pass
                 _signal_group(proc, signal.SIGKILL)  # what is left of the group: workers that outlived it
             if self.snapshot_every:  # the steps are stopped: a last snapshot of what they left,
-                if _main_thread():  # not cut short by a second SIGTERM
-                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                if _main_thread():  # not cut short by a second signal
+                    for s in STOP_SIGNALS:
+                        signal.signal(s, signal.SIG_IGN)
                 self.snapshot("stopped" if stopped_early else "end of run")
             if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
+                for s, handler in previous.items():
+                    signal.signal(s, handler)
         not_needed = [  # what was left out still appears, first, with what it cost when built
             {
                 "step": s.id,
@@ -609,6 +612,9 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         os.killpg(proc.pid, sig)
     except (ProcessLookupError, PermissionError):
         pass  # the group is gone already
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)  # what ends a runner the way SIGINT does
 
 
 def _exit_on_signal(signum, frame):
