@@ -552,3 +552,23 @@ def test_the_runner_snapshots_unfinished_builds_and_import_from_puts_them_back(t
     assert "--snapshot-every: snapshots into the --export folder" in _cli_error(
         ["plan", str(plan), "--snapshot-every", "5", "--data-dir", str(tmp_path / "o")], capsys
     )
+
+
+def test_two_runners_on_one_store_keep_each_others_records(tmp_path, official_files, capsys):
+    """Security and faults, class 8: two plan runners on one store each rewrote state.json from
+    what they read when they started, losing the other's records (and in the exported plan state);
+    now each record is merged into the file under a lock. A corrupt state.json is one line."""
+    from savla_cli.infra.errors import UserError
+    from savla_cli.infra.store import Store
+    from savla_cli.plans.runner import Runner, load
+
+    plan, store, exp = load(_tiny_plan(tmp_path, official_files)), Store(tmp_path / "d"), tmp_path / "exp"
+    a = Runner(plan, store, only={"sub-a"}, log=lambda m: None, export_dir=exp)
+    b = Runner(plan, store, only={"sub-b"}, log=lambda m: None, export_dir=exp)  # read the state before a ran
+    assert a.run() and b.run()
+    state = json.loads((store.root / "plans" / "tiny-one" / "state.json").read_text())
+    assert {"demos", "sub-a", "sub-b"} <= set(state)
+    assert {"demos", "sub-a", "sub-b"} <= set(json.loads((exp / "plan_state.json").read_text()))
+    (store.root / "plans" / "tiny-one" / "state.json").write_text("{not json")
+    with pytest.raises(UserError, match="state.json: cannot be read as a plan state"):
+        Runner(plan, store)

@@ -38,6 +38,8 @@ would count in the load average later.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import re
@@ -224,12 +226,22 @@ class Runner:
         self.program = program or [sys.executable, "-m", "savla_cli"]
         self.folder = store.root / PLANS / plan.prefix
         self.state_path = self.folder / "state.json"
-        self.state: dict = json.loads(self.state_path.read_text()) if self.state_path.is_file() else {}
+        self.state: dict = _read_state(self.state_path)
         self.values: dict[str, str] = {}
         self.summary: list[dict] = []
         self.pruned: set[str] = set()  # steps not needed: all that named them finished before
         if import_from is not None:
             self.import_exports(import_from)
+
+    def _save_state(self, updates: dict) -> None:
+        """Merge `updates` (step id -> record) into state.json under a lock, over what the file
+        holds now: another runner on this store may have recorded steps since this one read it,
+        and a write from memory would lose them. The runner's state becomes the merged one."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        with _locked(self.folder / ".state.lock"):
+            disk = _read_state(self.state_path, corrupt_ok=True)
+            self.state = {**self.state, **disk, **updates}
+            write_json_atomic(self.state_path, self.state)
 
     # --- another machine's results ------------------------------------------------------
     def import_exports(self, folder: Path) -> list[str]:
@@ -270,8 +282,7 @@ class Runner:
             done.append(step.id)
             self.log(f"--import-from: {step.id} {stage}/{aid[:12]} {status}")
         if done or copied:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.state_path, self.state)
+            self._save_state({sid: self.state[sid] for sid in [*copied, *done]})
         for snap in ex.in_flight_snapshots(folder):  # unfinished builds: resumed once their inputs are rebuilt
             try:
                 stage, aid, status = ex.restore_in_flight(self.store, snap)
@@ -335,14 +346,14 @@ class Runner:
         art = self.store.resolve(self.plan.artifact_name(step.id))
         self.values[step.id] = self.plan.artifact_name(step.id)
         if not cached:
-            self.state[step.id] = {
+            rec = {
                 "argv": argv,
                 "artifact": art.id,
                 "stage": art.stage,
                 "seconds": round(seconds, 1),
                 "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
             }
-            write_json_atomic(self.state_path, self.state)
+            self._save_state({step.id: rec})
         rec = self.state.get(step.id, {})
         self.summary.append(
             {"step": step.id, "artifact": f"{art.stage}/{art.id}", "seconds": rec.get("seconds"), "skipped": cached}
@@ -358,7 +369,9 @@ class Runner:
         whole = self.export_whole and not whole_refusal(art)
         try:
             export(art, self.export_dir / name, whole=whole, store=self.store)
-            write_json_atomic(self.export_dir / "plan_state.json", self.state)
+            with _locked(self.folder / ".state.lock"):  # another runner of this store may export here too
+                path = self.export_dir / "plan_state.json"
+                write_json_atomic(path, {**_read_state(path, missing_ok=True, corrupt_ok=True), **self.state})
         except (UserError, OSError) as e:
             self.log(f"--export: {name} not exported ({e}); the step itself is done")
 
@@ -612,6 +625,35 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         os.killpg(proc.pid, sig)
     except (ProcessLookupError, PermissionError):
         pass  # the group is gone already
+
+
+def _read_state(path: Path, *, missing_ok: bool = True, corrupt_ok: bool = False) -> dict:
+    """A plan state file as {step id: record}; {} where it is missing. A corrupt one is a one-line
+    UserError (or {} with corrupt_ok, where the caller rewrites it whole)."""
+    try:
+        state = json.loads(path.read_text())
+        if not isinstance(state, dict) or not all(isinstance(v, dict) for v in state.values()):
+            raise ValueError("not a JSON object of step records")
+        return state
+    except FileNotFoundError:
+        if missing_ok:
+            return {}
+        raise
+    except (OSError, ValueError, RecursionError) as e:
+        if corrupt_ok:
+            return {}
+        raise UserError(
+            f"{path}: cannot be read as a plan state ({e}); delete it, and the plan reruns what the store "
+            "does not hold (the rest are cache hits)"
+        ) from None
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """An exclusive lock on `path` (created) while the block runs: one state writer at a time."""
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
 
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)  # what ends a runner the way SIGINT does
