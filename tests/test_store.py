@@ -463,3 +463,25 @@ def test_data_dir_that_is_a_file_or_unwritable_gives_one_line(tmp_path, capsys, 
     code, _, err = cli_result(["import-demos", str(official_files[0]), "--data-dir", str(tmp_path / "ro")], capsys)
     assert code == 2 and "cannot write to the store" in err and "Permission denied" in err, err
     assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    "name, why",
+    [
+        ("two\nlines", "a newline"),
+        ("tab\there", "a control character"),
+        ("é" * 90, "180 bytes in UTF-8"),
+        ("a" * 20, "hex characters read as an artifact id"),
+        ("deadbeef", "hex characters read as an artifact id"),
+        ("..", "a name is no path"),
+        ("a\\b", "a name is no path"),
+    ],
+)
+def test_names_are_one_printable_line_bounded_in_bytes_and_never_an_id(store, name, why):
+    """Security class 5: a name with a newline forged rows in `ls`, a 90-character multibyte one
+    passed the check and failed in the file system, and one equal to an artifact's id shadowed it."""
+    with pytest.raises(UserError, match="is not a valid name") as e:
+        store.build("toy", version=1, kind="toy", params={}, inputs={}, work=_writer("x"), name=name)
+    assert why in str(e.value) and "\n" not in str(e.value)
+    assert not (store.root / "toy").exists()  # refused before any work
+    store.check_name("deadbeef-run2")  # hex with a word is a name

@@ -47,6 +47,8 @@ from savla_cli.infra.errors import UserError
 
 ID_LEN = 20  # hex characters of sha256 kept in an id (80 bits)
 MIN_PREFIX = 6  # hex characters an id prefix needs (a name always resolves first)
+MAX_NAME_BYTES = 100  # a name's UTF-8 bytes (a refs/ file name; the file system allows 255)
+_HEX = re.compile(r"^[0-9a-f]+$")
 MANIFEST = "manifest.json"
 METRICS = "metrics.json"
 REFS = "refs"
@@ -573,10 +575,24 @@ class Store:
 
     @staticmethod
     def check_name(name: str) -> None:
-        if not name or "/" in name or name.startswith(".") or len(name) > 100 or name != name.strip():
-            raise UserError(
-                f"--name: '{name}' is not a valid name (no '/', no leading '.' or spaces, at most 100 characters)"
-            )
+        """A name is one printable line, a file name inside refs/ (no '/' or '\\', no leading '.'),
+        at most MAX_NAME_BYTES in UTF-8 (the file system's limit, not the character count), and
+        never a hex string an id or id prefix could be: names resolve first, so such a name would
+        shadow an artifact (security class 5)."""
+        shown = name.encode("unicode_escape").decode("ascii") if isinstance(name, str) else repr(name)
+        why = None
+        if not isinstance(name, str) or not name:
+            why = "it is empty"
+        elif not name.isprintable() or name != name.strip():
+            why = "it holds a newline, a control character or leading or trailing spaces"
+        elif "/" in name or "\\" in name or name.startswith("."):
+            why = "a name is no path: no '/' or '\\', no leading '.'"
+        elif len(name.encode("utf-8")) > MAX_NAME_BYTES:
+            why = f"it is {len(name.encode('utf-8'))} bytes in UTF-8, more than {MAX_NAME_BYTES}"
+        elif len(name) >= MIN_PREFIX and _HEX.match(name):
+            why = f"{len(name)} hex characters read as an artifact id or id prefix; add a letter beyond a-f"
+        if why:
+            raise UserError(f"--name: '{shown}' is not a valid name ({why})")
 
     def _write_error(self, e: OSError) -> UserError:
         where = e.filename or self.root
