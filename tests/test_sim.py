@@ -5,6 +5,8 @@ All of them run LIBERO (marked slow); envs are shared per module because creatio
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -276,3 +278,30 @@ def test_a_seeded_rebuild_places_the_scene_whatever_rebuilds_came_before():
     assert not np.array_equal(others[0][0], first[0])  # seeds do move the fixtures
     for a, b in zip(first, after):
         np.testing.assert_array_equal(a, b)
+
+
+def test_libero_paths_are_the_packages_own_and_its_config_folder_is_private(tmp_path, monkeypatch):
+    """Security class 4: LIBERO_CONFIG_PATH defaulted to a fixed folder under /tmp that savla never
+    created, so anyone who wrote a config.yaml there swapped the init states under an unchanged eval
+    id. Now an unset LIBERO_CONFIG_PATH becomes a private folder of the process, and a config.yaml
+    that points LIBERO's files elsewhere is refused in one line."""
+    import stat
+    import subprocess
+    import sys
+
+    from savla_cli.infra.errors import UserError
+    from savla_cli.sim import env as E
+
+    probe = "import os, savla_cli.sim; p = os.environ['LIBERO_CONFIG_PATH']; print(p, oct(os.stat(p).st_mode & 0o777))"
+    environ = {k: v for k, v in os.environ.items() if k != "LIBERO_CONFIG_PATH"}
+    out = subprocess.run([sys.executable, "-c", probe], env=environ, capture_output=True, text=True, check=True)
+    folder, mode = out.stdout.split()
+    assert mode == oct(stat.S_IRWXU) and "savla-libero-config-" in folder and not os.path.exists(folder)  # gone at exit
+    (tmp_path / "init_files").mkdir()
+    (tmp_path / "config.yaml").write_text(f"init_states: {tmp_path / 'init_files'}\n")
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path))
+    with pytest.raises(UserError, match="points LIBERO's init_states at") as e:
+        E._check_libero_paths()
+    assert "\n" not in str(e.value)
+    (tmp_path / "config.yaml").write_text("")  # no overrides: the package's paths
+    E._check_libero_paths()
