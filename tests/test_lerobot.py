@@ -193,6 +193,22 @@ BAD_V21 = {
         lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(data_path="data/{shard}.parquet")),
         r"info\.json: data_path 'data/\{shard\}\.parquet' uses a field other than episode_chunk, episode_index",
     ),
+    # security class 3: a template that leaves the dataset's folder, an absolute one, a huge width
+    "template ..": (
+        lambda r: _edit_json(
+            r / "meta/info.json",
+            lambda d: d.update(data_path="../" + d["data_path"]),
+        ),
+        r"info\.json: data_path '\.\./.*' gives .*, a path outside the dataset's folder",
+    ),
+    "template absolute": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(data_path="/etc/{episode_index}.parquet")),
+        r"info\.json: data_path '/etc/\{episode_index\}\.parquet' gives .*, a path outside the dataset's folder",
+    ),
+    "template width": (
+        lambda r: _edit_json(r / "meta/info.json", lambda d: d.update(data_path="data/{episode_index:999999999}.pq")),
+        r"info\.json: data_path .* uses a field other than|info\.json: data_path .* gives",
+    ),
 }
 
 

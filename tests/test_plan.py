@@ -572,3 +572,12 @@ def test_two_runners_on_one_store_keep_each_others_records(tmp_path, official_fi
     (store.root / "plans" / "tiny-one" / "state.json").write_text("{not json")
     with pytest.raises(UserError, match="state.json: cannot be read as a plan state"):
         Runner(plan, store)
+
+
+def test_a_scale_that_is_no_plain_name_is_refused(tmp_path, capsys):
+    """Security class 3: a scale named with '..' made the plan's state and logs folder
+    (<store>/plans/<plan>-<scale>) leave the store."""
+    plan = tmp_path / "p.toml"
+    plan.write_text('[plan]\nname = "p"\n[scales."x/../../../out"]\nk = 1\n[[steps]]\nid = "a"\nrun = "ls"\n')
+    err = _cli_error(["plan", str(plan), "--data-dir", str(tmp_path / "d")], capsys)
+    assert "is not a lowercase name" in err and not (tmp_path / "out").exists()

@@ -19,6 +19,7 @@ with the folder is a one-line UserError naming the file. This module writes noth
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -220,14 +221,26 @@ def _int(v, where: Path, what: str) -> int:
     return int(v)
 
 
+MAX_PATH_CHARS = 1024  # a formatted template longer than this is no dataset file name
+
+
 def _path(root: Path, info: dict, template: str, **fields) -> Path:
-    """A file of the dataset from one of info.json's path templates."""
+    """A file of the dataset from one of info.json's path templates; it must stay inside the
+    dataset's folder (no '..', no absolute path, no link out of it): security class 3."""
+    text = info[template]
+    if not isinstance(text, str) or len(text) > MAX_PATH_CHARS:
+        raise _bad(root / INFO, f"{template} is not a path template (a string of at most {MAX_PATH_CHARS} characters)")
     try:
-        return root / info[template].format(**fields)
-    except (KeyError, IndexError, ValueError) as e:
-        raise _bad(
-            root / INFO, f"{template} {info[template]!r} uses a field other than {', '.join(fields)} ({e})"
-        ) from None
+        rel = text.format(**fields)
+    except (KeyError, IndexError, ValueError, AttributeError, OverflowError, MemoryError) as e:
+        raise _bad(root / INFO, f"{template} {text!r} uses a field other than {', '.join(fields)} ({e})") from None
+    if len(rel) > MAX_PATH_CHARS or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
+        raise _bad(root / INFO, f"{template} {text!r} gives {rel[:80]!r}, a path outside the dataset's folder")
+    path = root / rel
+    base = os.path.realpath(root)
+    if os.path.commonpath([base, os.path.realpath(path)]) != base:  # a link that leaves the folder
+        raise _bad(root / INFO, f"{template} {text!r} gives {rel!r}, which leads outside the dataset's folder")
+    return path
 
 
 def _episodes_v2(root: Path, info: dict, videos: list[str]) -> list[Episode]:

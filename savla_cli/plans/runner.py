@@ -112,6 +112,8 @@ def load(path: Path | str, scale: str | None = None, overrides: dict[str, str] |
     scale = scale or head.get("default_scale") or next(iter(scales))
     if scale not in scales:
         raise UserError(f"--scale: '{scale}' is not a scale of {path.name}; it has {', '.join(scales)}")
+    if not isinstance(scale, str) or not STEP_ID.match(scale):  # it names a folder of the store
+        raise UserError(f"PLAN: {path} has a scale '{scale}' that is not a lowercase name (letters, digits, '-')")
     knobs = {k: v for k, v in scales[scale].items()}
     for key, value in (overrides or {}).items():
         if key not in knobs:
