@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from savla_cli.policy import frontend as FE
+from savla_cli.policy.treatments import ORACLE_TREATMENTS, TREATMENTS
 from savla_cli.report import stats
 from savla_cli.infra import ui
 from savla_cli.report.plots import plot_success
@@ -89,6 +90,7 @@ VERSION = 1
 KIND = "eval"
 MAX_STEPS_LIMIT = 10_000  # --max-steps bound
 MAX_SEEDS = 100  # --seeds bound
+EVAL_TREATMENTS = tuple(t for t in TREATMENTS if t not in ORACLE_TREATMENTS)  # closed loop: no true render
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,9 @@ class Options:
     10 when neither is given). `workers` (local processes) and `allow_frontend_mismatch` (a guard:
     the same episodes run) are not hashed; `shard_spec` (i/n) is, as the shard of episodes it runs.
     `device` (where the head, backbone and canonicalizer run; not hashed) and `dtype` (float32 or
-    bfloat16 for all three, `savla_cli.policy.closed_loop`; hashed only when not float32, so ids stay)."""
+    bfloat16 for all three, `savla_cli.policy.closed_loop`; hashed only when not float32, so ids stay).
+    `treatment` (what is done about the warp's wedge, `savla_cli.policy.treatments`; beyond the
+    paper) is hashed only when not "none"; the oracle treatments are the probe's only."""
 
     suite: str
     tasks: list[int]
@@ -119,6 +123,7 @@ class Options:
     allow_frontend_mismatch: bool = False  # not hashed
     device: str = "cpu"  # not hashed
     dtype: str = "float32"  # hashed only when not float32
+    treatment: str = "none"  # the warp's wedge (savla_cli.policy.treatments); hashed only when not none
 
     def __post_init__(self):
         from savla_cli.infra.device import resolve_device, resolve_dtype
@@ -132,6 +137,16 @@ class Options:
             raise UserError(f"--suite: unknown suite '{suite}'; choose one of {', '.join(SUITES)}")
         if self.canon_mode not in FE.CANON_MODES:
             raise UserError(f"--canon-mode: '{self.canon_mode}' is not one of {', '.join(FE.CANON_MODES)}")
+        if self.treatment not in EVAL_TREATMENTS:
+            raise UserError(
+                f"--treatment: '{self.treatment}' is not one of {', '.join(EVAL_TREATMENTS)} (the oracle treatments "
+                "need the true canonical render of every query: savla probe runs them)"
+            )
+        if self.treatment != "none" and self.canon_mode not in FE.WARPING_MODES:
+            raise UserError(
+                f"--treatment {self.treatment}: treats the warp's wedge, so it needs --canon-mode "
+                f"{' or '.join(FE.WARPING_MODES)}"
+            )
         n = num_tasks(suite)
         if not tasks:
             raise UserError("--tasks: give at least one task")
@@ -208,6 +223,8 @@ class Options:
             p["checkpoint"] = int(self.checkpoint)
         if inits != list(range(len(inits))):
             p["init_states"] = inits
+        if self.treatment != "none":
+            p["treatment"] = self.treatment
         from savla_cli.infra.device import hash_dtype
 
         return hash_dtype(p, self.dtype)
@@ -329,6 +346,7 @@ def run(
             {
                 "head": meta["head"],
                 "canon_mode": canon_mode,
+                **({"treatment": opts.treatment} if opts.treatment != "none" else {}),  # none: metrics as before
                 "suite": suite,
                 "init_states": eval_init_states(params),
                 "frontend": p.frontend,

@@ -185,3 +185,22 @@ def test_the_validation_script_ranks_probe_error_against_sweep_success(tmp_path,
     assert out["correlations"]["per_row"]["a"]["err_xyz"] == -1.0 and (tmp_path / "val" / "v.png").is_file()
     with pytest.raises(SystemExit, match="expected LABEL=PROBE:SWEEP"):
         V.main(["--pair", "nothing", "--out", str(tmp_path / "x")])
+
+
+def test_eval_takes_the_non_oracle_treatments_and_hashes_them_only_when_given(kit, capsys):
+    """eval --treatment (the fixes screened closed-loop): mask-wedge and the image fills; the
+    oracles need the true render of every query and stay the probe's; 'none' keeps every id; the
+    report labels a treated row apart."""
+    from savla_cli.infra.errors import UserError
+    from savla_cli.report.methods import label
+    from stages import evaluate
+
+    base = dict(suite="libero_spatial", tasks=[0], rotations=[0.0])
+    assert "treatment" not in evaluate.Options(**base).params()
+    assert evaluate.Options(**base, treatment="mask-wedge").params()["treatment"] == "mask-wedge"
+    with pytest.raises(UserError, match="--treatment: 'fill-true' is not one of .* savla probe runs them"):
+        evaluate.Options(**base, treatment="fill-true")
+    with pytest.raises(UserError, match="--treatment fill-telea: treats the warp's wedge"):
+        evaluate.Options(**base, canon_mode="none", treatment="fill-telea")
+    info = {"head": "savla", "canon_mode": "learned", "fraction": 1.0, "treatment": "fill-replicate"}
+    assert label(info).endswith("+ wedge fill-replicate") and "wedge" not in label(dict(info, treatment=None))

@@ -197,6 +197,16 @@ def evaluate(
             f"the artifact id.",
         ),
     ] = "float32",
+    treatment: Annotated[
+        str,
+        typer.Option(
+            "--treatment",
+            help="What is done about the warp's zero-filled wedge (beyond the paper; --canon-mode learned or "
+            "oracle-angle): none (the paper), mask-wedge (tokens whose patch is under half covered are masked in "
+            "the head's cross-attention), fill-replicate (the warp's replicate border), fill-telea (OpenCV "
+            "inpainting). Changes the id when not none; the probe's oracle treatments are not run closed-loop.",
+        ),
+    ] = "none",
     data_dir: DataDir = None,
     name: Name = None,
     force: Force = False,
@@ -237,6 +247,7 @@ def evaluate(
         allow_frontend_mismatch=allow_frontend_mismatch,
         device=device,
         dtype=dtype,
+        treatment=treatment,
     )
     art = stage.run(store, head_art, opts, canon=canon_art, name=name, force=force)
     m = art.metrics

@@ -90,6 +90,7 @@ def provenance(store: Store, ev: Artifact) -> dict:
         "step": eval_step(head, ev),
         "init_states": eval_init_states(ev.params),
         "head_seed": (hp.get("train") or {}).get("seed"),
+        "treatment": ev.params.get("treatment"),  # the warp's wedge (eval --treatment); None: as warped
     }
     fe = ev.metrics.get("frontend")
     if fe:
@@ -133,6 +134,8 @@ def label(info: dict) -> str:
         name += f" [{info['recipe']}]"
     if info["fraction"] < 1.0:
         name += f" @ {100 * info['fraction']:g}% data"
+    if info.get("treatment"):
+        name += f" + wedge {info['treatment']}"
     if info.get("checkpoint"):
         name += f" (step {info['checkpoint']})"
     if info.get("canon"):
@@ -144,7 +147,7 @@ def label(info: dict) -> str:
     return name
 
 
-METHOD_PARAMS = ("suite", "canon_mode", "checkpoint", "n_exec", "max_steps", "wait_steps")
+METHOD_PARAMS = ("suite", "canon_mode", "checkpoint", "n_exec", "max_steps", "wait_steps", "treatment")
 
 
 def method_key(ev: Artifact) -> str:

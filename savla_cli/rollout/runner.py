@@ -118,6 +118,7 @@ def run_episodes(
         params.get("checkpoint"),
         device=None if default else device,
         dtype=None if default else dtype,
+        treatment=params.get("treatment", "none"),
     )
     size = int(meta["image_size"])
     for task, eps in itertools.groupby(episodes, key=lambda e: e.task):  # one env per run of one task's episodes
