@@ -11,6 +11,16 @@ from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, ou
 from savla_cli.cli.features import DEVICE_HELP, DTYPE_HELP, check_device_dtype
 
 
+CanonRef = Annotated[  # eval's and probe's --canon
+    Optional[str],
+    typer.Option(
+        "--canon",
+        help="fit-canon artifact for --canon-mode learned. Default: the one the head's features were made with.",
+        show_default=False,
+    ),
+]
+
+
 def print_eval_table(metrics: dict, title: str) -> None:
     from savla_cli.report.stats import pct
 
@@ -103,14 +113,7 @@ def evaluate(
             "front end the head was trained on (see --allow-frontend-mismatch).",
         ),
     ] = "learned",
-    canon: Annotated[
-        Optional[str],
-        typer.Option(
-            "--canon",
-            help="fit-canon artifact for --canon-mode learned. Default: the one the head's features were made with.",
-            show_default=False,
-        ),
-    ] = None,
+    canon: CanonRef = None,
     allow_frontend_mismatch: Annotated[
         bool,
         typer.Option(

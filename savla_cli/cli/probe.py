@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from savla_cli.cli.app import PIPELINE, DataDir, Force, Name, app, get_store, out, report
+from savla_cli.cli.evaluate import CanonRef
 
 
 def print_probe_table(probe: dict, title: str) -> None:
@@ -50,14 +51,7 @@ def probe(
             "oracle-angle (the true angle, view warped), oracle-view (the true canonical render).",
         ),
     ] = "learned",
-    canon: Annotated[
-        Optional[str],
-        typer.Option(
-            "--canon",
-            help="fit-canon artifact for --canon-mode learned. Default: the one the head's features were made with.",
-            show_default=False,
-        ),
-    ] = None,
+    canon: CanonRef = None,
     treatment: Annotated[
         str,
         typer.Option(
